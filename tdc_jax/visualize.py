@@ -1,0 +1,256 @@
+"""Images for people: colour maps of depth / confidence / error, atomic PNG writing, contact sheets.
+
+numpy + cv2 only (matplotlib is imported lazily by `plot_loss_curve`), so the numpy-only data code
+(grain workers, the renderer's contact sheet) can import this module without pulling in JAX.
+
+Conventions: every colour image is uint8 RGB (H, W, 3); cv2's BGR order is handled inside
+`write_png_atomic` only.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+# Perceptually ordered maps: turbo spreads depth detail evenly, viridis reads well for [0, 1] scores,
+# inferno makes large errors bright against a dark background.
+_DEPTH_CMAP = cv2.COLORMAP_TURBO
+_CONF_CMAP = cv2.COLORMAP_VIRIDIS
+_ERROR_CMAP = cv2.COLORMAP_INFERNO
+
+
+def _apply_cmap(unit: np.ndarray, cmap: int, invalid: np.ndarray) -> np.ndarray:
+    """Map values in [0, 1] (H, W) to uint8 RGB (H, W, 3) with `invalid` pixels black."""
+    idx = np.round(np.clip(np.nan_to_num(unit, nan=0.0), 0.0, 1.0) * 255.0).astype(np.uint8)
+    bgr = cv2.applyColorMap(idx, cmap)
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    rgb[invalid] = 0
+    return rgb
+
+
+def _as_map(x: np.ndarray, name: str) -> np.ndarray:
+    arr = np.asarray(x, dtype=np.float32)
+    if arr.ndim != 2:
+        raise ValueError(f"{name} must be a 2-D (H, W) array, got shape {arr.shape}")
+    return arr
+
+
+def colorize_depth(depth: np.ndarray, d_min: float, d_max: float) -> np.ndarray:
+    """Depth (H, W) in metres -> uint8 RGB (H, W, 3); near = blue, far = red, clipped to [d_min, d_max].
+
+    Invalid pixels (depth <= 0 or not finite, the datasets' "no measurement") are black, so holes in
+    raw depth stay visible as holes.
+    """
+    if not d_max > d_min:
+        raise ValueError(f"colorize_depth needs d_max > d_min, got d_min={d_min}, d_max={d_max}")
+    d = _as_map(depth, "depth")
+    invalid = ~np.isfinite(d) | (d <= 0)
+    return _apply_cmap((d - d_min) / (d_max - d_min), _DEPTH_CMAP, invalid)
+
+
+def colorize_confidence(conf: np.ndarray) -> np.ndarray:
+    """Confidence (H, W) in [0, 1] -> uint8 RGB (H, W, 3) (viridis); non-finite pixels are black."""
+    c = _as_map(conf, "conf")
+    return _apply_cmap(c, _CONF_CMAP, ~np.isfinite(c))
+
+
+def colorize_error(abs_err: np.ndarray, max_err: float, mask: np.ndarray | None = None) -> np.ndarray:
+    """Absolute error (H, W) -> uint8 RGB (H, W, 3) (inferno, 0 dark, >= max_err bright).
+
+    Pixels outside `mask` (H, W) bool, if given, and non-finite errors are black, so the map shows the
+    error only where it was scored.
+    """
+    if not max_err > 0:
+        raise ValueError(f"colorize_error needs max_err > 0, got {max_err}")
+    e = _as_map(abs_err, "abs_err")
+    invalid = ~np.isfinite(e)
+    if mask is not None:
+        m = np.asarray(mask, dtype=bool)
+        if m.shape != e.shape:
+            raise ValueError(f"mask shape {m.shape} does not match abs_err shape {e.shape}")
+        invalid |= ~m
+    return _apply_cmap(np.abs(e) / max_err, _ERROR_CMAP, invalid)
+
+
+def to_uint8_rgb(img: np.ndarray) -> np.ndarray:
+    """Any displayable image -> uint8 RGB (H, W, 3).
+
+    Accepts uint8 / bool / float in [0, 1] (e.g. the samples' `rgb_ref`), gray (H, W) or (H, W, 1),
+    RGB (H, W, 3). Floats are clipped to [0, 1]; bool masks become black/white.
+    """
+    a = np.asarray(img)
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[..., 0]
+    if a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] != 3):
+        raise ValueError(f"expected an (H, W), (H, W, 1) or (H, W, 3) image, got shape {a.shape}")
+    if a.dtype == np.bool_:
+        a = a.astype(np.uint8) * 255
+    elif a.dtype != np.uint8:
+        if not np.issubdtype(a.dtype, np.floating):
+            raise ValueError(f"expected a uint8, bool or float image, got dtype {a.dtype}")
+        a = np.round(np.clip(np.nan_to_num(a, nan=0.0), 0.0, 1.0) * 255.0).astype(np.uint8)
+    if a.ndim == 2:
+        a = np.repeat(a[..., None], 3, axis=2)
+    return np.ascontiguousarray(a)
+
+
+def _write_bytes_atomic(path: Path, data: bytes) -> None:
+    """Write to a temp file in the destination directory, then os.replace: readers never see half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def write_png_atomic(path: str | os.PathLike, img: np.ndarray) -> Path:
+    """Write a PNG atomically and return its path.
+
+    img: uint8 gray (H, W) or RGB (H, W, 3), or uint16 (H, W) / (H, W, 3) (e.g. depth in millimetres).
+    Colour images are given in RGB order (converted to cv2's BGR here). Parent directories are created.
+    Raises ValueError for an unsupported array and OSError naming the path when the write fails.
+    """
+    path = Path(path)
+    if path.suffix.lower() != ".png":
+        raise ValueError(f"write_png_atomic writes PNG files; {path} does not end in .png")
+    a = np.asarray(img)
+    if a.dtype not in (np.uint8, np.uint16):
+        raise ValueError(f"PNG image for {path} must be uint8 or uint16, got dtype {a.dtype}")
+    if a.ndim == 3 and a.shape[2] == 1:
+        a = a[..., 0]
+    if a.ndim == 3 and a.shape[2] == 3:
+        a = cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_RGB2BGR)
+    elif a.ndim != 2:
+        raise ValueError(f"PNG image for {path} must be (H, W) or (H, W, 3), got shape {a.shape}")
+    if a.size == 0:
+        raise ValueError(f"PNG image for {path} is empty (shape {a.shape})")
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(a))
+    if not ok:
+        raise OSError(f"cv2 could not encode the PNG for {path} (shape {a.shape}, dtype {a.dtype})")
+    try:
+        _write_bytes_atomic(path, buf.tobytes())
+    except OSError as e:
+        raise OSError(f"could not write PNG {path}: {e}") from e
+    return path
+
+
+def _draw_label(width: int, text: str, height: int) -> np.ndarray:
+    """A black (height, width, 3) strip with `text` in white, shrunk to fit the width."""
+    strip = np.zeros((height, width, 3), np.uint8)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    scale = 0.4
+    (tw, _), _ = cv2.getTextSize(text, font, scale, 1)
+    if tw > width - 4 and tw > 0:
+        scale = max(0.25, scale * (width - 4) / tw)
+    cv2.putText(strip, text, (2, height - 4), font, scale, (255, 255, 255), 1, cv2.LINE_AA)
+    return strip
+
+
+def image_grid(
+    rows: Sequence[Sequence[np.ndarray]],
+    labels: Sequence[Sequence[str]] | Sequence[str] | None = None,
+    pad: int = 2,
+) -> np.ndarray:
+    """Tile images into one uint8 RGB contact sheet.
+
+    rows: a list of rows, each a list of images (anything `to_uint8_rgb` accepts; rows may be ragged and
+        images of different sizes: every cell is max-H x max-W, images sit top-left on black).
+    labels: per-cell captions with the same nesting as `rows`, or one list of column captions repeated on
+        every row; drawn in a strip above each cell.
+    pad: pixels of black between cells.
+    Returns (H_total, W_total, 3) uint8.
+    """
+    if not rows or not any(len(r) for r in rows):
+        raise ValueError("image_grid needs at least one image")
+    cells = [[to_uint8_rgb(im) for im in row] for row in rows]
+    ch = max(im.shape[0] for row in cells for im in row)
+    cw = max(im.shape[1] for row in cells for im in row)
+    ncols = max(len(row) for row in cells)
+
+    if labels is not None and len(labels) > 0 and isinstance(labels[0], str):
+        cell_labels = [list(labels)] * len(cells)  # column captions, repeated per row
+    else:
+        cell_labels = [list(r) for r in labels] if labels is not None else None
+    if cell_labels is not None and len(cell_labels) != len(cells):
+        raise ValueError(f"labels has {len(cell_labels)} rows but there are {len(cells)} image rows")
+    label_h = 14 if cell_labels is not None else 0
+
+    tile_h, tile_w = ch + label_h, cw
+    out = np.zeros((len(cells) * (tile_h + pad) - pad, ncols * (tile_w + pad) - pad, 3), np.uint8)
+    for r, row in enumerate(cells):
+        for c, im in enumerate(row):
+            y, x = r * (tile_h + pad), c * (tile_w + pad)
+            if cell_labels is not None and c < len(cell_labels[r]):
+                out[y : y + label_h, x : x + tile_w] = _draw_label(tile_w, str(cell_labels[r][c]), label_h)
+            out[y + label_h : y + label_h + im.shape[0], x : x + im.shape[1]] = im
+    return out
+
+
+def plot_loss_curve(
+    steps: Sequence[int], series: Mapping[str, Sequence[float]], path: str | os.PathLike, title: str = ""
+) -> Path:
+    """Plot each named series against `steps` into a PNG at `path` (atomically); returns the path.
+
+    A log y-axis is used when every finite value is positive (losses span decades). Non-finite values are
+    left as gaps. Uses matplotlib's Agg canvas directly (no pyplot global state, no display needed).
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    path = Path(path)
+    steps_arr = np.asarray(steps, dtype=np.float64)
+    if steps_arr.ndim != 1 or steps_arr.size == 0:
+        raise ValueError(f"steps must be a non-empty 1-D sequence, got shape {steps_arr.shape}")
+    if not series:
+        raise ValueError("series must name at least one curve")
+    fig = Figure(figsize=(6.4, 4.0), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    all_positive = True
+    for name, values in series.items():
+        v = np.asarray(values, dtype=np.float64)
+        if v.shape != steps_arr.shape:
+            raise ValueError(f"series {name!r} has {v.size} values but there are {steps_arr.size} steps")
+        finite = v[np.isfinite(v)]
+        all_positive &= bool(finite.size == 0 or finite.min() > 0)
+        ax.plot(steps_arr, v, label=name, linewidth=1.2)
+    if all_positive:
+        ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("value")
+    if title:
+        ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize="small")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png")
+    try:
+        _write_bytes_atomic(path, buf.getvalue())
+    except OSError as e:
+        raise OSError(f"could not write loss-curve PNG {path}: {e}") from e
+    return path
+
+
+__all__ = [
+    "colorize_confidence",
+    "colorize_depth",
+    "colorize_error",
+    "image_grid",
+    "plot_loss_curve",
+    "to_uint8_rgb",
+    "write_png_atomic",
+]
