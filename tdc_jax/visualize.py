@@ -19,10 +19,10 @@ import cv2
 import numpy as np
 
 # Perceptually ordered maps: turbo spreads depth detail evenly, viridis reads well for [0, 1] scores,
-# inferno makes large errors bright against a dark background.
+# plasma makes large errors bright; none of the three is black at 0, so black always means "no value".
 _DEPTH_CMAP = cv2.COLORMAP_TURBO
 _CONF_CMAP = cv2.COLORMAP_VIRIDIS
-_ERROR_CMAP = cv2.COLORMAP_INFERNO
+_ERROR_CMAP = cv2.COLORMAP_PLASMA
 
 
 def _apply_cmap(unit: np.ndarray, cmap: int, invalid: np.ndarray) -> np.ndarray:
@@ -61,7 +61,7 @@ def colorize_confidence(conf: np.ndarray) -> np.ndarray:
 
 
 def colorize_error(abs_err: np.ndarray, max_err: float, mask: np.ndarray | None = None) -> np.ndarray:
-    """Absolute error (H, W) -> uint8 RGB (H, W, 3) (inferno, 0 dark, >= max_err bright).
+    """Absolute error (H, W) -> uint8 RGB (H, W, 3) (plasma: 0 dark blue, >= max_err bright yellow).
 
     Pixels outside `mask` (H, W) bool, if given, and non-finite errors are black, so the map shows the
     error only where it was scored.

@@ -43,6 +43,7 @@ def test_colorize_confidence_and_error():
     e = vis.colorize_error(err, 0.1, mask=mask)
     assert e.shape == (2, 2, 3)
     np.testing.assert_array_equal(e[1, 1], 0)  # outside the mask -> black
+    assert e[0, 0].any()  # zero error inside the mask is not black
     assert e[1, 0].astype(int).sum() > e[0, 1].astype(int).sum() > e[0, 0].astype(int).sum()
     with pytest.raises(ValueError, match="max_err"):
         vis.colorize_error(err, 0.0)

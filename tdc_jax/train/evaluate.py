@@ -1,0 +1,222 @@
+"""Validation / test evaluation: jitted forward + TransCG metrics, and PNGs of the first few images.
+
+`evaluate(model, batches)` scores the restored depth, both branch depths and the raw input depth with
+`tdc_jax.metrics` (DESIGN.md §5: per image over mask & gt > 0, averaged over non-empty images). Used by
+the train loop for validation and by `tdc-jax evaluate`.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import re
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+from flax import nnx
+from tqdm.auto import tqdm
+
+from tdc_jax import visualize as vis
+from tdc_jax.metrics import METRIC_KEYS, MetricAccumulator, per_image_metrics
+
+# Predictions scored, in the order the result dict and the table list them; "raw" is the input depth.
+PRED_KEYS: tuple[str, ...] = ("depth", "depth_single", "depth_multi")
+RESULT_KEYS: tuple[str, ...] = (*PRED_KEYS, "raw")
+# Keys evaluate itself reads from a batch (the model reads its own subset of the ARRAY_KEYS).
+_REQUIRED_KEYS = ("rgb_ref", "depth_raw", "depth_gt", "mask")
+# Colour scale of the error maps: a fixed 10 cm makes maps of different runs comparable.
+ERROR_MAP_MAX_M = 0.1
+IMAGE_KINDS: tuple[str, ...] = (
+    "rgb",
+    "raw",
+    "gt",
+    "depth",
+    "depth_single",
+    "depth_multi",
+    "conf_multi",
+    "error",
+    "mask",
+)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _eval_step(graphdef: nnx.GraphDef, state: nnx.State, batch: dict[str, jax.Array]):
+    """Forward pass + per-image metrics of every prediction. Returns (metrics, maps), all (B,) / (B,H,W)."""
+    model = nnx.merge(graphdef, state)
+    out = model(batch)
+    preds = {k: out[k] for k in PRED_KEYS}
+    preds["raw"] = batch["depth_raw"]
+    metrics = {name: per_image_metrics(p, batch["depth_gt"], batch["mask"]) for name, p in preds.items()}
+    maps = {k: out[k] for k in (*PRED_KEYS, "conf_multi")}
+    return metrics, maps
+
+
+def _numeric(batch: Mapping[str, Any]) -> dict[str, np.ndarray]:
+    """The numeric arrays of a batch (what may enter jit); string ids stay on the host."""
+    missing = [k for k in _REQUIRED_KEYS if k not in batch]
+    if missing:
+        raise ValueError(f"evaluate: batch is missing keys {missing} (has {sorted(batch)})")
+    out = {}
+    for k, v in batch.items():
+        a = np.asarray(v)
+        if a.dtype.kind in "biuf":
+            out[k] = a
+    return out
+
+
+def _pad_to(arrays: dict[str, np.ndarray], size: int) -> dict[str, np.ndarray]:
+    """Repeat the last image so a short final batch reuses the compiled shape (padding is sliced off)."""
+    n = next(iter(arrays.values())).shape[0]
+    if n == size:
+        return arrays
+    idx = np.minimum(np.arange(size), n - 1)
+    return {k: v[idx] for k, v in arrays.items()}
+
+
+def _safe_name(s: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", s).strip("_")[:80] or "sample"
+
+
+def _depth_range(model: Any, gt: np.ndarray) -> tuple[float, float]:
+    """Colour range of the depth maps: the model's plane range, else the ground truth's valid range."""
+    cfg = getattr(model, "config", None)
+    if cfg is not None and hasattr(cfg, "depth_min") and hasattr(cfg, "depth_max"):
+        return float(cfg.depth_min), float(cfg.depth_max)
+    valid = gt[gt > 0]
+    if valid.size == 0:
+        return 0.3, 1.5
+    lo, hi = float(valid.min()), float(valid.max())
+    return lo, max(hi, lo + 1e-3)
+
+
+def render_sample_images(
+    sample: Mapping[str, np.ndarray], preds: Mapping[str, np.ndarray], d_min: float, d_max: float
+) -> dict[str, np.ndarray]:
+    """uint8 RGB images of one sample, keyed by IMAGE_KINDS.
+
+    sample: rgb_ref (H,W,3) in [0,1], depth_raw, depth_gt (H,W) metres, mask (H,W) bool;
+    preds: depth, depth_single, depth_multi, conf_multi (H,W). The error map is |depth - gt| over
+    mask & gt > 0 (the scored pixels), black elsewhere, full colour at ERROR_MAP_MAX_M.
+    """
+    gt = np.asarray(sample["depth_gt"], np.float32)
+    mask = np.asarray(sample["mask"], bool)
+    scored = mask & (gt > 0)
+    err = np.abs(np.asarray(preds["depth"], np.float32) - gt)
+    return {
+        "rgb": vis.to_uint8_rgb(np.asarray(sample["rgb_ref"], np.float32)),
+        "raw": vis.colorize_depth(sample["depth_raw"], d_min, d_max),
+        "gt": vis.colorize_depth(gt, d_min, d_max),
+        "depth": vis.colorize_depth(preds["depth"], d_min, d_max),
+        "depth_single": vis.colorize_depth(preds["depth_single"], d_min, d_max),
+        "depth_multi": vis.colorize_depth(preds["depth_multi"], d_min, d_max),
+        "conf_multi": vis.colorize_confidence(preds["conf_multi"]),
+        "error": vis.colorize_error(err, ERROR_MAP_MAX_M, mask=scored),
+        "mask": vis.to_uint8_rgb(mask),
+    }
+
+
+def evaluate(
+    model: nnx.Module,
+    batches: Iterable[Mapping[str, Any]],
+    *,
+    image_dir: str | Path | None = None,
+    max_images: int = 8,
+    progress: bool = True,
+) -> dict[str, dict[str, float | int]]:
+    """Score `model` on `batches` and optionally write PNGs of the first `max_images` images.
+
+    model: a TDCNet (any nnx.Module whose call on a batch returns depth, depth_single, depth_multi,
+        conf_multi of shape (B, H, W)); it is evaluated in eval mode through a view, the caller's
+        module is not modified.
+    batches: dicts of numpy arrays with a leading batch axis (tdc_jax.data.pipeline.ARRAY_KEYS) and
+        optionally "sample_id" (B,) str, used in the image file names.
+    image_dir: where to write `NNN_<sample_id>_<kind>.png` (kinds: IMAGE_KINDS) and `contact_sheet.png`
+        (one row per image); None writes nothing.
+    Returns {"depth", "depth_single", "depth_multi", "raw"} -> metrics.depth_metrics-style dicts
+    (METRIC_KEYS means over non-empty images, num_images, num_empty).
+    """
+    view = nnx.view(model, deterministic=True, use_running_average=True, raise_if_not_found=False)
+    graphdef, state = nnx.split(view)
+    accs = {k: MetricAccumulator() for k in RESULT_KEYS}
+    image_dir = Path(image_dir) if image_dir is not None else None
+    sheet_rows: list[list[np.ndarray]] = []
+    sheet_labels: list[list[str]] = []
+    written = 0
+    compiled_batch: int | None = None
+
+    total = len(batches) if hasattr(batches, "__len__") else None  # type: ignore[arg-type]
+    bar = tqdm(total=total, desc="evaluate", unit="batch", disable=not progress, dynamic_ncols=True)
+    try:
+        for batch in batches:
+            arrays = _numeric(batch)
+            n = arrays["depth_gt"].shape[0]
+            if compiled_batch is None or n > compiled_batch:
+                compiled_batch = n
+            metrics, maps = _eval_step(graphdef, state, _pad_to(arrays, compiled_batch))
+            metrics = jax.device_get(metrics)
+            for name in RESULT_KEYS:
+                accs[name].update({k: np.asarray(v)[:n] for k, v in metrics[name].items()})
+
+            if image_dir is not None and written < max_images:
+                k = min(n, max_images - written)
+                maps_np = {key: np.asarray(v)[:k] for key, v in jax.device_get(maps).items()}
+                ids = batch.get("sample_id")
+                d_min, d_max = _depth_range(model, arrays["depth_gt"])
+                for i in range(k):
+                    sid = str(np.asarray(ids)[i]) if ids is not None else f"image{written}"
+                    sample = {key: arrays[key][i] for key in _REQUIRED_KEYS}
+                    imgs = render_sample_images(
+                        sample, {key: v[i] for key, v in maps_np.items()}, d_min, d_max
+                    )
+                    stem = f"{written:03d}_{_safe_name(sid)}"
+                    for kind, img in imgs.items():
+                        vis.write_png_atomic(image_dir / f"{stem}_{kind}.png", img)
+                    sheet_rows.append([imgs[kind] for kind in IMAGE_KINDS])
+                    sheet_labels.append(
+                        [f"{sid[:24]} {kind}" if j == 0 else kind for j, kind in enumerate(IMAGE_KINDS)]
+                    )
+                    written += 1
+
+            bar.update(1)
+            rmse = accs["depth"].result()["rmse"]
+            if not math.isnan(rmse):
+                bar.set_postfix(rmse=f"{rmse:.4f}", images=accs["depth"].num_images)
+    finally:
+        bar.close()
+
+    if image_dir is not None and sheet_rows:
+        vis.write_png_atomic(image_dir / "contact_sheet.png", vis.image_grid(sheet_rows, sheet_labels))
+    return {name: accs[name].result() for name in RESULT_KEYS}
+
+
+def format_metrics_table(results: Mapping[str, Mapping[str, float | int]]) -> str:
+    """A plain-text table of `evaluate`'s result: one row per prediction, TransCG's column order."""
+    header = ["", "RMSE (m)", "REL", "MAE (m)", "d<1.05 %", "d<1.10 %", "d<1.25 %", "images", "empty"]
+    rows = [header]
+    for name, m in results.items():
+        cells = [name] + [
+            f"{float(m[k]):.4f}" if k in ("rmse", "rel", "mae") else f"{float(m[k]):.2f}" for k in METRIC_KEYS
+        ]
+        rows.append(cells + [str(m["num_images"]), str(m["num_empty"])])
+    widths = [max(len(r[c]) for r in rows) for c in range(len(header))]
+    lines = [
+        "  ".join(
+            cell.rjust(w) if c else cell.ljust(w) for c, (cell, w) in enumerate(zip(r, widths, strict=True))
+        )
+        for r in rows
+    ]
+    lines.insert(1, "-" * len(lines[0]))
+    return "\n".join(lines)
+
+
+__all__ = [
+    "IMAGE_KINDS",
+    "PRED_KEYS",
+    "RESULT_KEYS",
+    "evaluate",
+    "format_metrics_table",
+    "render_sample_images",
+]
