@@ -1,0 +1,210 @@
+"""Validated reading of the datasets' files, and the resizing both readers share.
+
+numpy + cv2 only (no JAX): grain worker processes receive the readers by pickling.
+
+Every reader either returns an array of the documented dtype and shape or raises one error that names the
+file and says what is wrong: `FileNotFoundError` for a missing file, `DatasetError` (a `ValueError`) for a
+file that is there but unusable (not a PNG, truncated, wrong bit depth, wrong channel count, wrong shape).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+PathLike = str | os.PathLike
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# The IEND chunk (length 0, type, CRC) closes every complete PNG: its absence means the file was cut short.
+_PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+
+
+class DatasetError(ValueError):
+    """A dataset file exists but cannot be used; the message names the file and the problem."""
+
+    def __init__(self, path: PathLike, problem: str):
+        self.path = Path(path)
+        self.problem = problem
+        super().__init__(f"{self.path}: {problem}")
+
+
+def require_file(path: PathLike, what: str = "file") -> Path:
+    """Return `path` as a Path, or raise FileNotFoundError naming it (and what it should have been)."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"{what} not found: {p}")
+    return p
+
+
+def _decode_png(path: PathLike) -> np.ndarray:
+    """Read a PNG exactly as stored (bit depth and channels unchanged; colour channels in cv2's BGR)."""
+    p = require_file(path, "PNG file")
+    data = p.read_bytes()
+    if not data.startswith(_PNG_SIGNATURE):
+        raise DatasetError(p, "not a PNG file (bad signature)")
+    if _PNG_IEND not in data[-64:]:
+        raise DatasetError(p, "truncated PNG (no IEND chunk at the end of the file)")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        raise DatasetError(p, "corrupt PNG (the decoder could not read it)")
+    return img
+
+
+def read_rgb(path: PathLike) -> np.ndarray:
+    """Colour PNG -> uint8 (H, W, 3) in RGB order (cv2 decodes BGR; the flip happens here, once)."""
+    img = _decode_png(path)
+    if img.dtype != np.uint8:
+        raise DatasetError(path, f"colour image must be 8-bit, got {img.dtype}")
+    if img.ndim != 3 or img.shape[2] not in (3, 4):
+        raise DatasetError(path, f"colour image must have 3 channels, got shape {img.shape}")
+    return np.ascontiguousarray(img[..., 2::-1])
+
+
+def read_depth16(path: PathLike) -> np.ndarray:
+    """16-bit single-channel depth PNG -> uint16 (H, W) in the dataset's integer units."""
+    img = _decode_png(path)
+    if img.ndim != 2:
+        raise DatasetError(path, f"depth image must be single-channel, got shape {img.shape}")
+    if img.dtype != np.uint16:
+        raise DatasetError(path, f"depth image must be 16-bit, got {img.dtype} (8-bit depth loses range)")
+    return img
+
+
+def read_gray(path: PathLike) -> np.ndarray:
+    """Single-channel 8- or 16-bit PNG (masks, instance labels) -> (H, W) integer array."""
+    img = _decode_png(path)
+    if img.ndim == 3 and img.shape[2] >= 3 and np.array_equal(img[..., 0], img[..., 1]):
+        img = img[..., 0]  # a grey image saved as 3 equal channels holds the same labels
+    if img.ndim != 2:
+        raise DatasetError(path, f"mask/label image must be single-channel, got shape {img.shape}")
+    return img
+
+
+def read_mask(path: PathLike) -> np.ndarray:
+    """Mask PNG holding 0/1 (TransCG) or 0/255 -> bool (H, W)."""
+    return read_gray(path) > 0
+
+
+def read_json(path: PathLike, what: str = "metadata file") -> dict[str, Any]:
+    """JSON object file -> dict, with the file named in any error."""
+    p = require_file(path, what)
+    try:
+        obj = json.loads(p.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise DatasetError(p, f"invalid JSON ({e})") from e
+    if not isinstance(obj, dict):
+        raise DatasetError(p, f"expected a JSON object, got {type(obj).__name__}")
+    return obj
+
+
+def validate_intrinsics(K: np.ndarray, source: PathLike) -> np.ndarray:
+    """Check a pinhole matrix [[fx,0,cx],[0,fy,cy],[0,0,1]] (fx, fy > 0); returns float64 (3, 3)."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3):
+        raise DatasetError(source, f"camera intrinsics must be a 3x3 matrix, got shape {K.shape}")
+    if not np.all(np.isfinite(K)) or not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise DatasetError(
+            source, f"not a pinhole intrinsics matrix (need fx, fy > 0, last row 0 0 1): {K.tolist()}"
+        )
+    return K
+
+
+def validate_rigid(T: np.ndarray, source: PathLike) -> np.ndarray:
+    """Check a 4x4 rigid transform (orthonormal rotation, last row 0 0 0 1); returns float64 (4, 4)."""
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise DatasetError(source, f"extrinsic must be a 4x4 matrix, got shape {T.shape}")
+    if not np.all(np.isfinite(T)) or not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
+        raise DatasetError(source, "extrinsic must be finite with last row 0 0 0 1")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-3) or np.linalg.det(R) <= 0:
+        raise DatasetError(source, "extrinsic rotation block is not a proper rotation matrix")
+    return T
+
+
+def read_npy_matrix(path: PathLike, kind: str) -> np.ndarray:
+    """`.npy` calibration file -> validated float64 matrix; kind is "intrinsics" (3x3) or "rigid" (4x4)."""
+    p = require_file(path, f"{kind} calibration file")
+    try:
+        arr = np.load(p, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        raise DatasetError(p, f"not a readable .npy array ({e})") from e
+    return validate_intrinsics(arr, p) if kind == "intrinsics" else validate_rigid(arr, p)
+
+
+def scale_intrinsics(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """Intrinsics (3, 3) for an image resized by `sx` in x and `sy` in y.
+
+    Pixel-centre convention (pixel (0, 0) is the centre of the top-left pixel, as in
+    `tdc_jax.geometry.scale_intrinsics`): fx' = fx*sx, cx' = (cx + 0.5)*sx - 0.5, and the same in y.
+    """
+    K = np.asarray(K, dtype=np.float64)
+    out = K.copy()
+    out[0, 0] = K[0, 0] * sx
+    out[0, 1] = K[0, 1] * sx
+    out[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
+    out[1, 1] = K[1, 1] * sy
+    out[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+def resize_nearest(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Nearest-neighbour resize to size = (W, H), sampling each output pixel's centre.
+
+    cv2's INTER_NEAREST takes source pixel floor(i*s) (a shift of about half an output pixel against the
+    pixel-centre convention the intrinsics follow); INTER_NEAREST_EXACT takes floor((i+0.5)*s).
+    """
+    if (img.shape[1], img.shape[0]) == tuple(size):
+        return img
+    dtype = img.dtype
+    src = img.astype(np.uint8) if dtype == np.bool_ else img
+    out = cv2.resize(src, tuple(size), interpolation=cv2.INTER_NEAREST_EXACT)
+    return out.astype(dtype) if dtype == np.bool_ else out
+
+
+def resize_area(img: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Area-average resize (anti-aliased when shrinking) of an image to size = (W, H)."""
+    if (img.shape[1], img.shape[0]) == tuple(size):
+        return img
+    return cv2.resize(img, tuple(size), interpolation=cv2.INTER_AREA)
+
+
+def check_same_size(shapes: dict[Path, tuple[int, ...]]) -> tuple[int, int]:
+    """All files of one view must share (H, W); returns it or raises naming the odd file."""
+    items = list(shapes.items())
+    ref_path, ref = items[0]
+    for p, s in items[1:]:
+        if s[:2] != ref[:2]:
+            raise DatasetError(
+                p, f"image size {s[1]}x{s[0]} differs from {ref[1]}x{ref[0]} of {ref_path.name}"
+            )
+    return ref[0], ref[1]
+
+
+def validate_image_size(image_size: Any, name: str = "image_size") -> tuple[int, int]:
+    """(W, H) of positive ints, else ValueError naming the argument."""
+    try:
+        w, h = (int(v) for v in image_size)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name} must be (W, H), got {image_size!r}") from e
+    if w <= 0 or h <= 0:
+        raise ValueError(f"{name} must be positive (W, H), got {image_size!r}")
+    return w, h
+
+
+def validate_depth_range(depth_range: Any) -> tuple[float, float]:
+    """(d_min, d_max) with 0 <= d_min < d_max, else ValueError."""
+    d_min, d_max = (float(v) for v in depth_range)
+    if not 0.0 <= d_min < d_max:
+        raise ValueError(f"depth_range must satisfy 0 <= d_min < d_max, got {depth_range!r}")
+    return d_min, d_max
+
+
+def clip_depth_range(depth: np.ndarray, d_min: float, d_max: float) -> np.ndarray:
+    """Depth in metres with values outside [d_min, d_max] set to 0 (invalid), as TransCG's loader does."""
+    return np.where((depth >= d_min) & (depth <= d_max), depth, 0.0).astype(np.float32)

@@ -1,0 +1,250 @@
+"""TransCG (Fang et al., RA-L 2022) as a grain random-access source of two-view samples.
+
+Layout (DESIGN.md section 4)::
+
+    ROOT/metadata.json                       {"train": [scene ids], "test": [...], "perspective_num", ...}
+    ROOT/camera_intrinsics/1-camIntrinsics-D435.npy, 2-camIntrinsics-L515.npy   (3, 3) at the image size
+    ROOT/T_camera2_camera1.npy               (4, 4), X_L515 = T @ X_D435 (or under camera_intrinsics/)
+    ROOT/sceneN/metadata.json                {"D435_valid_perspective_list", "L515_valid_perspective_list",
+                                              "type": "cluttered" | "isolated", "split"}
+    ROOT/sceneN/P/rgb{c}.png depth{c}.png depth{c}-gt.png depth{c}-gt-mask.png   c = 1 (D435), 2 (L515)
+
+One sample per perspective valid for both cameras: reference = camera 1 (D435), source = camera 2 (L515).
+Conventions follow TransCG's own loader: depth / 1000 (D435) or / 4000 (L515); depth outside
+`depth_range` set to 0; nearest-neighbour resize of depth and masks. We resize RGB by area averaging
+(TransCG uses nearest), sample nearest pixels at their centres and scale the intrinsics to the output size
+(TransCG leaves them at 1280x720).
+
+Isolated scenes: TransCG's loader keeps them (it reads every valid perspective of every scene in the
+split) and differs only in its training loss mask, which for isolated scenes is every pixel with valid
+ground truth rather than the transparent mask. This paper computes all losses and metrics on the
+transparent mask, and the mask is also a network input, so we keep isolated scenes and use
+mask = gt-mask & (gt > 0) for every scene (TransCG's evaluation mask); `include_isolated=False` drops them.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tdc_jax.data import io
+
+PathLike = str | os.PathLike
+
+CAMERAS = {1: "D435", 2: "L515"}
+DEPTH_SCALE = {1: 1000.0, 2: 4000.0}  # integer PNG units per metre
+INTRINSICS_NAMES = {
+    1: ("1-camIntrinsics-D435.npy", "camIntrinsics-D435.npy"),
+    2: ("2-camIntrinsics-L515.npy", "camIntrinsics-L515.npy"),
+}
+EXTRINSIC_NAME = "T_camera2_camera1.npy"
+
+
+def view_files(persp_dir: Path, cam: int) -> dict[str, Path]:
+    """The four PNGs the reader needs for camera `cam` of one perspective folder."""
+    return {
+        "rgb": persp_dir / f"rgb{cam}.png",
+        "depth": persp_dir / f"depth{cam}.png",
+        "gt": persp_dir / f"depth{cam}-gt.png",
+        "mask": persp_dir / f"depth{cam}-gt-mask.png",
+    }
+
+
+def find_intrinsics(root: Path, cam: int) -> Path:
+    """Path of camera `cam`'s intrinsics file (current name first, then the older unnumbered one)."""
+    for name in INTRINSICS_NAMES[cam]:
+        p = root / "camera_intrinsics" / name
+        if p.is_file():
+            return p
+    raise FileNotFoundError(
+        f"intrinsics of camera {cam} ({CAMERAS[cam]}) not found: looked for "
+        + ", ".join(str(root / "camera_intrinsics" / n) for n in INTRINSICS_NAMES[cam])
+    )
+
+
+def find_extrinsic(root: Path, extrinsic_path: PathLike | None = None) -> Path:
+    """Path of T_camera2_camera1.npy: the explicit path, else ROOT/, else ROOT/camera_intrinsics/."""
+    if extrinsic_path is not None:
+        return io.require_file(extrinsic_path, "extrinsic T_camera2_camera1 (extrinsic_path)")
+    candidates = [root / EXTRINSIC_NAME, root / "camera_intrinsics" / EXTRINSIC_NAME]
+    for p in candidates:
+        if p.is_file():
+            return p
+    raise FileNotFoundError(
+        "the D435->L515 extrinsic T_camera2_camera1.npy was not found (looked at "
+        + ", ".join(str(p) for p in candidates)
+        + "); TransCG's download may keep it elsewhere: pass extrinsic_path="
+    )
+
+
+def load_view(
+    persp_dir: Path, cam: int, image_size: tuple[int, int], d_min: float, d_max: float, K_full: np.ndarray
+) -> dict[str, np.ndarray]:
+    """Read, validate and resize one camera's view.
+
+    Returns rgb (H, W, 3) float32 in [0, 1] RGB order, depth_raw / depth_gt (H, W) float32 metres with 0 where
+    invalid or outside [d_min, d_max], mask (H, W) bool = gt-mask & (gt > 0), K (3, 3) float32 at (W, H).
+    """
+    files = view_files(persp_dir, cam)
+    rgb8 = io.read_rgb(files["rgb"])
+    raw = io.read_depth16(files["depth"])
+    gt = io.read_depth16(files["gt"])
+    gt_mask = io.read_mask(files["mask"])
+    h, w = io.check_same_size(
+        {
+            files["rgb"]: rgb8.shape,
+            files["depth"]: raw.shape,
+            files["gt"]: gt.shape,
+            files["mask"]: gt_mask.shape,
+        }
+    )
+    rgb = io.resize_area(rgb8.astype(np.float32) * (1.0 / 255.0), image_size)
+    scale = DEPTH_SCALE[cam]
+    depth_raw = io.clip_depth_range(
+        io.resize_nearest(raw, image_size).astype(np.float32) / scale, d_min, d_max
+    )
+    depth_gt = io.clip_depth_range(io.resize_nearest(gt, image_size).astype(np.float32) / scale, d_min, d_max)
+    mask = io.resize_nearest(gt_mask, image_size) & (depth_gt > 0)
+    K = io.scale_intrinsics(K_full, image_size[0] / w, image_size[1] / h)
+    return {
+        "rgb": np.clip(rgb, 0.0, 1.0).astype(np.float32),
+        "depth_raw": depth_raw,
+        "depth_gt": depth_gt,
+        "mask": mask,
+        "K": K.astype(np.float32),
+    }
+
+
+def load_source_rgb(
+    persp_dir: Path, cam: int, image_size: tuple[int, int], K_full: np.ndarray
+) -> dict[str, np.ndarray]:
+    """Only what a source view needs: rgb (H, W, 3) float32 [0, 1] and K (3, 3) scaled to (W, H)."""
+    path = view_files(persp_dir, cam)["rgb"]
+    rgb8 = io.read_rgb(path)
+    rgb = io.resize_area(rgb8.astype(np.float32) * (1.0 / 255.0), image_size)
+    K = io.scale_intrinsics(K_full, image_size[0] / rgb8.shape[1], image_size[1] / rgb8.shape[0])
+    return {"rgb": np.clip(rgb, 0.0, 1.0).astype(np.float32), "K": K.astype(np.float32)}
+
+
+class TransCG:
+    """Grain random-access source of TransCG two-view samples (DESIGN.md section 3 dicts).
+
+    Args:
+        root: dataset root (the folder holding metadata.json).
+        split: "train" or "test" (scene lists from the root metadata.json, checked against each scene's own).
+        image_size: output (W, H); 320x240 is the paper's TransCG setting.
+        depth_range: (d_min, d_max) metres; depth outside it becomes 0 (invalid).
+        extrinsic_path: explicit T_camera2_camera1.npy when it is not under root.
+        scenes: optional subset of scene ids (must belong to the split).
+        include_isolated: keep scenes whose metadata type is "isolated" (TransCG keeps them).
+
+    Sample keys: rgb_ref (H, W, 3), rgb_src (1, H, W, 3), depth_raw, depth_gt (H, W) metres, mask (H, W) bool,
+    K_ref (3, 3), K_src (1, 3, 3), T_src_ref (1, 4, 4) (= T_camera2_camera1), sample_id "sceneN/P".
+    """
+
+    def __init__(
+        self,
+        root: PathLike,
+        split: str = "train",
+        image_size: tuple[int, int] = (320, 240),
+        depth_range: tuple[float, float] = (0.3, 1.5),
+        extrinsic_path: PathLike | None = None,
+        scenes: list[int] | None = None,
+        include_isolated: bool = True,
+    ):
+        if split not in ("train", "test"):
+            raise ValueError(f"TransCG split must be 'train' or 'test', got {split!r}")
+        self.root = Path(root)
+        if not self.root.is_dir():
+            raise FileNotFoundError(f"TransCG root directory not found: {self.root}")
+        self.split = split
+        self.image_size = io.validate_image_size(image_size)
+        self.d_min, self.d_max = io.validate_depth_range(depth_range)
+
+        meta_path = self.root / "metadata.json"
+        meta = io.read_json(meta_path, "TransCG root metadata.json")
+        if split not in meta or not isinstance(meta[split], list):
+            raise io.DatasetError(meta_path, f"has no '{split}' list of scene ids")
+        split_scenes = [int(s) for s in meta[split]]
+        if scenes is not None:
+            unknown = sorted(set(int(s) for s in scenes) - set(split_scenes))
+            if unknown:
+                raise ValueError(f"scenes {unknown} are not in the {split!r} split of {meta_path}")
+            split_scenes = [s for s in split_scenes if s in set(int(x) for x in scenes)]
+
+        self.K_full = {c: io.read_npy_matrix(find_intrinsics(self.root, c), "intrinsics") for c in CAMERAS}
+        self.T_src_ref = io.read_npy_matrix(find_extrinsic(self.root, extrinsic_path), "rigid").astype(
+            np.float32
+        )
+
+        self.scene_types: dict[int, str] = {}
+        self._items: list[tuple[int, int]] = []
+        for sid in split_scenes:
+            scene_dir = self.root / f"scene{sid}"
+            if not scene_dir.is_dir():
+                raise FileNotFoundError(f"scene folder listed in {meta_path} not found: {scene_dir}")
+            smeta_path = scene_dir / "metadata.json"
+            smeta = io.read_json(smeta_path, "TransCG scene metadata.json")
+            for key in ("D435_valid_perspective_list", "L515_valid_perspective_list"):
+                if not isinstance(smeta.get(key), list):
+                    raise io.DatasetError(smeta_path, f"has no '{key}' list")
+            if smeta.get("split", split) != split:
+                raise io.DatasetError(
+                    smeta_path,
+                    f"scene is listed under '{split}' in {meta_path} but its own split is "
+                    f"'{smeta.get('split')}'",
+                )
+            scene_type = str(smeta.get("type", "cluttered"))
+            if scene_type not in ("cluttered", "isolated"):
+                raise io.DatasetError(
+                    smeta_path, f"type must be 'cluttered' or 'isolated', got {scene_type!r}"
+                )
+            self.scene_types[sid] = scene_type
+            if scene_type == "isolated" and not include_isolated:
+                continue
+            l515 = {int(p) for p in smeta["L515_valid_perspective_list"]}
+            persps = [int(p) for p in smeta["D435_valid_perspective_list"] if int(p) in l515]
+            present = {e.name for e in os.scandir(scene_dir) if e.is_dir()}
+            missing = [p for p in persps if str(p) not in present]
+            if missing:
+                raise FileNotFoundError(
+                    f"{smeta_path} lists perspectives whose folders are missing in {scene_dir}: "
+                    f"{missing[:10]}"
+                    + (" ..." if len(missing) > 10 else "")
+                )
+            self._items.extend((sid, p) for p in persps)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def sample_path(self, index: int) -> Path:
+        sid, p = self._items[index]
+        return self.root / f"scene{sid}" / str(p)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        if not -len(self) <= index < len(self):
+            raise IndexError(f"TransCG index {index} out of range for {len(self)} samples")
+        sid, p = self._items[index]
+        persp_dir = self.root / f"scene{sid}" / str(p)
+        ref = load_view(persp_dir, 1, self.image_size, self.d_min, self.d_max, self.K_full[1])
+        src = load_source_rgb(persp_dir, 2, self.image_size, self.K_full[2])
+        return {
+            "rgb_ref": ref["rgb"],
+            "rgb_src": src["rgb"][None],
+            "depth_raw": ref["depth_raw"],
+            "depth_gt": ref["depth_gt"],
+            "mask": ref["mask"],
+            "K_ref": ref["K"],
+            "K_src": src["K"][None],
+            "T_src_ref": self.T_src_ref[None],
+            "sample_id": f"scene{sid}/{p}",
+        }
+
+    def __repr__(self) -> str:
+        return (
+            f"TransCG(root={str(self.root)!r}, split={self.split!r}, samples={len(self)}, "
+            f"image_size={self.image_size})"
+        )
