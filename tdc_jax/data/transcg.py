@@ -212,8 +212,7 @@ class TransCG:
             if missing:
                 raise FileNotFoundError(
                     f"{smeta_path} lists perspectives whose folders are missing in {scene_dir}: "
-                    f"{missing[:10]}"
-                    + (" ..." if len(missing) > 10 else "")
+                    f"{missing[:10]}" + (" ..." if len(missing) > 10 else "")
                 )
             self._items.extend((sid, p) for p in persps)
 

@@ -1,0 +1,147 @@
+"""`tdc-jax check-data`: read every file of a dataset and report every problem, not just the first.
+
+The readers stop at the first bad file (which is what training wants); before a long run one wants the
+full list: missing files, unreadable or truncated PNGs, 8-bit depth, calibration of the wrong shape,
+mismatched image sizes, metadata that disagrees with the folders.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tdc_jax.data import io
+
+PathLike = str | os.PathLike
+
+
+@dataclass
+class Report:
+    """Outcome of a scan: `problems` (one line each, naming the file) and counts of what was checked."""
+
+    root: Path
+    format: str
+    problems: list[str] = field(default_factory=list)
+    files_checked: int = 0
+    units_checked: int = 0  # perspectives (TransCG) or frames (ClearPose)
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+    def summary(self) -> str:
+        unit = "perspectives" if self.format == "transcg" else "frames"
+        state = "OK" if self.ok else f"{len(self.problems)} problem(s)"
+        counts = f"{self.units_checked} {unit}, {self.files_checked} files"
+        return f"{self.format} dataset {self.root}: {counts}: {state}"
+
+
+def _attempt(report: Report, fn: Callable[..., Any], *args: Any) -> Any:
+    """Run one reader; a dataset error becomes a report line instead of stopping the scan."""
+    try:
+        return fn(*args)
+    except (OSError, ValueError) as e:
+        report.problems.append(str(e))
+        return None
+
+
+def _read_view(report: Report, files: dict[str, Path], readers: dict[str, Callable]) -> None:
+    shapes = {}
+    for key, path in files.items():
+        report.files_checked += 1
+        arr = _attempt(report, readers[key], path)
+        if arr is not None:
+            shapes[path] = arr.shape
+    if len(shapes) > 1:
+        _attempt(report, io.check_same_size, shapes)
+
+
+def check_transcg(root: PathLike, progress: bool = True) -> Report:
+    """Scan a TransCG-layout dataset (real or rendered): metadata, calibration, every perspective's PNGs."""
+    from tqdm.auto import tqdm
+
+    from tdc_jax.data import transcg
+
+    root = Path(root)
+    report = Report(root, "transcg")
+    meta = _attempt(report, io.read_json, root / "metadata.json", "TransCG root metadata.json")
+    for cam in transcg.CAMERAS:
+        path = _attempt(report, transcg.find_intrinsics, root, cam)
+        if path is not None:
+            report.files_checked += 1
+            _attempt(report, io.read_npy_matrix, path, "intrinsics")
+    path = _attempt(report, transcg.find_extrinsic, root)
+    if path is not None:
+        report.files_checked += 1
+        _attempt(report, io.read_npy_matrix, path, "rigid")
+    if meta is None:
+        return report
+
+    work: list[tuple[int, int]] = []
+    for split in ("train", "test"):
+        for sid in meta.get(split, []):
+            scene_dir = root / f"scene{sid}"
+            smeta = _attempt(report, io.read_json, scene_dir / "metadata.json", "TransCG scene metadata.json")
+            if smeta is None:
+                continue
+            if smeta.get("split", split) != split:
+                report.problems.append(
+                    f"{scene_dir / 'metadata.json'}: split '{smeta.get('split')}' but the root metadata "
+                    "lists "
+                    f"the scene under '{split}'"
+                )
+            persps = sorted(
+                {int(p) for p in smeta.get("D435_valid_perspective_list", [])}
+                | {int(p) for p in smeta.get("L515_valid_perspective_list", [])}
+            )
+            work += [(int(sid), p) for p in persps]
+
+    readers = {"rgb": io.read_rgb, "depth": io.read_depth16, "gt": io.read_depth16, "mask": io.read_mask}
+    for sid, p in tqdm(work, desc="check-data", unit="persp", disable=not progress, dynamic_ncols=True):
+        persp_dir = root / f"scene{sid}" / str(p)
+        report.units_checked += 1
+        if not persp_dir.is_dir():
+            report.problems.append(f"perspective folder not found: {persp_dir}")
+            continue
+        for cam in transcg.CAMERAS:
+            _read_view(report, transcg.view_files(persp_dir, cam), readers)
+    return report
+
+
+def check_clearpose(root: PathLike, progress: bool = True) -> Report:
+    """Scan every setK/sceneM of a ClearPose root: metadata.mat and each frame's four PNGs."""
+    from tqdm.auto import tqdm
+
+    from tdc_jax.data.clearpose import FRAME_SUFFIXES, read_scene_metadata
+
+    root = Path(root)
+    report = Report(root, "clearpose")
+    if not root.is_dir():
+        report.problems.append(f"ClearPose root directory not found: {root}")
+        return report
+    scene_dirs = sorted(d for d in root.glob("set*/scene*") if d.is_dir())
+    if not scene_dirs:
+        report.problems.append(f"{root}: no setK/sceneM folders")
+    work: list[tuple[Path, str]] = []
+    for d in scene_dirs:
+        report.files_checked += 1
+        frames = _attempt(report, read_scene_metadata, d / "metadata.mat")
+        if frames is not None:
+            work += [(d, f) for f in sorted(frames, key=int)]
+    readers = {"rgb": io.read_rgb, "depth": io.read_depth16, "gt": io.read_depth16, "label": io.read_gray}
+    for d, f in tqdm(work, desc="check-data", unit="frame", disable=not progress, dynamic_ncols=True):
+        report.units_checked += 1
+        _read_view(report, {k: d / (f + sfx) for k, sfx in FRAME_SUFFIXES.items()}, readers)
+    return report
+
+
+def check_dataset(root: PathLike, format: str, progress: bool = True) -> Report:
+    """Scan a dataset of `format` "transcg" or "clearpose"; see Report."""
+    if format == "transcg":
+        return check_transcg(root, progress)
+    if format == "clearpose":
+        return check_clearpose(root, progress)
+    raise ValueError(f"format must be 'transcg' or 'clearpose', got {format!r}")

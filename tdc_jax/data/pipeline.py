@@ -1,0 +1,139 @@
+"""The grain input pipeline: source -> process shard -> seeded shuffle -> epochs -> augmentation -> batches.
+
+    ds = make_dataset(TransCG(root), batch_size=4, seed=0, augment=True)
+    it = iter(ds)            # grain DatasetIterator: it.get_state() / it.set_state(state), and
+    batch = next(it)         # grain.checkpoint.CheckpointSave(it) / CheckpointRestore(it) under Orbax
+    jax_batch = {k: batch[k] for k in ARRAY_KEYS}
+
+Batches are dicts of numpy arrays with a leading batch axis (sample_id becomes an array of str).
+Everything here is numpy: worker processes (num_workers > 0) receive the pipeline by pickling.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from typing import Any
+
+import grain
+import numpy as np
+
+# The numeric keys of a sample / batch: what goes into jit (everything but the string "sample_id").
+ARRAY_KEYS = ("rgb_ref", "rgb_src", "depth_raw", "depth_gt", "mask", "K_ref", "K_src", "T_src_ref")
+
+
+def process_shard(shard_by_process: bool) -> tuple[int, int]:
+    """(index, count) of this process's shard: grain's ShardByJaxProcess (JAX's process index and count;
+    call it after jax.distributed.initialize in a multi-process job), or (0, 1) when not sharding."""
+    if not shard_by_process:
+        return 0, 1
+    opts = grain.sharding.ShardByJaxProcess(drop_remainder=True)
+    return int(opts.shard_index), int(opts.shard_count)
+
+
+class PhotometricAugment(grain.transforms.RandomMap):
+    """Random photometric jitter of every view's RGB, and an optional consistent horizontal flip.
+
+    Photometric (each view independently, as two cameras differ): brightness x U(0.75, 1.25), contrast
+    x U(0.75, 1.25) about the image mean, saturation x U(0.7, 1.3), additive Gaussian noise sigma U(0, 0.02);
+    result clipped to [0, 1]. Depth, mask and geometry are untouched.
+
+    Flip (probability `flip_prob`): every image and map is mirrored left-right together with the geometry:
+    cx' = W - 1 - cx in every K, and T_src_ref' = F T F with F = diag(-1, 1, 1, 1) (the mirrored world), so
+    plane-sweep correspondences stay exact.
+    """
+
+    def __init__(self, flip_prob: float = 0.0):
+        self.flip_prob = float(flip_prob)
+
+    @staticmethod
+    def _jitter(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        img = img * rng.uniform(0.75, 1.25)
+        mean = img.mean()
+        img = (img - mean) * rng.uniform(0.75, 1.25) + mean
+        gray = img.mean(axis=-1, keepdims=True)
+        img = (img - gray) * rng.uniform(0.7, 1.3) + gray
+        img = img + rng.normal(0.0, rng.uniform(0.0, 0.02), img.shape)
+        return np.clip(img, 0.0, 1.0).astype(np.float32)
+
+    def random_map(self, element: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
+        out = dict(element)
+        out["rgb_ref"] = self._jitter(element["rgb_ref"], rng)
+        out["rgb_src"] = np.stack([self._jitter(v, rng) for v in element["rgb_src"]])
+        if self.flip_prob > 0 and rng.random() < self.flip_prob:
+            out = flip_sample(out)
+        return out
+
+
+def flip_sample(sample: dict[str, Any]) -> dict[str, Any]:
+    """Mirror a sample left-right, transforming intrinsics and poses so the geometry stays consistent."""
+    out = dict(sample)
+    w = sample["rgb_ref"].shape[1]
+    for k in ("rgb_ref", "depth_raw", "depth_gt", "mask"):
+        out[k] = np.ascontiguousarray(sample[k][:, ::-1])
+    out["rgb_src"] = np.ascontiguousarray(sample["rgb_src"][:, :, ::-1])
+    w_src = sample["rgb_src"].shape[2]
+    K_ref, K_src = sample["K_ref"].copy(), sample["K_src"].copy()
+    K_ref[0, 2] = w - 1 - K_ref[0, 2]
+    K_src[:, 0, 2] = w_src - 1 - K_src[:, 0, 2]
+    out["K_ref"], out["K_src"] = K_ref, K_src
+    F = np.diag([-1.0, 1.0, 1.0, 1.0]).astype(sample["T_src_ref"].dtype)
+    out["T_src_ref"] = F @ sample["T_src_ref"] @ F
+    return out
+
+
+def _collate(samples: Sequence[dict[str, Any]]) -> dict[str, np.ndarray]:
+    return {k: np.stack([s[k] for s in samples]) for k in samples[0]}
+
+
+def make_dataset(
+    source: Any,
+    *,
+    batch_size: int,
+    seed: int,
+    shuffle: bool = True,
+    augment: bool = False,
+    num_epochs: int | None = None,
+    drop_remainder: bool = True,
+    shard_by_process: bool = True,
+    num_workers: int = 0,
+    flip_prob: float = 0.0,
+    read_threads: int | None = None,
+) -> grain.IterDataset:
+    """Batched grain IterDataset over a random-access `source` (len + getitem of sample dicts).
+
+    Args:
+        source: e.g. TransCG(...), ClearPose(...).
+        batch_size: samples per batch on this process.
+        seed: shuffle order (reshuffled every epoch) and augmentation draws.
+        shuffle: False for evaluation (source order).
+        augment: photometric jitter of the RGB (PhotometricAugment); `flip_prob` > 0 adds geometric flips.
+        num_epochs: passes over the data; None = repeat forever (training).
+        drop_remainder: drop a last partial batch (keep it for evaluation).
+        shard_by_process: each JAX process reads a disjoint equal-size slice (grain ShardByJaxProcess).
+        num_workers: > 0 decodes in that many worker processes (mp_prefetch); 0 = threads in-process.
+        read_threads: decoding threads of the in-process reader (default min(4, cpu count)).
+    """
+    if batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+    if len(source) == 0:
+        raise ValueError(f"the data source {source!r} has no samples")
+    ds = grain.MapDataset.source(source)
+    index, count = process_shard(shard_by_process)
+    if count > 1:
+        ds = ds[: len(ds) // count * count][index::count]  # equal shards: every process runs the same steps
+    if shuffle:
+        ds = ds.shuffle(seed=seed)
+    if num_epochs != 1:
+        ds = ds.repeat(num_epochs)
+    if augment:
+        ds = ds.random_map(PhotometricAugment(flip_prob), seed=seed + 1)
+    threads = read_threads or min(4, os.cpu_count() or 1)
+    # A small prefetch buffer: grain's default of 500 samples would hold gigabytes of 640x480 views.
+    it = ds.to_iter_dataset(
+        grain.ReadOptions(num_threads=threads, prefetch_buffer_size=max(8, 2 * batch_size))
+    )
+    it = it.batch(batch_size, drop_remainder=drop_remainder, batch_fn=_collate)
+    if num_workers > 0:
+        it = it.mp_prefetch(grain.MultiprocessingOptions(num_workers=num_workers))
+    return it
