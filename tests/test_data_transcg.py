@@ -1,0 +1,273 @@
+"""TransCG reader and check-data on a fixture written in the exact TransCG layout (1280x720 PNGs).
+
+Every image is made of constant 4x3 blocks, so both the area resize (RGB) and the nearest resize
+(depth, mask) to 320x240 have exactly known results.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from tdc_jax.data import io
+from tdc_jax.data.check import check_dataset
+from tdc_jax.data.transcg import TransCG
+
+W, H = 1280, 720
+K1 = np.array([[927.17, 0, 651.32], [0, 927.37, 349.62], [0, 0, 1.0]])
+K2 = np.array([[902.403, 0, 650.961], [0, 902.803, 365.441], [0, 0, 1.0]])
+BX, BY = np.meshgrid(np.arange(320), np.arange(240))  # block indices = output pixel indices
+
+
+def _up(block: np.ndarray) -> np.ndarray:
+    """(240, 320, ...) block values -> (720, 1280, ...) image of constant 4x3 blocks."""
+    return np.repeat(np.repeat(block, 3, axis=0), 4, axis=1)
+
+
+def _T21() -> np.ndarray:
+    a = np.deg2rad(34.0)
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+    T[:3, 3] = [-0.23, 0.01, 0.05]
+    return T
+
+
+def expected(cam: int) -> dict[str, np.ndarray]:
+    """What the 320x240 reader must return for camera `cam` of the fixture."""
+    depth_mm = 500.0 + BX + 2 * cam  # raw: 0.5 m + x mm
+    depth_mm[:, :10] = 1700.0  # beyond d_max = 1.5 m: must become 0
+    gt_mm = 600.0 + BY  # gt: 0.6 m + y mm
+    gt_mm[:20, :] = 200.0  # below d_min = 0.3 m
+    gt_mask = (BX >= 100) & (BX < 200)
+    return {
+        "rgb": np.stack([(BX * 7) % 256, (BY * 11) % 256, np.full_like(BX, 200 + cam)], -1),
+        "depth_mm": depth_mm,
+        "gt_mm": gt_mm,
+        "gt_mask": gt_mask,
+    }
+
+
+def write_view(d: Path, cam: int) -> None:
+    e = expected(cam)
+    scale = 1 if cam == 1 else 4  # D435 mm, L515 quarter mm
+    cv2.imwrite(str(d / f"rgb{cam}.png"), _up(e["rgb"][..., ::-1].astype(np.uint8)))  # cv2 writes BGR
+    cv2.imwrite(str(d / f"depth{cam}.png"), _up((e["depth_mm"] * scale).astype(np.uint16)))
+    cv2.imwrite(str(d / f"depth{cam}-gt.png"), _up((e["gt_mm"] * scale).astype(np.uint16)))
+    cv2.imwrite(str(d / f"depth{cam}-gt-mask.png"), _up(e["gt_mask"].astype(np.uint8)))
+
+
+def write_transcg(root: Path, isolated_scene: bool = False) -> Path:
+    """scene1 (train, perspectives 0 and 1, 1 valid only for D435), scene2 (test, perspective 0)."""
+    (root / "camera_intrinsics").mkdir(parents=True)
+    np.save(root / "camera_intrinsics" / "1-camIntrinsics-D435.npy", K1)
+    np.save(root / "camera_intrinsics" / "2-camIntrinsics-L515.npy", K2)
+    np.save(root / "T_camera2_camera1.npy", _T21())
+    (root / "metadata.json").write_text(
+        json.dumps({"train": [1], "test": [2], "perspective_num": 3, "total_scenes": 2})
+    )
+    scenes = {1: ("train", [0, 1, 2], [0, 2]), 2: ("test", [0], [0])}
+    for sid, (split, d435, l515) in scenes.items():
+        sd = root / f"scene{sid}"
+        sd.mkdir()
+        (sd / "metadata.json").write_text(
+            json.dumps(
+                {
+                    "split": split,
+                    "type": "isolated" if isolated_scene and sid == 1 else "cluttered",
+                    "D435_valid_perspective_list": d435,
+                    "L515_valid_perspective_list": l515,
+                }
+            )
+        )
+        for p in sorted(set(d435) | set(l515)):
+            (sd / str(p)).mkdir()
+            for cam in (1, 2):
+                write_view(sd / str(p), cam)
+    return root
+
+
+@pytest.fixture(scope="module")
+def transcg_root(tmp_path_factory) -> Path:
+    return write_transcg(tmp_path_factory.mktemp("transcg") / "TransCG")
+
+
+@pytest.fixture
+def fresh_root(transcg_root, tmp_path) -> Path:
+    """A private copy to damage."""
+    return Path(shutil.copytree(transcg_root, tmp_path / "TransCG"))
+
+
+def test_samples_and_ids(transcg_root):
+    train = TransCG(transcg_root, "train")
+    assert len(train) == 2  # perspective 1 is valid only for the D435: left out
+    assert [train[i]["sample_id"] for i in range(2)] == ["scene1/0", "scene1/2"]
+    test = TransCG(transcg_root, "test")
+    assert len(test) == 1 and test[0]["sample_id"] == "scene2/0"
+
+
+def test_values_channels_units_and_intrinsics(transcg_root):
+    s = TransCG(transcg_root, "train", image_size=(320, 240))[0]
+    e1, e2 = expected(1), expected(2)
+    assert s["rgb_ref"].shape == (240, 320, 3) and s["rgb_ref"].dtype == np.float32
+    np.testing.assert_allclose(s["rgb_ref"], e1["rgb"] / 255.0, atol=1e-6)  # RGB order, [0, 1]
+    np.testing.assert_allclose(s["rgb_src"][0], e2["rgb"] / 255.0, atol=1e-6)  # camera 2 (its own B value)
+    raw = np.where(e1["depth_mm"] <= 1500, e1["depth_mm"] / 1000.0, 0.0)
+    np.testing.assert_allclose(s["depth_raw"], raw, atol=1e-6)  # mm -> m; outside [0.3, 1.5] -> 0
+    gt = np.where(e1["gt_mm"] >= 300, e1["gt_mm"] / 1000.0, 0.0)
+    np.testing.assert_allclose(s["depth_gt"], gt, atol=1e-6)
+    np.testing.assert_array_equal(s["mask"], e1["gt_mask"] & (gt > 0))
+    K = s["K_ref"]
+    np.testing.assert_allclose(
+        K,
+        [[927.17 / 4, 0, (651.32 + 0.5) / 4 - 0.5], [0, 927.37 / 3, (349.62 + 0.5) / 3 - 0.5], [0, 0, 1]],
+        rtol=1e-6,
+    )
+    np.testing.assert_allclose(s["K_src"][0], io.scale_intrinsics(K2, 0.25, 1 / 3), rtol=1e-6)
+    np.testing.assert_allclose(s["T_src_ref"][0], _T21(), atol=1e-6)  # X_L515 = T @ X_D435, as stored
+
+
+def test_l515_quarter_millimetres(transcg_root, tmp_path):
+    """Camera 2 depth is in quarter millimetres: the reader's view loader divides by 4000."""
+    from tdc_jax.data.transcg import load_view
+
+    v = load_view(transcg_root / "scene1" / "0", 2, (320, 240), 0.3, 1.5, K2)
+    e = expected(2)
+    np.testing.assert_allclose(
+        v["depth_raw"], np.where(e["depth_mm"] <= 1500, e["depth_mm"] / 1000.0, 0), atol=1e-6
+    )
+
+
+def test_other_output_size_scales_intrinsics(transcg_root):
+    s = TransCG(transcg_root, "test", image_size=(640, 360))[0]
+    assert s["depth_gt"].shape == (360, 640)
+    np.testing.assert_allclose(s["K_ref"], io.scale_intrinsics(K1, 0.5, 0.5), rtol=1e-6)
+
+
+def test_isolated_scenes_kept_and_optional(tmp_path):
+    root = write_transcg(tmp_path / "iso", isolated_scene=True)
+    assert len(TransCG(root, "train")) == 2
+    s = TransCG(root, "train")[0]
+    assert s["mask"].sum() < s["mask"].size  # transparent mask, not the whole image
+    assert len(TransCG(root, "train", include_isolated=False)) == 0
+
+
+def test_scale_intrinsics_pixel_centres():
+    """Halving maps source centres 0.5, 2.5 (between pixels) to output 0, 1: cx' = (cx + 0.5) * s - 0.5."""
+    K = np.array([[100.0, 0, 1.5], [0, 100.0, 3.5], [0, 0, 1]])
+    Ks = io.scale_intrinsics(K, 0.5, 0.25)
+    np.testing.assert_allclose(Ks, [[50, 0, 0.5], [0, 25, 0.5], [0, 0, 1]])
+    np.testing.assert_allclose(io.scale_intrinsics(Ks, 2.0, 4.0), K)
+
+
+def test_resize_nearest_samples_centres():
+    img = np.arange(8, dtype=np.uint16)[None].repeat(2, 0)  # (2, 8)
+    assert io.resize_nearest(img, (2, 2))[0].tolist() == [2, 6]  # floor((i + 0.5) * 4): the centre pixels
+
+
+# ------------------------------------------------------------------------------------- bad inputs
+def test_missing_png_names_file(fresh_root):
+    (fresh_root / "scene1" / "0" / "depth1-gt.png").unlink()
+    ds = TransCG(fresh_root, "train")
+    with pytest.raises(FileNotFoundError, match="depth1-gt.png"):
+        ds[0]
+
+
+def test_truncated_png(fresh_root):
+    p = fresh_root / "scene1" / "0" / "rgb1.png"
+    p.write_bytes(p.read_bytes()[:5000])
+    with pytest.raises(io.DatasetError, match="rgb1.png: truncated PNG"):
+        TransCG(fresh_root, "train")[0]
+
+
+def test_not_a_png(fresh_root):
+    (fresh_root / "scene1" / "0" / "depth1-gt-mask.png").write_bytes(b"not an image at all")
+    with pytest.raises(io.DatasetError, match="depth1-gt-mask.png: not a PNG"):
+        TransCG(fresh_root, "train")[0]
+
+
+def test_8bit_depth_rejected(fresh_root):
+    p = fresh_root / "scene1" / "0" / "depth1.png"
+    cv2.imwrite(str(p), np.zeros((H, W), np.uint8))
+    with pytest.raises(io.DatasetError, match="depth1.png: depth image must be 16-bit"):
+        TransCG(fresh_root, "train")[0]
+
+
+def test_mismatched_sizes(fresh_root):
+    p = fresh_root / "scene1" / "0" / "depth1-gt.png"
+    cv2.imwrite(str(p), np.zeros((360, 640), np.uint16))
+    with pytest.raises(io.DatasetError, match="depth1-gt.png: image size 640x360 differs"):
+        TransCG(fresh_root, "train")[0]
+
+
+def test_bad_intrinsics_shape(fresh_root):
+    np.save(fresh_root / "camera_intrinsics" / "1-camIntrinsics-D435.npy", np.eye(4))
+    with pytest.raises(io.DatasetError, match="1-camIntrinsics-D435.npy: camera intrinsics must be a 3x3"):
+        TransCG(fresh_root, "train")
+
+
+def test_bad_extrinsic(fresh_root):
+    np.save(fresh_root / "T_camera2_camera1.npy", np.ones((3, 4)))
+    with pytest.raises(io.DatasetError, match="T_camera2_camera1.npy: extrinsic must be a 4x4"):
+        TransCG(fresh_root, "train")
+
+
+def test_missing_extrinsic_and_fallbacks(fresh_root):
+    ext = fresh_root / "T_camera2_camera1.npy"
+    moved = fresh_root / "elsewhere.npy"
+    ext.rename(moved)
+    with pytest.raises(FileNotFoundError, match="T_camera2_camera1.npy was not found"):
+        TransCG(fresh_root, "train")
+    assert len(TransCG(fresh_root, "train", extrinsic_path=moved)) == 2  # explicit path
+    shutil.copy(moved, fresh_root / "camera_intrinsics" / "T_camera2_camera1.npy")
+    assert len(TransCG(fresh_root, "train")) == 2  # under camera_intrinsics/
+
+
+def test_split_mismatch(fresh_root):
+    (fresh_root / "scene2" / "metadata.json").write_text(
+        json.dumps(
+            {
+                "split": "train",
+                "type": "cluttered",
+                "D435_valid_perspective_list": [0],
+                "L515_valid_perspective_list": [0],
+            }
+        )
+    )
+    with pytest.raises(io.DatasetError, match="scene2.*its own split is 'train'"):
+        TransCG(fresh_root, "test")
+
+
+def test_missing_perspective_folder(fresh_root):
+    shutil.rmtree(fresh_root / "scene1" / "2")
+    with pytest.raises(FileNotFoundError, match=r"missing in .*scene1: \[2\]"):
+        TransCG(fresh_root, "train")
+
+
+def test_bad_arguments(transcg_root):
+    with pytest.raises(ValueError, match="split"):
+        TransCG(transcg_root, "val")
+    with pytest.raises(ValueError, match="image_size"):
+        TransCG(transcg_root, image_size=(0, 240))
+    with pytest.raises(ValueError, match="depth_range"):
+        TransCG(transcg_root, depth_range=(1.5, 0.3))
+    with pytest.raises(FileNotFoundError, match="root directory"):
+        TransCG(transcg_root / "nope")
+
+
+def test_check_data_reports_every_problem(fresh_root, capsys):
+    assert check_dataset(fresh_root, "transcg", progress=False).ok
+    (fresh_root / "scene1" / "0" / "rgb2.png").unlink()
+    cv2.imwrite(str(fresh_root / "scene1" / "2" / "depth1.png"), np.zeros((H, W), np.uint8))
+    p = fresh_root / "scene2" / "0" / "depth2-gt.png"
+    p.write_bytes(p.read_bytes()[:100])
+    from tdc_jax.cli import main
+
+    assert main(["check-data", str(fresh_root), "--format", "transcg", "--no-progress"]) == 1
+    out = capsys.readouterr().out
+    assert "rgb2.png" in out and "must be 16-bit" in out and "truncated PNG" in out
+    assert "4 perspectives" in out and "3 problem(s)" in out
