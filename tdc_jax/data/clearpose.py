@@ -78,7 +78,7 @@ def read_scene_metadata(path: PathLike) -> dict[str, dict[str, Any]]:
     p = io.require_file(path, "ClearPose metadata.mat")
     try:
         mat = scipy.io.loadmat(p, simplify_cells=True)
-    except (ValueError, OSError, TypeError, NotImplementedError) as e:
+    except (ValueError, OSError, TypeError, NotImplementedError, scipy.io.matlab.MatReadError) as e:
         raise io.DatasetError(p, f"not a readable MATLAB file ({e})") from e
     frames: dict[str, dict[str, Any]] = {}
     for key, entry in mat.items():
