@@ -1,0 +1,124 @@
+"""The Mitsuba renderer at a tiny size: a TransCG-layout set the reader takes unchanged, glass that fools
+the simulated sensor, a rig whose stored calibration matches the images, determinism and resuming."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tdc_jax.data import render
+from tdc_jax.data.check import check_dataset
+from tdc_jax.data.transcg import TransCG
+
+SIZE = (64, 48)
+KW = dict(image_size=SIZE, spp=4, seed=3, perspectives_per_scene=2, progress=False)
+
+
+def _digests(root: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory) -> Path:
+    return render.render_dataset(tmp_path_factory.mktemp("render") / "synth", 2, **KW)
+
+
+def test_layout_read_by_transcg(rendered):
+    meta = json.loads((rendered / "metadata.json").read_text())
+    assert meta["train"] == [1] and meta["test"] == [2] and meta["perspective_num"] == 2
+    for name in (
+        "camera_intrinsics/1-camIntrinsics-D435.npy",
+        "camera_intrinsics/2-camIntrinsics-L515.npy",
+        "T_camera2_camera1.npy",
+        "contact_sheet.png",
+        "scene1/metadata.json",
+        "scene2/1/depth2-gt-sn.png",
+    ):
+        assert (rendered / name).is_file(), name
+    assert check_dataset(rendered, "transcg", progress=False).ok
+    train, test = TransCG(rendered, "train", image_size=SIZE), TransCG(rendered, "test", image_size=SIZE)
+    assert len(train) == 2 and len(test) == 2
+    s = train[0]
+    assert s["rgb_ref"].shape == (48, 64, 3) and s["rgb_src"].shape == (1, 48, 64, 3)
+    assert 0.05 < s["rgb_ref"].mean() < 0.95  # exposed, not black or white
+    baseline = np.linalg.norm(s["T_src_ref"][0, :3, 3])
+    assert 0.1 <= baseline <= 0.26
+
+
+def test_glass_fools_the_sensor(rendered):
+    ds = TransCG(rendered, "train", image_size=SIZE)
+    diff, on_glass = 0, 0
+    for i in range(len(ds)):
+        s = ds[i]
+        m = s["mask"]
+        on_glass += m.sum()
+        diff += (np.abs(s["depth_raw"] - s["depth_gt"]) > 0.005)[m].sum()
+        off = ~m & (s["depth_raw"] > 0)
+        assert np.array_equal(s["depth_raw"][off], s["depth_gt"][off])  # TransCG: gt = raw off the objects
+    assert on_glass > 0 and diff / on_glass > 0.5
+
+
+def test_rig_calibration_matches_images(rendered):
+    """Camera-1 ground truth moved by T and projected with K2 lands on camera 2's depth of the same points."""
+    s = TransCG(rendered, "train", image_size=SIZE)[0]
+    from tdc_jax.data.transcg import load_view
+
+    v2 = load_view(
+        rendered / "scene1" / "0",
+        2,
+        SIZE,
+        0.0,
+        10.0,
+        np.load(rendered / "camera_intrinsics" / "2-camIntrinsics-L515.npy"),
+    )
+    h, w = s["depth_gt"].shape
+    vv, uu = np.nonzero(s["depth_gt"] > 0)
+    z = s["depth_gt"][vv, uu]
+    X = (np.linalg.inv(s["K_ref"]) @ np.stack([uu, vv, np.ones_like(uu)]).astype(np.float64)) * z
+    T = s["T_src_ref"][0].astype(np.float64)
+    Xs = T[:3, :3] @ X + T[:3, 3:]
+    p = s["K_src"][0] @ Xs
+    u2, v2p = np.rint(p[0] / p[2]).astype(int), np.rint(p[1] / p[2]).astype(int)
+    inside = (u2 >= 0) & (u2 < w) & (v2p >= 0) & (v2p < h)
+    z2 = v2["depth_gt"][v2p[inside], u2[inside]]
+    err = np.abs(z2 - Xs[2, inside])[z2 > 0]
+    assert inside.mean() > 0.3 and err.size > 100
+    assert np.median(err) < 0.01  # occlusions and pixel rounding aside, the geometry agrees
+
+
+def test_deterministic_and_resumable(rendered, tmp_path):
+    again = render.render_dataset(tmp_path / "again", 2, **KW)
+    assert _digests(again) == _digests(rendered)
+    # An interrupted render: one view's last file and the metadata written at the end are missing.
+    victim = again / "scene2" / "1" / "depth2-gt-sn.png"
+    victim.unlink()
+    (again / "metadata.json").unlink()
+    (again / "scene2" / "metadata.json").unlink()
+    keep = again / "scene1" / "0" / "rgb1.png"
+    mtime = keep.stat().st_mtime_ns
+    render.render_dataset(again, 2, **KW)
+    assert _digests(again) == _digests(rendered)
+    assert keep.stat().st_mtime_ns == mtime  # finished views are not rendered again
+
+
+def test_resume_with_other_settings_refused(rendered):
+    with pytest.raises(ValueError, match="other settings.*spp"):
+        render.render_dataset(rendered, 2, **{**KW, "spp": 8})
+
+
+def test_lathe_is_closed_and_outward():
+    V, F = render.lathe(np.array([[0, 0], [0.05, 0], [0.05, 0.1], [0, 0.1]], float), segments=16)
+    v0, v1, v2 = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    volume = np.einsum("ij,ij->i", v0, np.cross(v1, v2)).sum() / 6
+    assert volume == pytest.approx(np.pi * 0.05**2 * 0.1, rel=0.05)  # positive: outward normals
+    edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    assert np.all(counts == 2)  # watertight: every edge shared by two faces
