@@ -1,0 +1,131 @@
+"""The grain pipeline: batching, seeded shuffling, resumable iterator state, augmentation that keeps the
+geometry consistent, and picklability (grain workers receive the pipeline by pickling)."""
+
+from __future__ import annotations
+
+import json
+import pickle
+
+import numpy as np
+import pytest
+
+from tdc_jax.data.pipeline import ARRAY_KEYS, PhotometricAugment, flip_sample, make_dataset
+
+H, W = 6, 8
+
+
+class ToySource:
+    """A random-access source of sample dicts with the real keys and a recognisable id per index."""
+
+    def __init__(self, n: int = 10):
+        self.n = n
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, i: int) -> dict:
+        rng = np.random.default_rng(i)
+        K = np.array([[10.0, 0, 3.2], [0, 10.0, 2.4], [0, 0, 1]], np.float32)
+        T = np.eye(4, dtype=np.float32)
+        T[:3, 3] = [0.1, 0.0, 0.02]
+        return {
+            "rgb_ref": rng.random((H, W, 3), dtype=np.float32),
+            "rgb_src": rng.random((1, H, W, 3), dtype=np.float32),
+            "depth_raw": np.full((H, W), 0.5 + i / 100, np.float32),
+            "depth_gt": rng.uniform(0.4, 1.0, (H, W)).astype(np.float32),
+            "mask": rng.random((H, W)) > 0.5,
+            "K_ref": K,
+            "K_src": K[None],
+            "T_src_ref": T[None],
+            "sample_id": f"s{i}",
+        }
+
+
+def _take(it, n):
+    return [next(it) for _ in range(n)]
+
+
+def _same(a, b) -> bool:
+    return a.keys() == b.keys() and all(np.array_equal(a[k], b[k]) for k in a)
+
+
+def test_batches_have_the_contract_keys():
+    b = next(iter(make_dataset(ToySource(), batch_size=4, seed=0)))
+    assert set(ARRAY_KEYS) | {"sample_id"} == set(b)
+    assert b["rgb_ref"].shape == (4, H, W, 3) and b["rgb_src"].shape == (4, 1, H, W, 3)
+    assert (
+        b["K_src"].shape == (4, 1, 3, 3) and b["T_src_ref"].shape == (4, 1, 4, 4) and b["mask"].dtype == bool
+    )
+    assert b["sample_id"].shape == (4,) and b["sample_id"].dtype.kind == "U"
+
+
+def test_restored_state_yields_the_same_batches():
+    ds = make_dataset(ToySource(10), batch_size=3, seed=7, augment=True, flip_prob=0.5)
+    it = iter(ds)
+    _take(it, 2)
+    state = it.get_state()
+    assert json.loads(json.dumps(state)) == state  # grain's checkpoint handler stores it as JSON
+    expected = _take(it, 6)  # crosses epoch boundaries (10 samples, batches of 3)
+    it2 = iter(make_dataset(ToySource(10), batch_size=3, seed=7, augment=True, flip_prob=0.5))
+    it2.set_state(state)
+    got = _take(it2, 6)
+    assert all(_same(a, b) for a, b in zip(expected, got, strict=True))
+
+
+def test_seeded_shuffle_reshuffles_each_epoch():
+    def ids(seed):
+        it = iter(make_dataset(ToySource(10), batch_size=5, seed=seed))
+        return np.concatenate([b["sample_id"] for b in _take(it, 4)])
+
+    a = ids(0)
+    assert np.array_equal(a, ids(0)) and not np.array_equal(a, ids(1))
+    e1, e2 = a[:10], a[10:]
+    assert sorted(e1) == sorted(e2) == sorted(f"s{i}" for i in range(10)) and not np.array_equal(e1, e2)
+
+
+def test_evaluation_order_and_remainder():
+    batches = list(
+        make_dataset(ToySource(7), batch_size=3, seed=0, shuffle=False, num_epochs=1, drop_remainder=False)
+    )
+    assert [len(b["sample_id"]) for b in batches] == [3, 3, 1]
+    assert list(np.concatenate([b["sample_id"] for b in batches])) == [f"s{i}" for i in range(7)]
+
+
+def test_photometric_augment_changes_rgb_only():
+    s = ToySource()[0]
+    out = PhotometricAugment().random_map(s, np.random.default_rng(0))
+    assert not np.array_equal(out["rgb_ref"], s["rgb_ref"]) and out["rgb_ref"].dtype == np.float32
+    assert out["rgb_ref"].min() >= 0 and out["rgb_ref"].max() <= 1
+    for k in ("depth_raw", "depth_gt", "mask", "K_ref", "K_src", "T_src_ref"):
+        assert np.array_equal(out[k], s[k])
+
+
+def test_flip_keeps_correspondences():
+    """A reference pixel with known depth maps to the mirrored source pixel after the flip."""
+    s = ToySource()[3]
+    f = flip_sample(s)
+
+    def project(sample, u, v, z):
+        X = z * np.linalg.inv(sample["K_ref"]) @ np.array([u, v, 1.0])
+        T = sample["T_src_ref"][0]
+        p = sample["K_src"][0] @ (T[:3, :3] @ X + T[:3, 3])
+        return p[:2] / p[2]
+
+    u, v, z = 2.0, 1.0, 0.7
+    us, vs = project(s, u, v, z)
+    uf, vf = project(f, W - 1 - u, v, z)
+    np.testing.assert_allclose([uf, vf], [W - 1 - us, vs], atol=1e-5)
+    np.testing.assert_array_equal(f["depth_gt"], s["depth_gt"][:, ::-1])
+    np.testing.assert_array_equal(f["rgb_src"][0], s["rgb_src"][0][:, ::-1])
+
+
+def test_pipeline_pickles():
+    ds = make_dataset(ToySource(), batch_size=2, seed=0, augment=True)
+    assert _same(next(iter(pickle.loads(pickle.dumps(ds)))), next(iter(ds)))
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="batch_size"):
+        make_dataset(ToySource(), batch_size=0, seed=0)
+    with pytest.raises(ValueError, match="no samples"):
+        make_dataset(ToySource(0), batch_size=1, seed=0)
