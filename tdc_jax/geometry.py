@@ -6,7 +6,7 @@ Conventions used throughout:
 - Cameras look down +z; `K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`.
 - `T_src_ref (4, 4)` maps points of the reference camera into the source camera: `X_src = T_src_ref @ X_ref`.
 - Every function is unbatched and pure: batch with `jax.vmap`. Coordinates are computed in float32 even
-  when images or features are bfloat16.
+  when images or features are bfloat16 (in float64 when the camera inputs are float64 under `jax_enable_x64`).
 
 This module imports nothing else from tdc_jax, so other JAX projects can use it on its own.
 """
@@ -22,6 +22,9 @@ Array = jax.Array
 
 # Points closer than this to the source camera plane count as behind it (also avoids dividing by ~0).
 _MIN_Z = 1e-6
+# A projection this close (in pixels) outside the span of pixel centres still counts as inside, so that the
+# float32 rounding of K^-1 then K does not drop the border pixels of an identity warp.
+_EDGE_TOLERANCE_PX = 1e-3
 
 
 def _check_shape(name: str, x: Array, shape: Sequence[int | None]) -> None:
@@ -30,6 +33,11 @@ def _check_shape(name: str, x: Array, shape: Sequence[int | None]) -> None:
     if len(got) != len(shape) or any(s is not None and g != s for g, s in zip(got, shape, strict=True)):
         want = "(" + ", ".join("*" if s is None else str(s) for s in shape) + ")"
         raise ValueError(f"{name} must have shape {want}, got {got}")
+
+
+def _coord_dtype(*xs: Array) -> jnp.dtype:
+    """float32, or wider if a camera input is wider: pixel coordinates need at least float32 precision."""
+    return jnp.result_type(jnp.float32, *(jnp.result_type(x) for x in xs))
 
 
 def depth_hypotheses(d_min: float, d_max: float, n: int) -> Array:
@@ -52,13 +60,13 @@ def scale_intrinsics(K: Array, sx: float, sy: float) -> Array:
     """
     if jnp.shape(K)[-2:] != (3, 3):
         raise ValueError(f"K must have shape (..., 3, 3), got {tuple(jnp.shape(K))}")
-    K = jnp.asarray(K, jnp.float32)
-    scale = jnp.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]], jnp.float32)
-    return scale @ K
+    dtype = _coord_dtype(K)
+    scale = jnp.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]], dtype)
+    return scale @ jnp.asarray(K, dtype)
 
 
 def invert_rigid(T: Array) -> Array:
-    """Inverse of a rigid transform `T (..., 4, 4)` = `[R t; 0 1]`: `[R^T, -R^T t; 0 1]` (no general inverse)."""
+    """Inverse of a rigid transform `T (..., 4, 4) = [R t; 0 1]`: `[R^T, -R^T t; 0 1]` (no matrix inverse)."""
     if jnp.shape(T)[-2:] != (4, 4):
         raise ValueError(f"T must have shape (..., 4, 4), got {tuple(jnp.shape(T))}")
     R, t = T[..., :3, :3], T[..., :3, 3:]
@@ -68,12 +76,12 @@ def invert_rigid(T: Array) -> Array:
     return jnp.concatenate([top, bottom], axis=-2)
 
 
-def _pixel_rays(K: Array, hw: tuple[int, int]) -> Array:
-    """`K^-1 [u, v, 1]` for every pixel of an `hw` image: `(H, W, 3)` float32 rays with z = 1."""
+def _pixel_rays(K: Array, hw: tuple[int, int], dtype: jnp.dtype) -> Array:
+    """`K^-1 [u, v, 1]` for every pixel of an `hw` image: `(H, W, 3)` rays with z = 1."""
     h, w = hw
-    K = jnp.asarray(K, jnp.float32)
+    K = jnp.asarray(K, dtype)
     fx, fy, cx, cy, skew = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
-    v, u = jnp.meshgrid(jnp.arange(h, dtype=jnp.float32), jnp.arange(w, dtype=jnp.float32), indexing="ij")
+    v, u = jnp.meshgrid(jnp.arange(h, dtype=dtype), jnp.arange(w, dtype=dtype), indexing="ij")
     y = (v - cy) / fy
     x = (u - cx - skew * y) / fx
     return jnp.stack([x, y, jnp.ones_like(x)], axis=-1)
@@ -83,8 +91,8 @@ def backproject(depth: Array, K: Array) -> Array:
     """Camera-frame points of a z-depth map: `depth (H, W)` metres, `K (3, 3)` -> `points (H, W, 3)`."""
     _check_shape("depth", depth, (None, None))
     _check_shape("K", K, (3, 3))
-    rays = _pixel_rays(K, depth.shape)
-    return rays * jnp.asarray(depth, jnp.float32)[..., None]
+    dtype = _coord_dtype(depth, K)
+    return _pixel_rays(K, depth.shape, dtype) * jnp.asarray(depth, dtype)[..., None]
 
 
 def project(points: Array, K: Array) -> tuple[Array, Array]:
@@ -93,7 +101,8 @@ def project(points: Array, K: Array) -> tuple[Array, Array]:
     `uv` is only meaningful where `z > 0`; elsewhere it is finite but arbitrary (safe to differentiate).
     """
     _check_shape("K", K, (3, 3))
-    K = jnp.asarray(K, jnp.float32)
+    dtype = _coord_dtype(points, K)
+    points, K = jnp.asarray(points, dtype), jnp.asarray(K, dtype)
     z = points[..., 2]
     z_safe = jnp.where(z > _MIN_Z, z, 1.0)
     p = points @ K.T
@@ -105,13 +114,16 @@ def bilinear_sample(image: Array, uv: Array) -> tuple[Array, Array]:
 
     Pixel centres are at integer coordinates; taps outside the image contribute zero (like
     `grid_sample(padding_mode="zeros", align_corners=True)`). Returns `(values (..., C), inside (...))`
-    where `inside` means `0 <= u <= Ws - 1` and `0 <= v <= Hs - 1`, i.e. all four taps exist.
+    where `inside` means `0 <= u <= Ws - 1` and `0 <= v <= Hs - 1` (to within 1e-3 px), i.e. all four taps
+    exist.
     A 4-tap gather: its gradient flows to `image` (scatter-add) and to `uv` (through the weights).
     """
+    image = jnp.asarray(image)
     hs, ws, c = image.shape
     # Clip far-away coordinates first so the integer cast cannot overflow; they sample zeros anyway.
-    u = jnp.clip(uv[..., 0].astype(jnp.float32), -2.0, ws + 1.0)
-    v = jnp.clip(uv[..., 1].astype(jnp.float32), -2.0, hs + 1.0)
+    uv = jnp.asarray(uv, _coord_dtype(uv))
+    u = jnp.clip(uv[..., 0], -2.0, ws + 1.0)
+    v = jnp.clip(uv[..., 1], -2.0, hs + 1.0)
     u0f, v0f = jnp.floor(u), jnp.floor(v)
     fu, fv = u - u0f, v - v0f
     u0, v0 = u0f.astype(jnp.int32), v0f.astype(jnp.int32)
@@ -130,7 +142,8 @@ def bilinear_sample(image: Array, uv: Array) -> tuple[Array, Array]:
         + tap(0, 1, (1 - fu) * fv)
         + tap(1, 1, fu * fv)
     )
-    inside = (u >= 0) & (u <= ws - 1) & (v >= 0) & (v <= hs - 1)
+    tol = _EDGE_TOLERANCE_PX
+    inside = (u >= -tol) & (u <= ws - 1 + tol) & (v >= -tol) & (v <= hs - 1 + tol)
     return values, inside
 
 
@@ -159,7 +172,7 @@ def plane_sweep(
     Returns:
       `warped (D, H, W, C)`: zeros where the projection is outside the source or behind its camera;
       `valid (D, H, W)` bool: the projection lies in front of the source camera and inside the source image
-      (within the span of its pixel centres, where all four bilinear taps exist).
+      (within the span of its pixel centres, where all four bilinear taps exist, to within 1e-3 px).
 
     Pure and unbatched (`jax.vmap` over a batch or over source views); differentiable in `src`, the
     intrinsics, the pose and `depths`. Written per plane under `jax.vmap` over `depths`.
@@ -174,10 +187,12 @@ def plane_sweep(
     if len(out_hw) != 2 or any(int(s) != s or s < 1 for s in out_hw):
         raise ValueError(f"out_hw must be a pair of positive ints (H, W), got {out_hw!r}")
     out_hw = (int(out_hw[0]), int(out_hw[1]))
+    src = jnp.asarray(src)
 
-    T = jnp.asarray(T_src_ref, jnp.float32)
+    dtype = _coord_dtype(K_ref, K_src, T_src_ref, depths)
+    T = jnp.asarray(T_src_ref, dtype)
     R, t = T[:3, :3], T[:3, 3]
-    rotated_rays = _pixel_rays(K_ref, out_hw) @ R.T  # (H, W, 3): R K_ref^-1 p, shared by every plane
+    rotated_rays = _pixel_rays(K_ref, out_hw, dtype) @ R.T  # (H, W, 3): R K_ref^-1 p, shared by every plane
 
     def warp_one_plane(depth: Array) -> tuple[Array, Array]:
         points_src = depth * rotated_rays + t
@@ -187,7 +202,7 @@ def plane_sweep(
         valid = inside & in_front
         return jnp.where(in_front[..., None], values, jnp.zeros((), src.dtype)), valid
 
-    return jax.vmap(warp_one_plane)(jnp.asarray(depths, jnp.float32))
+    return jax.vmap(warp_one_plane)(jnp.asarray(depths, dtype))
 
 
 def soft_argmin(prob: Array, depths: Array, axis: int = -3) -> Array:
@@ -239,8 +254,10 @@ def depth_to_normals(depth: Array, K: Array) -> Array:
     dv = jnp.zeros_like(points).at[1:-1, :].set(points[2:, :] - points[:-2, :])
     normal = jnp.cross(dv, du)
     valid = jnp.asarray(depth) > 0
-    neighbours_valid = jnp.zeros_like(valid).at[1:-1, 1:-1].set(
-        valid[1:-1, 1:-1] & valid[1:-1, 2:] & valid[1:-1, :-2] & valid[2:, 1:-1] & valid[:-2, 1:-1]
+    neighbours_valid = (
+        jnp.zeros_like(valid)
+        .at[1:-1, 1:-1]
+        .set(valid[1:-1, 1:-1] & valid[1:-1, 2:] & valid[1:-1, :-2] & valid[2:, 1:-1] & valid[:-2, 1:-1])
     )
     norm_sq = jnp.sum(jnp.square(normal), axis=-1)
     ok = neighbours_valid & (norm_sq > 1e-20)
