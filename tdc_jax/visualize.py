@@ -100,8 +100,10 @@ def to_uint8_rgb(img: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
-def _write_bytes_atomic(path: Path, data: bytes) -> None:
-    """Write to a temp file in the destination directory, then os.replace: readers never see half a file."""
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
+    """Write `data` to `path` atomically: a temp file in the destination directory, fsync, os.replace, so
+    readers never see half a file (also used for .npy / .json outputs). Parent directories are created."""
+    path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -114,6 +116,7 @@ def _write_bytes_atomic(path: Path, data: bytes) -> None:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+    return path
 
 
 def write_png_atomic(path: str | os.PathLike, img: np.ndarray) -> Path:
@@ -141,7 +144,7 @@ def write_png_atomic(path: str | os.PathLike, img: np.ndarray) -> Path:
     if not ok:
         raise OSError(f"cv2 could not encode the PNG for {path} (shape {a.shape}, dtype {a.dtype})")
     try:
-        _write_bytes_atomic(path, buf.tobytes())
+        write_bytes_atomic(path, buf.tobytes())
     except OSError as e:
         raise OSError(f"could not write PNG {path}: {e}") from e
     return path
@@ -239,7 +242,7 @@ def plot_loss_curve(
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
     try:
-        _write_bytes_atomic(path, buf.getvalue())
+        write_bytes_atomic(path, buf.getvalue())
     except OSError as e:
         raise OSError(f"could not write loss-curve PNG {path}: {e}") from e
     return path
@@ -252,5 +255,6 @@ __all__ = [
     "image_grid",
     "plot_loss_curve",
     "to_uint8_rgb",
+    "write_bytes_atomic",
     "write_png_atomic",
 ]

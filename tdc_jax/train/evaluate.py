@@ -8,9 +8,11 @@ the train loop for validation and by `tdc-jax evaluate`.
 from __future__ import annotations
 
 import functools
+import itertools
+import json
 import math
 import re
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -212,11 +214,173 @@ def format_metrics_table(results: Mapping[str, Mapping[str, float | int]]) -> st
     return "\n".join(lines)
 
 
+# ----------------------------------------------------------------------------------------------------------
+# Evaluating a training run (what `tdc-jax evaluate` does)
+
+EVAL_DATASETS = ("synthetic", "transcg", "clearpose")
+
+
+def make_eval_source(
+    config: Any,
+    dataset: str | None = None,
+    root: str | Path | None = None,
+    split: str = "test",
+    category: str | None = None,
+    extrinsic_path: str | Path | None = None,
+) -> tuple[Any, dict[str, Any]]:
+    """The test set to score a run on, at the run's image size and depth range, and a description of it.
+
+    config: the run's TrainConfig. dataset None = the run's own dataset (`config.data`): its root, or for
+    the built-in synthetic set the cached render (rendered now if missing, exactly as training does).
+    split: "train"/"test" (TransCG layout) or a ClearPose split; category: ClearPose test category.
+    """
+    d, m = config.data, config.model
+    dataset = dataset or d.dataset
+    if dataset not in EVAL_DATASETS:
+        raise ValueError(f"dataset must be one of {EVAL_DATASETS}, got {dataset!r}")
+    same_data = dataset == d.dataset and root is None
+    if root is None:
+        if dataset == "synthetic":
+            from tdc_jax.train.inputs import synthetic_root
+
+            root = synthetic_root(config)
+        elif same_data and d.root:
+            root = d.root
+        else:
+            raise ValueError(f"dataset {dataset!r} needs a root directory (--data ROOT)")
+    if category is not None and dataset != "clearpose":
+        raise ValueError(f"--category selects a ClearPose test category; dataset is {dataset!r}")
+    depth_range = (m.depth_min, m.depth_max)
+    if dataset == "clearpose":
+        from tdc_jax.data.clearpose import ClearPose
+
+        source = ClearPose(
+            root,
+            split=split,
+            category=category,
+            frame_gap=d.frame_gap,
+            image_size=m.image_size,
+            depth_range=depth_range,
+        )
+    else:
+        from tdc_jax.data.transcg import TransCG
+
+        extrinsic = (
+            extrinsic_path if extrinsic_path is not None else (d.extrinsic_path if same_data else None)
+        )
+        source = TransCG(
+            root, split=split, image_size=m.image_size, depth_range=depth_range, extrinsic_path=extrinsic
+        )
+    info = {
+        "dataset": dataset,
+        "root": str(root),
+        "split": split,
+        "category": category,
+        "num_samples": len(source),
+    }
+    return source, info
+
+
+def eval_batches(source: Any, batch_size: int, max_batches: int | None = None) -> Iterator[dict[str, Any]]:
+    """One ordered, unaugmented pass over `source` (the last batch may be short), at most `max_batches`."""
+    from tdc_jax.data.pipeline import make_dataset
+
+    if batch_size < 1:
+        raise ValueError(f"batch size must be >= 1, got {batch_size}")
+    dataset = make_dataset(
+        source,
+        batch_size=batch_size,
+        seed=0,
+        shuffle=False,
+        augment=False,
+        num_epochs=1,
+        drop_remainder=False,
+        shard_by_process=False,
+        num_workers=0,
+    )
+    return itertools.islice(iter(dataset), max_batches)
+
+
+def resolve_step(workdir: str | Path, step: int | None = None) -> int:
+    """The checkpoint step `tdc-jax evaluate` will load (latest for None); FileNotFoundError if absent."""
+    from tdc_jax.train.checkpoint import CHECKPOINT_DIR, Checkpointer
+
+    ckpt_dir = Path(workdir) / CHECKPOINT_DIR
+    if not ckpt_dir.is_dir():
+        raise FileNotFoundError(f"{workdir} is not a training run directory: {ckpt_dir} does not exist")
+    checkpointer = Checkpointer(ckpt_dir, create=False, async_save=False)
+    try:
+        return checkpointer.resolve_step(step)
+    finally:
+        checkpointer.close()
+
+
+def json_safe(x: Any) -> Any:
+    """NaN / inf (e.g. the metrics of a set whose masks are all empty) -> null, so JSON files stay strict."""
+    if isinstance(x, Mapping):
+        return {k: json_safe(v) for k, v in x.items()}
+    if isinstance(x, float) and not math.isfinite(x):
+        return None
+    return x
+
+
+def evaluate_run(
+    workdir: str | Path,
+    out_dir: str | Path,
+    *,
+    step: int | None = None,
+    dataset: str | None = None,
+    root: str | Path | None = None,
+    split: str = "test",
+    category: str | None = None,
+    extrinsic_path: str | Path | None = None,
+    batch_size: int | None = None,
+    max_batches: int | None = None,
+    max_images: int = 8,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Load run `workdir` (checkpoint `step`, default latest), score it on a test set (`make_eval_source`)
+    and write out_dir/metrics.json (atomically) and out_dir/images/. Returns what metrics.json holds:
+    workdir, step, config name, the data description, batch_size and "metrics" (`evaluate`'s result)."""
+    from tdc_jax.train.checkpoint import load_for_inference
+
+    step = resolve_step(workdir, step)
+    model, config = load_for_inference(workdir, step)
+    source, data_info = make_eval_source(config, dataset, root, split, category, extrinsic_path)
+    batch_size = batch_size or config.eval_batch_size
+    out_dir = Path(out_dir)
+    results = evaluate(
+        model,
+        eval_batches(source, batch_size, max_batches),
+        image_dir=out_dir / "images" if max_images else None,
+        max_images=max_images,
+        progress=progress,
+    )
+    report = {
+        "workdir": str(Path(workdir).absolute()),
+        "step": step,
+        "config": config.name,
+        **data_info,
+        "batch_size": batch_size,
+        "max_batches": max_batches,
+        "metrics": results,
+    }
+    vis.write_bytes_atomic(
+        out_dir / "metrics.json", (json.dumps(json_safe(report), indent=2) + "\n").encode()
+    )
+    return report
+
+
 __all__ = [
     "IMAGE_KINDS",
     "PRED_KEYS",
     "RESULT_KEYS",
+    "eval_batches",
     "evaluate",
+    "evaluate_run",
     "format_metrics_table",
+    "json_safe",
+    "make_eval_source",
     "render_sample_images",
+    "resolve_step",
 ]
