@@ -1,0 +1,266 @@
+"""Building blocks shared by the modules: a fast 3D convolution, conv-BN-ReLU units, sub-pixel
+upsampling and cheap resampling helpers. Layouts are channels-last: NHWC and NDHWC.
+
+Why a custom 3D conv: XLA's CPU conv3d runs at about a tenth of the machine's speed (DESIGN.md §6); the
+same op written as a sum over the kernel's depth taps of 2D convolutions (depth folded into the batch) is
+4-5x faster, forward and backward. On accelerators the native op is fast, so `impl="auto"` picks by
+`jax.default_backend()`. Stride-2 3D ConvTranspose is slower still: upsampling uses sub-pixel convolution.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+from jax import lax
+
+_DN3 = ("NDHWC", "DHWIO", "NDHWC")
+_DN2 = ("NHWC", "HWIO", "NHWC")
+
+
+def _triple(v: int | Sequence[int]) -> tuple[int, int, int]:
+    return (v, v, v) if isinstance(v, int) else tuple(v)  # type: ignore[return-value]
+
+
+def same_padding(n: int, k: int, s: int) -> tuple[int, tuple[int, int]]:
+    """Output size and (low, high) padding of TF/XLA "SAME" padding for size n, kernel k, stride s."""
+    out = -(-n // s)
+    total = max((out - 1) * s + k - n, 0)
+    return out, (total // 2, total - total // 2)
+
+
+def resolve_conv3d_impl(impl: str) -> str:
+    """"auto" -> "folded" on CPU (XLA's CPU conv3d is slow), "native" on GPU/TPU."""
+    if impl == "auto":
+        return "folded" if jax.default_backend() == "cpu" else "native"
+    if impl not in ("folded", "native"):
+        raise ValueError(f"conv3d impl={impl!r}: expected 'auto', 'folded' or 'native'")
+    return impl
+
+
+def conv3d(
+    x: jax.Array, kernel: jax.Array, strides: int | Sequence[int] = 1, impl: str = "auto"
+) -> jax.Array:
+    """3D convolution with "SAME" padding.
+
+    Args:
+      x: (B, D, H, W, Cin); kernel: (kd, kh, kw, Cin, Cout); strides: int or (sd, sh, sw).
+      impl: "native" = one `lax.conv_general_dilated`; "folded" = sum over the kd depth taps of 2D convs
+        on depth-strided slices with depth folded into the batch (the same numbers, much faster on CPU).
+    Returns:
+      (B, ceil(D/sd), ceil(H/sh), ceil(W/sw), Cout).
+    """
+    strides = _triple(strides)
+    pads = [same_padding(n, k, s)[1] for n, k, s in zip(x.shape[1:4], kernel.shape[:3], strides, strict=True)]
+    if resolve_conv3d_impl(impl) == "native":
+        return lax.conv_general_dilated(x, kernel, strides, pads, dimension_numbers=_DN3)
+    b, d, h, w, c = x.shape
+    kd, sd = kernel.shape[0], strides[0]
+    d_out, _ = same_padding(d, kd, sd)
+    xp = jnp.pad(x, ((0, 0), pads[0], (0, 0), (0, 0), (0, 0)))
+    out = None
+    for i in range(kd):
+        xs = lax.slice_in_dim(xp, i, i + (d_out - 1) * sd + 1, stride=sd, axis=1)
+        y = lax.conv_general_dilated(
+            xs.reshape(b * d_out, h, w, c), kernel[i], strides[1:], pads[1:], dimension_numbers=_DN2
+        )
+        out = y if out is None else out + y
+    return out.reshape(b, d_out, *out.shape[1:])
+
+
+def he_normal(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32) -> jax.Array:
+    """He-normal conv kernel init (std = sqrt(2 / fan_in), fan_in = prod(shape[:-1])), as PSMNet/DFNet use.
+
+    Drawn on the host from the key's bits: XLA compiles every jax.random call anew for each kernel shape
+    (seconds each on a loaded CPU, minutes for the whole net), numpy needs microseconds. Deterministic in
+    the key; under tracing (nnx.eval_shape, jit) it falls back to jax.random (other numbers, same shapes).
+    """
+    fan_in = int(np.prod(shape[:-1]))
+    std = np.sqrt(2.0 / fan_in)
+    if isinstance(key, jax.core.Tracer):
+        return std * jax.random.normal(key, shape, dtype)
+    seed = np.asarray(jax.random.key_data(key)).astype(np.uint32).ravel().tolist()
+    return jnp.asarray(np.random.default_rng(seed).standard_normal(tuple(shape)) * std, dtype)
+
+
+def conv2d(
+    in_features: int,
+    out_features: int,
+    kernel_size: int = 3,
+    strides: int = 1,
+    *,
+    dilation: int = 1,
+    use_bias: bool = False,
+    dtype: Any = jnp.float32,
+    rngs: nnx.Rngs,
+) -> nnx.Conv:
+    """`nnx.Conv` ("SAME" padding) with the He-normal host init and float32 parameters."""
+    return nnx.Conv(
+        in_features,
+        out_features,
+        (kernel_size, kernel_size),
+        strides,
+        kernel_dilation=dilation,
+        use_bias=use_bias,
+        dtype=dtype,
+        kernel_init=he_normal,
+        rngs=rngs,
+    )
+
+
+class Conv3D(nnx.Module):
+    """3D convolution layer ("SAME" padding) over NDHWC input, using `conv3d`."""
+
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        kernel_size: int | Sequence[int] = 3,
+        strides: int | Sequence[int] = 1,
+        *,
+        use_bias: bool = False,
+        dtype: Any = jnp.float32,
+        impl: str = "auto",
+        rngs: nnx.Rngs,
+    ):
+        self.strides = _triple(strides)
+        self.dtype = dtype
+        self.impl = impl
+        shape = (*_triple(kernel_size), in_features, out_features)
+        self.kernel = nnx.Param(he_normal(rngs.params(), shape, jnp.float32))
+        self.bias = nnx.Param(jnp.zeros((out_features,), jnp.float32)) if use_bias else None
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        y = conv3d(x.astype(self.dtype), self.kernel[...].astype(self.dtype), self.strides, self.impl)
+        if self.bias is not None:
+            y = y + self.bias[...].astype(self.dtype)
+        return y
+
+
+class ConvBN(nnx.Module):
+    """Conv (2D or 3D, no bias: BatchNorm's shift makes it redundant) -> BatchNorm -> optional ReLU."""
+
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        kernel_size: int = 3,
+        strides: int = 1,
+        *,
+        ndim: int = 2,
+        dilation: int = 1,
+        relu: bool = True,
+        dtype: Any = jnp.float32,
+        impl: str = "auto",
+        rngs: nnx.Rngs,
+    ):
+        if ndim == 3:
+            if dilation != 1:
+                raise ValueError("ConvBN: dilation is only supported for 2D convolutions")
+            self.conv = Conv3D(in_features, out_features, kernel_size, strides, dtype=dtype, impl=impl, rngs=rngs)
+        else:
+            self.conv = conv2d(in_features, out_features, kernel_size, strides, dilation=dilation, dtype=dtype, rngs=rngs)
+        self.bn = nnx.BatchNorm(out_features, momentum=0.9, dtype=dtype, rngs=rngs)
+        self.relu = relu
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        y = self.bn(self.conv(x))
+        return jax.nn.relu(y) if self.relu else y
+
+
+def pixel_shuffle(x: jax.Array, factor: int = 2) -> jax.Array:
+    """Sub-pixel rearrangement: (..., n1, ..., nk, f**k * C) -> (..., f*n1, ..., f*nk, C) over the k spatial
+    axes before the channels (k = x.ndim - 2: 2 for NHWC, 3 for NDHWC)."""
+    k = x.ndim - 2
+    b, *sp, c = x.shape
+    cout = c // factor**k
+    y = x.reshape(b, *sp, *([factor] * k), cout)
+    # Interleave: (b, n1, f, n2, f, ..., C).
+    perm = [0]
+    for i in range(k):
+        perm += [1 + i, 1 + k + i]
+    y = y.transpose(*perm, 2 * k + 1)
+    return y.reshape(b, *[n * factor for n in sp], cout)
+
+
+class SubPixelUp(nnx.Module):
+    """2x upsampling by a 3x3(x3) conv to 2**k times the channels + pixel shuffle, then BN + ReLU, cropped
+    to `out_shape` (sizes that were odd before a stride-2 conv come back one larger)."""
+
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        *,
+        ndim: int = 2,
+        dtype: Any = jnp.float32,
+        impl: str = "auto",
+        rngs: nnx.Rngs,
+    ):
+        mult = 2**ndim
+        if ndim == 3:
+            self.conv = Conv3D(in_features, out_features * mult, 3, dtype=dtype, impl=impl, rngs=rngs)
+        else:
+            self.conv = conv2d(in_features, out_features * mult, 3, dtype=dtype, rngs=rngs)
+        self.bn = nnx.BatchNorm(out_features, momentum=0.9, dtype=dtype, rngs=rngs)
+
+    def __call__(self, x: jax.Array, out_shape: Sequence[int]) -> jax.Array:
+        y = pixel_shuffle(self.conv(x), 2)
+        y = y[(slice(None), *[slice(0, n) for n in out_shape])]
+        return jax.nn.relu(self.bn(y))
+
+
+def _upsample2x_axis(x: jax.Array, axis: int) -> jax.Array:
+    # Half-pixel bilinear 2x along one axis with edge clamping (equals jax.image.resize 'bilinear' 2x).
+    first = lax.slice_in_dim(x, 0, 1, axis=axis)
+    last = lax.slice_in_dim(x, x.shape[axis] - 1, x.shape[axis], axis=axis)
+    prev = jnp.concatenate([first, lax.slice_in_dim(x, 0, x.shape[axis] - 1, axis=axis)], axis=axis)
+    nxt = jnp.concatenate([lax.slice_in_dim(x, 1, x.shape[axis], axis=axis), last], axis=axis)
+    even = 0.75 * x + 0.25 * prev
+    odd = 0.75 * x + 0.25 * nxt
+    y = jnp.stack([even, odd], axis=axis + 1)
+    shape = list(x.shape)
+    shape[axis] *= 2
+    return y.reshape(shape)
+
+
+def upsample_bilinear(x: jax.Array, factor: int, axes: Sequence[int] = (1, 2)) -> jax.Array:
+    """Bilinear upsampling by a power-of-two `factor` along `axes` (default: H, W of NHWC), as repeated
+    separable 2x steps (3x faster than jax.image.resize here). Each output is a convex combination of
+    inputs, so probability volumes stay normalised."""
+    if factor < 1 or factor & (factor - 1):
+        raise ValueError(f"upsample_bilinear: factor={factor} must be a power of two")
+    while factor > 1:
+        for a in axes:
+            x = _upsample2x_axis(x, a)
+        factor //= 2
+    return x
+
+
+def avg_pool_factor(x: jax.Array, factor: int, axes: Sequence[int] = (1, 2)) -> jax.Array:
+    """Mean over non-overlapping `factor`-sized windows along `axes` (sizes must be divisible)."""
+    shape = list(x.shape)
+    new_shape: list[int] = []
+    mean_axes = []
+    for i, n in enumerate(shape):
+        if i in axes:
+            if n % factor:
+                raise ValueError(f"avg_pool_factor: axis {i} of size {n} is not divisible by {factor}")
+            new_shape += [n // factor, factor]
+            mean_axes.append(len(new_shape) - 1)
+        else:
+            new_shape.append(n)
+    return x.reshape(new_shape).mean(axis=tuple(mean_axes))
+
+
+def maybe_remat(fn: Callable[..., Any], enabled: bool) -> Callable[..., Any]:
+    """`nnx.remat(fn)` when enabled (recompute activations in the backward pass), else `fn`."""
+    return nnx.remat(fn) if enabled else fn
+
+
+def compute_dtype(name: str) -> Any:
+    return {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[name]

@@ -1,0 +1,107 @@
+"""TDCNet: single-view completion + plane-sweep stereo with depth injection + confidence fusion.
+
+    batch ─┬─ rgb_ref, depth_raw, mask ── SingleViewUNet ── softmax ── prob_single ── soft-argmin ── depth_single
+           │                                                              │ (avg-pooled to 1/4)
+           └─ rgb_ref, rgb_src ── SPPFeatures (shared) ── plane sweep ── variance ── CostRegularizer ── softmax
+                                        │ F0                                                            │
+                                        │                     prob_multi (1/4) ── upsample ── soft-argmin ── depth_multi
+                                        └── ConfidenceFusion(F0, prob_multi) ── conf_multi, conf_single
+    depth = conf_multi * depth_multi + conf_single * depth_single      (refinement=False: depth = depth_multi)
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from tdc_jax import geometry
+from tdc_jax.model.config import ModelConfig
+from tdc_jax.model.cost_volume import CostRegularizer, build_cost_volume
+from tdc_jax.model.features import SPPFeatures
+from tdc_jax.model.fusion import ConfidenceFusion
+from tdc_jax.model.layers import avg_pool_factor, upsample_bilinear
+from tdc_jax.model.single_view import SingleViewUNet
+
+FEATURE_SCALE = 4  # the SPP features (and the cost volume) are at 1/4 of the input resolution
+INPUT_KEYS = ("rgb_ref", "rgb_src", "depth_raw", "mask", "K_ref", "K_src", "T_src_ref")
+
+
+class TDCNet(nnx.Module):
+    """The paper's network. `net(batch)` -> dict of outputs (see `__call__`).
+
+    Has BatchNorm: `net.train()` (batch statistics, running averages updated) / `net.eval()` (running
+    averages). For a pure step split it as `graphdef, params, state = nnx.split(net, nnx.Param, ...)`.
+    """
+
+    def __init__(self, config: ModelConfig, *, rngs: nnx.Rngs):
+        self.config = config
+        self.single_view = SingleViewUNet(config, rngs=rngs)
+        self.features = SPPFeatures(config, rngs=rngs)
+        self.cost = CostRegularizer(config, rngs=rngs)
+        self.fusion = ConfidenceFusion(config, rngs=rngs) if config.refinement else None
+
+    def __call__(self, batch: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
+        """Runs the network on a batch.
+
+        Args:
+          batch: rgb_ref (B,H,W,3) in [0,1], rgb_src (B,V,H,W,3), depth_raw (B,H,W) metres (0 = hole),
+            mask (B,H,W) bool, K_ref (B,3,3), K_src (B,V,3,3), T_src_ref (B,V,4,4). Other keys are ignored.
+        Returns:
+          float32 dict: depth, depth_single, depth_multi, conf_single, conf_multi (B,H,W);
+          prob_single, prob_multi (B,D,H,W) (each sums to 1 over D).
+        """
+        cfg = self.config
+        missing = [k for k in INPUT_KEYS if k not in batch]
+        if missing:
+            raise ValueError(f"TDCNet: batch lacks keys {missing} (has {sorted(batch)})")
+        rgb_ref = jnp.asarray(batch["rgb_ref"], jnp.float32)
+        rgb_src = jnp.asarray(batch["rgb_src"], jnp.float32)
+        b, h, w, _ = rgb_ref.shape
+        step = 2 ** max(cfg.sv_levels, 2)
+        if h % step or w % step:
+            raise ValueError(f"TDCNet: image size (W, H)=({w}, {h}) must be multiples of {step}")
+        if rgb_src.ndim != 5 or rgb_src.shape[0] != b or rgb_src.shape[2:] != rgb_ref.shape[1:]:
+            raise ValueError(f"TDCNet: rgb_src must be (B, V, H, W, 3) = ({b}, V, {h}, {w}, 3), got {rgb_src.shape}")
+        v = rgb_src.shape[1]
+        depths = geometry.depth_hypotheses(cfg.depth_min, cfg.depth_max, cfg.num_planes)
+
+        # Single view: logits (B,H,W,D) -> probability volume (B,D,H,W), softmax in float32.
+        logits_s = self.single_view(rgb_ref, jnp.asarray(batch["depth_raw"], jnp.float32), jnp.asarray(batch["mask"]))
+        prob_single = jnp.moveaxis(jax.nn.softmax(logits_s, axis=-1), -1, 1)
+        depth_single = geometry.soft_argmin(prob_single, depths)
+
+        # Multi view: shared features for all views in one pass.
+        feats = self.features(jnp.concatenate([rgb_ref[:, None], rgb_src], axis=1).reshape(b * (v + 1), h, w, 3))
+        feats = feats.reshape(b, v + 1, *feats.shape[1:])
+        s = 1.0 / FEATURE_SCALE
+        K_ref = geometry.scale_intrinsics(jnp.asarray(batch["K_ref"], jnp.float32), s, s)
+        K_src = geometry.scale_intrinsics(jnp.asarray(batch["K_src"], jnp.float32), s, s)
+        cost = build_cost_volume(
+            feats[:, 0], feats[:, 1:], K_ref, K_src, jnp.asarray(batch["T_src_ref"], jnp.float32), depths
+        )
+        # Area-averaging keeps prob_single a distribution at the cost volume's size.
+        p_small = avg_pool_factor(prob_single, FEATURE_SCALE, axes=(2, 3)) if cfg.injection else None
+        logits_m = self.cost(cost, p_small)
+        prob_multi_small = jax.nn.softmax(logits_m, axis=1)
+        prob_multi = upsample_bilinear(prob_multi_small, FEATURE_SCALE, axes=(2, 3))
+        depth_multi = geometry.soft_argmin(prob_multi, depths)
+
+        if self.fusion is not None:
+            conf_multi, conf_single = self.fusion(feats[:, 0], prob_multi_small, FEATURE_SCALE)
+            depth = conf_multi * depth_multi + conf_single * depth_single
+        else:
+            conf_multi, conf_single = jnp.ones_like(depth_multi), jnp.zeros_like(depth_multi)
+            depth = depth_multi
+        return {
+            "depth": depth,
+            "depth_single": depth_single,
+            "depth_multi": depth_multi,
+            "conf_single": conf_single,
+            "conf_multi": conf_multi,
+            "prob_single": prob_single,
+            "prob_multi": prob_multi,
+        }
+
