@@ -75,7 +75,8 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.num_planes={self.num_planes}: need at least 2 planes")
         if not 0 < self.depth_min < self.depth_max:
             raise ValueError(
-                f"ModelConfig depth range ({self.depth_min}, {self.depth_max}): need 0 < depth_min < depth_max"
+                f"ModelConfig depth range ({self.depth_min}, {self.depth_max}): "
+                "need 0 < depth_min < depth_max"
             )
         if self.num_source_views < 1:
             raise ValueError(f"ModelConfig.num_source_views={self.num_source_views}: need at least 1")

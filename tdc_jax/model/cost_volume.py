@@ -72,7 +72,9 @@ class CostRegularizer(nnx.Module):
             extra = 1  # the probability volume is concatenated as one channel
             self.enc = nnx.List(
                 [
-                    nnx.Sequential(cbr(widths[i] + extra, widths[i + 1], 2), cbr(widths[i + 1], widths[i + 1]))
+                    nnx.Sequential(
+                        cbr(widths[i] + extra, widths[i + 1], 2), cbr(widths[i + 1], widths[i + 1])
+                    )
                     for i in range(len(widths) - 1)
                 ]
             )

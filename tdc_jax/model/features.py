@@ -24,7 +24,9 @@ class BasicBlock(nnx.Module):
         self.conv1 = ConvBN(cin, cout, 3, stride, dilation=dilation, dtype=dtype, rngs=rngs)
         self.conv2 = ConvBN(cout, cout, 3, 1, dilation=dilation, relu=False, dtype=dtype, rngs=rngs)
         self.proj = (
-            ConvBN(cin, cout, 1, stride, relu=False, dtype=dtype, rngs=rngs) if (cin != cout or stride != 1) else None
+            ConvBN(cin, cout, 1, stride, relu=False, dtype=dtype, rngs=rngs)
+            if (cin != cout or stride != 1)
+            else None
         )
 
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -51,7 +53,9 @@ class SPPFeatures(nnx.Module):
         def stage(cin: int, cout: int, n: int, stride: int, dilation: int) -> nnx.List:
             return nnx.List(
                 [
-                    BasicBlock(cin if i == 0 else cout, cout, stride if i == 0 else 1, dilation, dtype=dt, rngs=rngs)
+                    BasicBlock(
+                        cin if i == 0 else cout, cout, stride if i == 0 else 1, dilation, dtype=dt, rngs=rngs
+                    )
                     for i in range(n)
                 ]
             )

@@ -15,7 +15,7 @@ from tdc_jax.model.layers import ConvBN, conv2d, upsample_bilinear
 
 
 class ConfidenceFusion(nnx.Module):
-    """(ref_feat (B,h,w,C), prob_multi (B,D,h,w), scale) -> (conf_multi, conf_single), each (B, H, W) float32."""
+    """(ref_feat (B,h,w,C), prob_multi (B,D,h,w), scale) -> (conf_multi, conf_single) (B,H,W) float32."""
 
     def __init__(self, config, *, rngs: nnx.Rngs):
         dt = jnp.dtype(config.dtype)
@@ -28,7 +28,9 @@ class ConfidenceFusion(nnx.Module):
         self.dtype = dt
 
     def __call__(self, ref_feat: jax.Array, prob_multi: jax.Array, scale: int) -> tuple[jax.Array, jax.Array]:
-        x = jnp.concatenate([ref_feat.astype(self.dtype), jnp.moveaxis(prob_multi, 1, -1).astype(self.dtype)], -1)
+        x = jnp.concatenate(
+            [ref_feat.astype(self.dtype), jnp.moveaxis(prob_multi, 1, -1).astype(self.dtype)], -1
+        )
         logits = upsample_bilinear(self.logits(self.net(x)).astype(jnp.float32), scale)
         conf = jax.nn.softmax(logits, axis=-1)
         return conf[..., 0], conf[..., 1]

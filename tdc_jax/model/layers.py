@@ -34,7 +34,7 @@ def same_padding(n: int, k: int, s: int) -> tuple[int, tuple[int, int]]:
 
 
 def resolve_conv3d_impl(impl: str) -> str:
-    """"auto" -> "folded" on CPU (XLA's CPU conv3d is slow), "native" on GPU/TPU."""
+    """ "auto" -> "folded" on CPU (XLA's CPU conv3d is slow), "native" on GPU/TPU."""
     if impl == "auto":
         return "folded" if jax.default_backend() == "cpu" else "native"
     if impl not in ("folded", "native"):
@@ -161,9 +161,13 @@ class ConvBN(nnx.Module):
         if ndim == 3:
             if dilation != 1:
                 raise ValueError("ConvBN: dilation is only supported for 2D convolutions")
-            self.conv = Conv3D(in_features, out_features, kernel_size, strides, dtype=dtype, impl=impl, rngs=rngs)
+            self.conv = Conv3D(
+                in_features, out_features, kernel_size, strides, dtype=dtype, impl=impl, rngs=rngs
+            )
         else:
-            self.conv = conv2d(in_features, out_features, kernel_size, strides, dilation=dilation, dtype=dtype, rngs=rngs)
+            self.conv = conv2d(
+                in_features, out_features, kernel_size, strides, dilation=dilation, dtype=dtype, rngs=rngs
+            )
         self.bn = nnx.BatchNorm(out_features, momentum=0.9, dtype=dtype, rngs=rngs)
         self.relu = relu
 

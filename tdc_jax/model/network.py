@@ -1,11 +1,10 @@
 """TDCNet: single-view completion + plane-sweep stereo with depth injection + confidence fusion.
 
-    batch ─┬─ rgb_ref, depth_raw, mask ── SingleViewUNet ── softmax ── prob_single ── soft-argmin ── depth_single
-           │                                                              │ (avg-pooled to 1/4)
-           └─ rgb_ref, rgb_src ── SPPFeatures (shared) ── plane sweep ── variance ── CostRegularizer ── softmax
-                                        │ F0                                                            │
-                                        │                     prob_multi (1/4) ── upsample ── soft-argmin ── depth_multi
-                                        └── ConfidenceFusion(F0, prob_multi) ── conf_multi, conf_single
+    rgb_ref, depth_raw, mask -> SingleViewUNet -> softmax -> prob_single -> soft-argmin -> depth_single
+    rgb_ref, rgb_src -> SPPFeatures (shared weights, 1/4 res) -> plane sweep -> variance cost volume
+    cost volume (+ prob_single avg-pooled to 1/4) -> CostRegularizer (injection) -> softmax -> prob_multi
+    prob_multi -> bilinear upsampling -> soft-argmin -> depth_multi
+    ConfidenceFusion(F0, prob_multi) -> conf_multi, conf_single (sum to 1)
     depth = conf_multi * depth_multi + conf_single * depth_single      (refinement=False: depth = depth_multi)
 """
 
@@ -64,17 +63,23 @@ class TDCNet(nnx.Module):
         if h % step or w % step:
             raise ValueError(f"TDCNet: image size (W, H)=({w}, {h}) must be multiples of {step}")
         if rgb_src.ndim != 5 or rgb_src.shape[0] != b or rgb_src.shape[2:] != rgb_ref.shape[1:]:
-            raise ValueError(f"TDCNet: rgb_src must be (B, V, H, W, 3) = ({b}, V, {h}, {w}, 3), got {rgb_src.shape}")
+            raise ValueError(
+                f"TDCNet: rgb_src must be (B, V, H, W, 3) = ({b}, V, {h}, {w}, 3), got {rgb_src.shape}"
+            )
         v = rgb_src.shape[1]
         depths = geometry.depth_hypotheses(cfg.depth_min, cfg.depth_max, cfg.num_planes)
 
         # Single view: logits (B,H,W,D) -> probability volume (B,D,H,W), softmax in float32.
-        logits_s = self.single_view(rgb_ref, jnp.asarray(batch["depth_raw"], jnp.float32), jnp.asarray(batch["mask"]))
+        logits_s = self.single_view(
+            rgb_ref, jnp.asarray(batch["depth_raw"], jnp.float32), jnp.asarray(batch["mask"])
+        )
         prob_single = jnp.moveaxis(jax.nn.softmax(logits_s, axis=-1), -1, 1)
         depth_single = geometry.soft_argmin(prob_single, depths)
 
         # Multi view: shared features for all views in one pass.
-        feats = self.features(jnp.concatenate([rgb_ref[:, None], rgb_src], axis=1).reshape(b * (v + 1), h, w, 3))
+        feats = self.features(
+            jnp.concatenate([rgb_ref[:, None], rgb_src], axis=1).reshape(b * (v + 1), h, w, 3)
+        )
         feats = feats.reshape(b, v + 1, *feats.shape[1:])
         s = 1.0 / FEATURE_SCALE
         K_ref = geometry.scale_intrinsics(jnp.asarray(batch["K_ref"], jnp.float32), s, s)
@@ -104,4 +109,3 @@ class TDCNet(nnx.Module):
             "prob_single": prob_single,
             "prob_multi": prob_multi,
         }
-

@@ -57,10 +57,14 @@ class SingleViewUNet(nnx.Module):
         self.config = config
         self.stem = ConvBN(5, c, 3, dtype=dt, rngs=rngs)
         # Every dense block gets the depth map at its scale as one extra channel.
-        self.enc = nnx.List([DenseBlock(c + 1, c, L, k, dtype=dt, rngs=rngs) for _ in range(config.sv_levels + 1)])
+        self.enc = nnx.List(
+            [DenseBlock(c + 1, c, L, k, dtype=dt, rngs=rngs) for _ in range(config.sv_levels + 1)]
+        )
         self.down = nnx.List([ConvBN(c, c, 3, 2, dtype=dt, rngs=rngs) for _ in range(config.sv_levels)])
         self.up = nnx.List([SubPixelUp(c, c, ndim=2, dtype=dt, rngs=rngs) for _ in range(config.sv_levels)])
-        self.dec = nnx.List([DenseBlock(2 * c + 1, c, L, k, dtype=dt, rngs=rngs) for _ in range(config.sv_levels)])
+        self.dec = nnx.List(
+            [DenseBlock(2 * c + 1, c, L, k, dtype=dt, rngs=rngs) for _ in range(config.sv_levels)]
+        )
         self.head = ConvBN(c, c, 3, dtype=dt, rngs=rngs)
         self.logits = conv2d(c, config.num_planes, 1, use_bias=True, dtype=dt, rngs=rngs)
 
