@@ -209,7 +209,7 @@ class ClearPose:
         T_src_ref = np.linalg.inv(mg["C"]) @ mf["C"]
 
         def rgb(a: np.ndarray) -> np.ndarray:
-            return np.clip(io.resize_area(a.astype(np.float32) * (1.0 / 255.0), size), 0.0, 1.0)
+            return io.resize_area(a, size).astype(np.float32) * (1.0 / 255.0)
 
         return {
             "rgb_ref": rgb(rgb8),

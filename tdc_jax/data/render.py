@@ -39,7 +39,7 @@ from tdc_jax.data.transcg import DEPTH_SCALE, EXTRINSIC_NAME, INTRINSICS_NAMES
 
 PathLike = str | os.PathLike
 
-RENDER_VERSION = 1  # bump when the scene generator changes: a resumed render must not mix versions
+RENDER_VERSION = 2  # bump when the scene generator changes: a resumed render must not mix versions
 VIEW_FILES = ("rgb{c}.png", "depth{c}.png", "depth{c}-gt.png", "depth{c}-gt-mask.png", "depth{c}-gt-sn.png")
 # TransCG's published calibration at 1280x720 (DESIGN.md section 4), the template of our rig.
 _D435 = (927.17, 651.32, 349.62)
@@ -289,9 +289,12 @@ def _object_shape(o: dict[str, Any], name: str):
     return mesh
 
 
-def _sensor(C_cv: np.ndarray, K: np.ndarray, image_size: tuple[int, int]) -> dict[str, Any]:
-    """Mitsuba pinhole matching K exactly (pixel centres at integers): one centre sample per pixel unless
-    an spp is passed to mi.render."""
+def _sensor(C_cv: np.ndarray, K: np.ndarray, image_size: tuple[int, int], spp: int = 0) -> dict[str, Any]:
+    """Mitsuba pinhole matching K exactly (pixel centres at integers).
+
+    spp = 0: one sample at each pixel centre (stratified, no jitter) for the AOV passes; spp > 0: an
+    independent sampler for path tracing (the stratified one would round spp up to a square).
+    """
     w, h = image_size
     return {
         "type": "perspective",
@@ -310,7 +313,9 @@ def _sensor(C_cv: np.ndarray, K: np.ndarray, image_size: tuple[int, int]) -> dic
             "rfilter": {"type": "box"},
             "pixel_format": "rgb",
         },
-        "sampler": {"type": "stratified", "sample_count": 1, "jitter": False},
+        "sampler": {"type": "independent", "sample_count": spp}
+        if spp > 0
+        else {"type": "stratified", "sample_count": 1, "jitter": False},
     }
 
 
@@ -489,9 +494,10 @@ def render_scene(
     cams = [(C1, C1 @ np.linalg.inv(T21)) for C1 in poses]
     todo = [p for p in range(perspectives) if not _perspective_done(scene_dir / str(p))]
     if todo:
-        sensors = []
+        sensors = []  # per perspective and camera: a path-tracing sensor, then a pixel-centre AOV sensor
         for C1, C2 in cams:
-            sensors += [_sensor(C1, K1, image_size), _sensor(C2, K2, image_size)]
+            for C, K in ((C1, K1), (C2, K2)):
+                sensors += [_sensor(C, K, image_size, spp), _sensor(C, K, image_size)]
         full, glass_ids = build_scene(scene, sensors, with_glass=True)
         empty, empty_ids = build_scene(scene, sensors, with_glass=False)
         path = mi.load_dict({"type": "path", "max_depth": max_depth})
@@ -500,12 +506,12 @@ def render_scene(
         # Per-view generator: a resumed render draws the same noise for a view whatever was done before.
         vrng = np.random.default_rng([*scene_rng_seed, p])
         for c in (1, 2):
-            idx, C = 2 * p + (c - 1), cams[p][c - 1]
+            idx, C = 4 * p + 2 * (c - 1), cams[p][c - 1]
             rgb = np.array(
                 mi.render(full, integrator=path, sensor=idx, spp=spp, seed=int(vrng.integers(2**31)))
             )[..., :3]
-            z_gt, glass, n_cam = _aov_pass(full, idx, glass_ids, C)
-            z_bg, _, _ = _aov_pass(empty, idx, empty_ids, C)
+            z_gt, glass, n_cam = _aov_pass(full, idx + 1, glass_ids, C)
+            z_bg, _, _ = _aov_pass(empty, idx + 1, empty_ids, C)
             raw = _to_units(simulate_sensor(z_gt, z_bg, glass, c, vrng), c)
             mask = glass & (z_gt > 0)
             gt = np.where(mask, _to_units(z_gt, c), raw).astype(np.uint16)

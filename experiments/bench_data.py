@@ -1,0 +1,154 @@
+"""Data benchmarks: input-pipeline throughput and renderer speed.
+
+    python experiments/bench_data.py [--out DIR] [--skip-render] [--json results.json]
+
+1. Pipeline: samples/s of `make_dataset(TransCG(...), batch_size=4, augment=True)` at 320x240 on a
+   TransCG-layout set of full-size 1280x720 PNGs (what reading the real dataset costs: decode 4 + 1 PNGs,
+   resize, augment, batch), in-process threads and with 2 worker processes.
+2. Renderer: seconds per perspective (both cameras: 2 path-traced RGB images + 4 cheap AOV passes) at
+   320x240, 32 spp.
+3. The demo-size render: 8 scenes x 4 perspectives at 160x120, 16 spp (what `tdc-jax train` renders on
+   first use), end to end including PNG writing and the contact sheet.
+The machine's load average is printed with each figure: on a shared machine it explains the spread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def write_fullsize_transcg(root: Path, scenes: int = 2, perspectives: int = 8) -> Path:
+    """A TransCG-layout set of 1280x720 PNGs with textured content (noise compresses like real images)."""
+    rng = np.random.default_rng(0)
+    (root / "camera_intrinsics").mkdir(parents=True, exist_ok=True)
+    K = np.array([[927.17, 0, 651.32], [0, 927.37, 349.62], [0, 0, 1.0]])
+    np.save(root / "camera_intrinsics" / "1-camIntrinsics-D435.npy", K)
+    np.save(root / "camera_intrinsics" / "2-camIntrinsics-L515.npy", K)
+    T = np.eye(4)
+    T[0, 3] = -0.23
+    np.save(root / "T_camera2_camera1.npy", T)
+    ids = list(range(1, scenes + 1))
+    (root / "metadata.json").write_text(
+        json.dumps({"train": ids, "test": [], "perspective_num": perspectives})
+    )
+    base = cv2.resize(rng.integers(0, 255, (90, 160, 3), dtype=np.uint8), (1280, 720))
+    for s in ids:
+        sd = root / f"scene{s}"
+        sd.mkdir(exist_ok=True)
+        lst = list(range(perspectives))
+        (sd / "metadata.json").write_text(
+            json.dumps(
+                {
+                    "split": "train",
+                    "type": "cluttered",
+                    "D435_valid_perspective_list": lst,
+                    "L515_valid_perspective_list": lst,
+                }
+            )
+        )
+        for p in lst:
+            d = sd / str(p)
+            d.mkdir(exist_ok=True)
+            for c, scale in ((1, 1), (2, 4)):
+                noise = rng.integers(0, 40, (720, 1280, 3), dtype=np.uint8)
+                cv2.imwrite(str(d / f"rgb{c}.png"), cv2.add(base, noise))
+                depth = (600 + rng.integers(0, 400, (720, 1280))) * scale
+                cv2.imwrite(str(d / f"depth{c}.png"), depth.astype(np.uint16))
+                cv2.imwrite(str(d / f"depth{c}-gt.png"), depth.astype(np.uint16))
+                cv2.imwrite(
+                    str(d / f"depth{c}-gt-mask.png"), (rng.random((720, 1280)) > 0.8).astype(np.uint8)
+                )
+    return root
+
+
+def bench_pipeline(root: Path, num_workers: int, batches: int = 12) -> dict:
+    from tdc_jax.data.pipeline import make_dataset
+    from tdc_jax.data.transcg import TransCG
+
+    src = TransCG(root, "train", image_size=(320, 240))
+    t = time.perf_counter()
+    _ = src[0]
+    single = time.perf_counter() - t
+    it = iter(make_dataset(src, batch_size=4, seed=0, augment=True, num_workers=num_workers))
+    next(it)  # start-up (threads / worker processes) is not throughput
+    t = time.perf_counter()
+    for _ in range(batches):
+        b = next(it)
+    dt = time.perf_counter() - t
+    assert b["rgb_ref"].shape == (4, 240, 320, 3)
+    it.close()
+    return {
+        "num_workers": num_workers,
+        "samples_per_s": 4 * batches / dt,
+        "single_sample_s": single,
+        "load": os.getloadavg()[0],
+    }
+
+
+def bench_render(out: Path, size, spp: int, scenes: int, perspectives: int) -> dict:
+    from tdc_jax.data.render import render_dataset
+
+    t = time.perf_counter()
+    render_dataset(
+        out, scenes, image_size=size, spp=spp, seed=0, perspectives_per_scene=perspectives, progress=False
+    )
+    dt = time.perf_counter() - t
+    views = scenes * perspectives
+    return {
+        "size": list(size),
+        "spp": spp,
+        "scenes": scenes,
+        "perspectives": perspectives,
+        "total_s": dt,
+        "s_per_perspective": dt / views,
+        "load": os.getloadavg()[0],
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--out", help="working directory (default: a temporary one)")
+    ap.add_argument("--skip-render", action="store_true")
+    ap.add_argument("--json", help="also write the results here")
+    args = ap.parse_args()
+    work = Path(args.out or tempfile.mkdtemp(prefix="bench_data_"))
+    results: dict = {"cpus": os.cpu_count()}
+
+    root = write_fullsize_transcg(work / "transcg_1280x720")
+    for nw in (0, 2):
+        r = bench_pipeline(root, nw)
+        results[f"pipeline_workers{nw}"] = r
+        print(
+            f"pipeline 320x240, batch 4, augment, workers={nw}: {r['samples_per_s']:.1f} samples/s "
+            f"(one sample {r['single_sample_s'] * 1e3:.0f} ms; load {r['load']:.1f})",
+            flush=True,
+        )
+    if not args.skip_render:
+        r = bench_render(work / "render_320x240", (320, 240), 32, 1, 3)
+        results["render_320x240_32spp"] = r
+        print(
+            f"render 320x240, 32 spp: {r['s_per_perspective']:.2f} s per perspective (2 cameras; load "
+            f"{r['load']:.1f})",
+            flush=True,
+        )
+        r = bench_render(work / "render_demo", (160, 120), 16, 8, 4)
+        results["render_demo_8x4_160x120_16spp"] = r
+        print(
+            f"demo render 8 scenes x 4 perspectives, 160x120, 16 spp: {r['total_s']:.1f} s total, "
+            f"{r['s_per_perspective']:.2f} s per perspective (load {r['load']:.1f})",
+            flush=True,
+        )
+    if args.json:
+        Path(args.json).write_text(json.dumps(results, indent=1))
+
+
+if __name__ == "__main__":
+    main()
