@@ -107,6 +107,9 @@ def test_deterministic_and_resumable(rendered, tmp_path):
     render.render_dataset(again, 2, **KW)
     assert _digests(again) == _digests(rendered)
     assert keep.stat().st_mtime_ns == mtime  # finished views are not rendered again
+    stamps = {p: p.stat().st_mtime_ns for p in again.rglob("*")}
+    render.render_dataset(again, 2, **KW)  # a finished set: checked, nothing rewritten
+    assert {p: p.stat().st_mtime_ns for p in again.rglob("*")} == stamps
 
 
 def test_resume_with_other_settings_refused(rendered):

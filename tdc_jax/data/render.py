@@ -23,6 +23,7 @@ the folder a dataset `TransCG(root)` reads.
 
 from __future__ import annotations
 
+import io as io_bytes
 import json
 import math
 import os
@@ -443,20 +444,26 @@ def _normal_png(n_cam: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------------- files
-def _write_text_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
-def _write_npy_atomic(path: Path, arr: np.ndarray) -> None:
+def _write_bytes_if_changed(path: Path, data: bytes) -> None:
+    """Atomic write (temp file + rename), skipped when the file already holds exactly `data`: re-running
+    a finished render then touches nothing, so readers of the set (other processes) are never disturbed."""
+    if path.is_file() and path.read_bytes() == data:
+        return
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     with os.fdopen(fd, "wb") as f:
-        np.save(f, arr)
+        f.write(data)
     os.replace(tmp, path)
+
+
+def _write_text_atomic(path: Path, text: str) -> None:
+    _write_bytes_if_changed(path, text.encode())
+
+
+def _write_npy_atomic(path: Path, arr: np.ndarray) -> None:
+    buf = io_bytes.BytesIO()
+    np.save(buf, arr)
+    _write_bytes_if_changed(path, buf.getvalue())
 
 
 def _view_paths(persp_dir: Path) -> list[Path]:
@@ -652,7 +659,7 @@ def render_dataset(
         "render_config": config,
     }
     _write_text_atomic(root / "metadata.json", json.dumps(meta, indent=1))
-    if contact_sheet:
+    if contact_sheet and (done < num_scenes * P or not (root / "contact_sheet.png").is_file()):
         write_contact_sheet(root)
     return root
 
