@@ -79,15 +79,16 @@ def bench_pipeline(root: Path, num_workers: int, batches: int = 12) -> dict:
     single = time.perf_counter() - t
     it = iter(make_dataset(src, batch_size=4, seed=0, augment=True, num_workers=num_workers))
     next(it)  # start-up (threads / worker processes) is not throughput
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     for _ in range(batches):
         b = next(it)
-    dt = time.perf_counter() - t
+    dt, cpu = time.perf_counter() - t, time.process_time() - c
     assert b["rgb_ref"].shape == (4, 240, 320, 3)
     it.close()
     return {
         "num_workers": num_workers,
         "samples_per_s": 4 * batches / dt,
+        "cpu_ms_per_sample_main_process": cpu / (4 * batches) * 1e3,
         "single_sample_s": single,
         "load": os.getloadavg()[0],
     }
@@ -96,11 +97,11 @@ def bench_pipeline(root: Path, num_workers: int, batches: int = 12) -> dict:
 def bench_render(out: Path, size, spp: int, scenes: int, perspectives: int) -> dict:
     from tdc_jax.data.render import render_dataset
 
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     render_dataset(
         out, scenes, image_size=size, spp=spp, seed=0, perspectives_per_scene=perspectives, progress=False
     )
-    dt = time.perf_counter() - t
+    dt, cpu = time.perf_counter() - t, time.process_time() - c
     views = scenes * perspectives
     return {
         "size": list(size),
@@ -109,6 +110,8 @@ def bench_render(out: Path, size, spp: int, scenes: int, perspectives: int) -> d
         "perspectives": perspectives,
         "total_s": dt,
         "s_per_perspective": dt / views,
+        "cpu_s_per_perspective": cpu / views,
+        "cpu_s_total": cpu,
         "load": os.getloadavg()[0],
     }
 
@@ -128,22 +131,24 @@ def main() -> None:
         results[f"pipeline_workers{nw}"] = r
         print(
             f"pipeline 320x240, batch 4, augment, workers={nw}: {r['samples_per_s']:.1f} samples/s "
-            f"(one sample {r['single_sample_s'] * 1e3:.0f} ms; load {r['load']:.1f})",
+            f"(one sample {r['single_sample_s'] * 1e3:.0f} ms; CPU {r['cpu_ms_per_sample_main_process']:.0f} "
+            f"ms/sample in the main process; load {r['load']:.1f})",
             flush=True,
         )
     if not args.skip_render:
         r = bench_render(work / "render_320x240", (320, 240), 32, 1, 3)
         results["render_320x240_32spp"] = r
         print(
-            f"render 320x240, 32 spp: {r['s_per_perspective']:.2f} s per perspective (2 cameras; load "
-            f"{r['load']:.1f})",
+            f"render 320x240, 32 spp: {r['s_per_perspective']:.2f} s per perspective (2 cameras), CPU "
+            f"{r['cpu_s_per_perspective']:.2f} s (load {r['load']:.1f})",
             flush=True,
         )
         r = bench_render(work / "render_demo", (160, 120), 16, 8, 4)
         results["render_demo_8x4_160x120_16spp"] = r
         print(
             f"demo render 8 scenes x 4 perspectives, 160x120, 16 spp: {r['total_s']:.1f} s total, "
-            f"{r['s_per_perspective']:.2f} s per perspective (load {r['load']:.1f})",
+            f"{r['s_per_perspective']:.2f} s per perspective, CPU {r['cpu_s_total']:.1f} s total "
+            f"(load {r['load']:.1f})",
             flush=True,
         )
     if args.json:
