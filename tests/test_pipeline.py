@@ -129,3 +129,15 @@ def test_bad_arguments():
         make_dataset(ToySource(), batch_size=0, seed=0)
     with pytest.raises(ValueError, match="no samples"):
         make_dataset(ToySource(0), batch_size=1, seed=0)
+
+
+def test_process_shards_are_disjoint_and_equal(monkeypatch):
+    from tdc_jax.data import pipeline
+
+    shards = []
+    for index in range(3):
+        monkeypatch.setattr(pipeline, "process_shard", lambda _, i=index: (i, 3))
+        ds = make_dataset(ToySource(10), batch_size=1, seed=0, num_epochs=1, drop_remainder=False)
+        shards.append({str(b["sample_id"][0]) for b in ds})
+    assert [len(s) for s in shards] == [3, 3, 3]  # equal: every process runs the same number of steps
+    assert set.union(*shards) == {f"s{i}" for i in range(9)} and sum(map(len, shards)) == 9
