@@ -175,7 +175,7 @@ def plane_sweep(
       (within the span of its pixel centres, where all four bilinear taps exist, to within 1e-3 px).
 
     Pure and unbatched (`jax.vmap` over a batch or over source views); differentiable in `src`, the
-    intrinsics, the pose and `depths`. Written per plane under `jax.vmap` over `depths`.
+    intrinsics, the pose and `depths`. The homography is written per plane under `jax.vmap` over `depths`.
     """
     _check_shape("src", src, (None, None, None))
     _check_shape("K_ref", K_ref, (3, 3))
@@ -194,15 +194,15 @@ def plane_sweep(
     R, t = T[:3, :3], T[:3, 3]
     rotated_rays = _pixel_rays(K_ref, out_hw, dtype) @ R.T  # (H, W, 3): R K_ref^-1 p, shared by every plane
 
-    def warp_one_plane(depth: Array) -> tuple[Array, Array]:
-        points_src = depth * rotated_rays + t
-        uv, z = project(points_src, K_src)
-        values, inside = bilinear_sample(src, uv)
-        in_front = z > _MIN_Z
-        valid = inside & in_front
-        return jnp.where(in_front[..., None], values, jnp.zeros((), src.dtype)), valid
+    def project_one_plane(depth: Array) -> tuple[Array, Array]:
+        return project(depth * rotated_rays + t, K_src)
 
-    return jax.vmap(warp_one_plane)(jnp.asarray(depths, dtype))
+    uv, z = jax.vmap(project_one_plane)(jnp.asarray(depths, dtype))  # (D, H, W, 2), (D, H, W)
+    # All planes are sampled by one gather, so the backward pass is one scatter-add into `src` rather than
+    # the batched scatter (one output per plane, then summed) that a sampler under vmap would become.
+    values, inside = bilinear_sample(src, uv)
+    in_front = z > _MIN_Z
+    return jnp.where(in_front[..., None], values, jnp.zeros((), src.dtype)), inside & in_front
 
 
 def soft_argmin(prob: Array, depths: Array, axis: int = -3) -> Array:
