@@ -125,3 +125,28 @@ def test_lathe_is_closed_and_outward():
     edges = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
     _, counts = np.unique(edges, axis=0, return_counts=True)
     assert np.all(counts == 2)  # watertight: every edge shared by two faces
+
+
+def test_cli_render_then_check(tmp_path, capsys):
+    from tdc_jax.cli import main
+
+    out = tmp_path / "cli"
+    args = [
+        "render",
+        "--out",
+        str(out),
+        "--scenes",
+        "1",
+        "--perspectives",
+        "1",
+        "--size",
+        "32x24",
+        "--spp",
+        "2",
+    ]
+    assert main(args + ["--no-progress"]) == 0
+    assert "rendered 1 scenes x 1 perspectives" in capsys.readouterr().out
+    assert main(["check-data", str(out), "--no-progress"]) == 0
+    assert "1 perspectives, 11 files: OK" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["render", "--out", str(out), "--size", "32by24"])
