@@ -303,3 +303,12 @@ def test_mismatched_shapes_in_other_functions():
         geometry.backproject(jnp.zeros((1, 3, 4)), jnp.eye(3))
     with pytest.raises(ValueError, match="n .number of depth planes"):
         geometry.depth_hypotheses(0.3, 1.5, 1)
+
+
+def test_numpy_scale_intrinsics_of_the_data_code_agrees():
+    from tdc_jax.data import io
+
+    K = np.array([[927.17, 0.3, 651.32], [0.0, 927.37, 349.62], [0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(
+        io.scale_intrinsics(K, 0.25, 1 / 3), geometry.scale_intrinsics(K, 0.25, 1 / 3), rtol=1e-6
+    )
