@@ -116,7 +116,8 @@ def lathe(profile: np.ndarray, segments: int = 48) -> tuple[np.ndarray, np.ndarr
 
     Returns vertices (V, 3) float32 and faces (F, 3) uint32 wound so that normals point outward.
     """
-    assert profile[0, 0] == 0.0 and profile[-1, 0] == 0.0, "lathe profile must start and end on the axis"
+    if profile[0, 0] != 0.0 or profile[-1, 0] != 0.0:
+        raise ValueError(f"a lathe profile must start and end on the axis (r = 0), got {profile.tolist()}")
     ang = np.linspace(0.0, 2.0 * math.pi, segments, endpoint=False)
     ring = np.stack([np.cos(ang), np.sin(ang)], axis=1)
     inner = profile[1:-1]
