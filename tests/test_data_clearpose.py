@@ -194,3 +194,22 @@ def test_check_data_clearpose(fresh_root):
     report = check_dataset(fresh_root, "clearpose", progress=False)
     assert len(report.problems) == 2 and report.units_checked == 8
     assert any("000040-depth.png" in p and "16-bit" in p for p in report.problems)
+
+
+def test_pose_convention_residuals(cp_root):
+    from tdc_jax.data.clearpose import pose_convention_residuals, read_scene_metadata
+
+    r = pose_convention_residuals(read_scene_metadata(cp_root / "set1" / "scene1" / "metadata.mat"))
+    assert r["pairs"] >= 2 and r["camera_to_world"] < 1e-9 and r["world_to_camera"] > 0.05
+
+
+def test_check_data_flags_world_to_camera_poses(fresh_root):
+    d = fresh_root / "set8" / "scene4"
+    m = {k: v for k, v in scipy.io.loadmat(d / "metadata.mat", simplify_cells=True).items() if k[0] != "_"}
+    for entry in m.values():
+        C = np.vstack([entry["rotation_translation_matrix"], [0, 0, 0, 1]])
+        entry["rotation_translation_matrix"] = np.linalg.inv(C)[:3]  # as a world-to-camera writer would
+    scipy.io.savemat(d / "metadata.mat", m)
+    report = check_dataset(fresh_root, "clearpose", progress=False)
+    assert len(report.problems) == 1 and "set8/scene4/metadata.mat" in report.problems[0]
+    assert "looks world-to-camera" in report.problems[0]

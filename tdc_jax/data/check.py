@@ -115,7 +115,7 @@ def check_clearpose(root: PathLike, progress: bool = True) -> Report:
     """Scan every setK/sceneM of a ClearPose root: metadata.mat and each frame's four PNGs."""
     from tqdm.auto import tqdm
 
-    from tdc_jax.data.clearpose import FRAME_SUFFIXES, read_scene_metadata
+    from tdc_jax.data.clearpose import FRAME_SUFFIXES, pose_convention_residuals, read_scene_metadata
 
     root = Path(root)
     report = Report(root, "clearpose")
@@ -129,8 +129,19 @@ def check_clearpose(root: PathLike, progress: bool = True) -> Report:
     for d in scene_dirs:
         report.files_checked += 1
         frames = _attempt(report, read_scene_metadata, d / "metadata.mat")
-        if frames is not None:
-            work += [(d, f) for f in sorted(frames, key=int)]
+        if frames is None:
+            continue
+        work += [(d, f) for f in sorted(frames, key=int)]
+        # The reader takes rotation_translation_matrix as camera-to-world; objects that stay still in the
+        # world across frames under the opposite reading mean it is wrong for this scene.
+        r = pose_convention_residuals(frames)
+        if r["pairs"] and r["world_to_camera"] < 0.5 * r["camera_to_world"]:
+            report.problems.append(
+                f"{d / 'metadata.mat'}: rotation_translation_matrix looks world-to-camera, not "
+                f"camera-to-world "
+                f"(objects move {r['camera_to_world']:.3f} m between frames read as camera-to-world, "
+                f"{r['world_to_camera']:.3f} m read as world-to-camera): relative poses would be inverted"
+            )
     readers = {"rgb": io.read_rgb, "depth": io.read_depth16, "gt": io.read_depth16, "label": io.read_gray}
     for d, f in tqdm(work, desc="check-data", unit="frame", disable=not progress, dynamic_ncols=True):
         report.units_checked += 1

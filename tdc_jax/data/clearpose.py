@@ -73,8 +73,49 @@ def _pose4(rt: Any, source: Path, frame: str) -> np.ndarray:
     return io.validate_rigid(T, f"{source} (frame {frame} rotation_translation_matrix)")
 
 
+def _object_poses(entry: dict[str, Any]) -> dict[int, np.ndarray]:
+    """{class id: (4, 4) object-to-camera} from a frame's cls_indexes and poses (3, 4, n); {} if absent."""
+    if "poses" not in entry or "cls_indexes" not in entry:
+        return {}
+    cls = np.atleast_1d(np.asarray(entry["cls_indexes"])).astype(int).ravel()
+    poses = np.asarray(entry["poses"], dtype=np.float64)
+    if poses.ndim == 2:  # one object: loadmat squeezed the trailing axis
+        poses = poses[..., None]
+    if poses.shape[:2] != (3, 4) or poses.shape[2] != cls.size:
+        return {}
+    out = {}
+    for i, c in enumerate(cls):
+        P = np.eye(4)
+        P[:3] = poses[:, :, i]
+        out[int(c)] = P
+    return out
+
+
+def pose_convention_residuals(frames: dict[str, dict[str, Any]], max_pairs: int = 50) -> dict[str, float]:
+    """How well each reading of rotation_translation_matrix keeps objects still in the world.
+
+    A static object's world pose is C_a @ P_a in every frame a if C is camera-to-world (what the reader
+    assumes), or inv(C_a) @ P_a if C were world-to-camera. Returns the median object-position disagreement
+    in metres between frame pairs under each reading ("camera_to_world", "world_to_camera") and "pairs".
+    """
+    ids = sorted((f for f in frames if frames[f]["objects"]), key=int)
+    res: dict[str, list[float]] = {"camera_to_world": [], "world_to_camera": []}
+    step = max(1, len(ids) // (max_pairs + 1))
+    for a, b in zip(ids[::step], ids[step::step], strict=False):
+        fa, fb = frames[a], frames[b]
+        for c in set(fa["objects"]) & set(fb["objects"]):
+            Pa, Pb = fa["objects"][c], fb["objects"][c]
+            res["camera_to_world"].append(float(np.linalg.norm((fa["C"] @ Pa - fb["C"] @ Pb)[:3, 3])))
+            wa, wb = np.linalg.inv(fa["C"]) @ Pa, np.linalg.inv(fb["C"]) @ Pb
+            res["world_to_camera"].append(float(np.linalg.norm((wa - wb)[:3, 3])))
+    out = {k: float(np.median(v)) if v else float("nan") for k, v in res.items()}
+    out["pairs"] = len(res["camera_to_world"])
+    return out
+
+
 def read_scene_metadata(path: PathLike) -> dict[str, dict[str, Any]]:
-    """metadata.mat -> {frame id: {"K": (3, 3), "C": (4, 4) camera-to-world, "factor_depth": float}}."""
+    """metadata.mat -> {frame id: {"K": (3, 3), "C": (4, 4) camera-to-world, "factor_depth": float,
+    "objects": {class id: (4, 4) object-to-camera}}}."""
     p = io.require_file(path, "ClearPose metadata.mat")
     try:
         mat = scipy.io.loadmat(p, simplify_cells=True)
@@ -93,6 +134,7 @@ def read_scene_metadata(path: PathLike) -> dict[str, dict[str, Any]]:
             "K": io.validate_intrinsics(entry["camera_intrinsics"], f"{p} (frame {key} camera_intrinsics)"),
             "C": _pose4(entry["rotation_translation_matrix"], p, key),
             "factor_depth": float(np.asarray(entry.get("factor_depth", 1000.0)).reshape(-1)[0]),
+            "objects": _object_poses(entry),
         }
     if not frames:
         raise io.DatasetError(p, "holds no frames")
