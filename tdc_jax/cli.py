@@ -97,7 +97,7 @@ def _check_data(args: argparse.Namespace) -> int:
     from tdc_jax.data.check import check_dataset
 
     report = check_dataset(args.root, args.format, progress=not args.no_progress)
-    for line in report.problems:
+    for line in report.problems + report.notes:
         print(line)
     print(report.summary())
     return 0 if report.ok else 1

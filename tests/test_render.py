@@ -150,3 +150,14 @@ def test_cli_render_then_check(tmp_path, capsys):
     assert "1 perspectives, 11 files: OK" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         main(["render", "--out", str(out), "--size", "32by24"])
+
+
+def test_check_data_verifies_the_extrinsic(rendered, tmp_path):
+    import shutil
+
+    report = check_dataset(rendered, "transcg", progress=False)
+    assert report.ok and "extrinsic check" in report.notes[0]
+    copy = Path(shutil.copytree(rendered, tmp_path / "inverted"))
+    np.save(copy / "T_camera2_camera1.npy", np.linalg.inv(np.load(copy / "T_camera2_camera1.npy")))
+    report = check_dataset(copy, "transcg", progress=False)
+    assert len(report.problems) == 1 and "looks inverted" in report.problems[0]

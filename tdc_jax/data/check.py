@@ -25,6 +25,9 @@ class Report:
     root: Path
     format: str
     problems: list[str] = field(default_factory=list)
+    notes: list[str] = field(
+        default_factory=list
+    )  # findings that are not errors (printed before the summary)
     files_checked: int = 0
     units_checked: int = 0  # perspectives (TransCG) or frames (ClearPose)
 
@@ -68,15 +71,17 @@ def check_transcg(root: PathLike, progress: bool = True) -> Report:
     root = Path(root)
     report = Report(root, "transcg")
     meta = _attempt(report, io.read_json, root / "metadata.json", "TransCG root metadata.json")
+    Ks = {}
     for cam in transcg.CAMERAS:
         path = _attempt(report, transcg.find_intrinsics, root, cam)
         if path is not None:
             report.files_checked += 1
-            _attempt(report, io.read_npy_matrix, path, "intrinsics")
+            Ks[cam] = _attempt(report, io.read_npy_matrix, path, "intrinsics")
     path = _attempt(report, transcg.find_extrinsic, root)
+    T = None
     if path is not None:
         report.files_checked += 1
-        _attempt(report, io.read_npy_matrix, path, "rigid")
+        T = _attempt(report, io.read_npy_matrix, path, "rigid")
     if meta is None:
         return report
 
@@ -108,7 +113,38 @@ def check_transcg(root: PathLike, progress: bool = True) -> Report:
             continue
         for cam in transcg.CAMERAS:
             _read_view(report, transcg.view_files(persp_dir, cam), readers)
+    if T is not None and len(Ks) == 2 and all(K is not None for K in Ks.values()) and work:
+        _check_extrinsic(report, root, work, Ks, T)
     return report
+
+
+def _check_extrinsic(report: Report, root: Path, work: list[tuple[int, int]], Ks: dict, T) -> None:
+    """Does T_camera2_camera1 (and its direction) agree with what the two depth cameras measured?"""
+    import numpy as np
+
+    from tdc_jax.data.transcg import extrinsic_disagreement
+
+    picks = work[:: max(1, len(work) // 5)][:5]
+    fwd, inv = [], []
+    for sid, p in picks:
+        d = root / f"scene{sid}" / str(p)
+        try:
+            fwd.append(extrinsic_disagreement(d, Ks, T))
+            inv.append(extrinsic_disagreement(d, Ks, np.linalg.inv(T)))
+        except (OSError, ValueError):
+            continue  # its files are already reported
+    if not fwd or np.all(np.isnan(fwd)):
+        return
+    f, i = float(np.nanmedian(fwd)), float(np.nanmedian(inv))
+    line = (
+        f"extrinsic check on {len(fwd)} perspectives: camera-1 raw depth moved by T_camera2_camera1 meets "
+        f"camera-2 raw depth to {f * 1e3:.1f} mm (median); with the inverse T: {i * 1e3:.1f} mm"
+    )
+    report.notes.append(line)
+    if i < 0.02 and i < 0.5 * f:
+        report.problems.append(
+            f"{root}: T_camera2_camera1 looks inverted (X_cam1 = T @ X_cam2): {line}; pass the inverse"
+        )
 
 
 def check_clearpose(root: PathLike, progress: bool = True) -> Report:

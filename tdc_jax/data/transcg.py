@@ -130,6 +130,28 @@ def load_source_rgb(
     return {"rgb": rgb, "K": K.astype(np.float32)}
 
 
+def extrinsic_disagreement(
+    persp_dir: Path, K_full: dict[int, np.ndarray], T_21: np.ndarray, size: tuple[int, int] = (320, 240)
+) -> float:
+    """Median |depth2 - z| (metres) when camera 1's raw depth is moved by T_21 and looked up in camera 2.
+
+    Raw depth off the glass is what both sensors measure well, so with the right T_21 and intrinsics the
+    two agree to sensor noise; NaN when no point lands on valid camera-2 depth.
+    """
+    views = [load_view(persp_dir, c, size, 0.05, 10.0, K_full[c]) for c in (1, 2)]
+    d1, d2 = (np.where(v["mask"], 0.0, v["depth_raw"]) for v in views)
+    v, u = np.nonzero(d1 > 0)
+    X = np.linalg.inv(views[0]["K"].astype(np.float64)) @ np.stack([u, v, np.ones_like(u)]) * d1[v, u]
+    Xs = T_21[:3, :3] @ X + T_21[:3, 3:]
+    front = Xs[2] > 1e-3
+    p = views[1]["K"].astype(np.float64) @ Xs[:, front]
+    u2, v2 = np.rint(p[0] / p[2]).astype(int), np.rint(p[1] / p[2]).astype(int)
+    inside = (u2 >= 0) & (u2 < size[0]) & (v2 >= 0) & (v2 < size[1])
+    z2 = d2[v2[inside], u2[inside]]
+    err = np.abs(z2 - Xs[2, front][inside])[z2 > 0]
+    return float(np.median(err)) if err.size else float("nan")
+
+
 class TransCG:
     """Grain random-access source of TransCG two-view samples (DESIGN.md section 3 dicts).
 
