@@ -146,11 +146,11 @@ def _evaluate(args: argparse.Namespace) -> int:
     try:
         if args.batch_size is not None and args.batch_size < 1:
             raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
-        step = resolve_step(args.workdir, args.step)
+        step, config = resolve_step(args.workdir, args.step)
         if args.out:
             out = Path(args.out)
         else:
-            name = "-".join(x for x in (dataset or "own", args.split, args.category) if x)
+            name = "-".join(x for x in (dataset or config.data.dataset, args.split, args.category) if x)
             out = Path(args.workdir) / "eval" / f"{name}-step{step}"
         _refuse_existing_out(out, args.overwrite)
         report = evaluate_run(
@@ -213,7 +213,7 @@ def _predict(args: argparse.Namespace) -> int:
         from tdc_jax.train.checkpoint import load_for_inference
         from tdc_jax.train.evaluate import resolve_step
 
-        step = resolve_step(args.workdir, args.step)
+        step, _ = resolve_step(args.workdir, args.step)
         model, config = load_for_inference(args.workdir, step)
         m = config.model
         sample = pred.prepare_sample(frames, m.image_size, (m.depth_min, m.depth_max))

@@ -15,7 +15,6 @@ the intrinsics of that resolution so the depth can be back-projected.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import io as _io
 import json
 from collections.abc import Mapping, Sequence
@@ -28,8 +27,8 @@ from flax import nnx
 
 from tdc_jax import visualize as vis
 from tdc_jax.data import io
+from tdc_jax.train.evaluate import forward_maps
 
-OUTPUT_KEYS = ("depth", "depth_single", "depth_multi", "conf_multi", "conf_single")
 DEPTH_PNG_SCALE = 1000.0  # depth.png holds millimetres
 
 
@@ -205,12 +204,6 @@ def prepare_sample(frames: Frames, image_size: tuple[int, int], depth_range: tup
     }
 
 
-@functools.partial(jax.jit, static_argnums=0)
-def _forward(graphdef: nnx.GraphDef, state: nnx.State, batch: dict[str, jax.Array]) -> dict[str, jax.Array]:
-    out = nnx.merge(graphdef, state)(batch)
-    return {k: out[k] for k in OUTPUT_KEYS}  # not the (B, D, H, W) volumes: nothing to transfer
-
-
 def predict(model: nnx.Module, sample: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
     """Run `model` (a TDCNet, in eval mode through a view) on one unbatched sample at its image size.
 
@@ -226,10 +219,8 @@ def predict(model: nnx.Module, sample: Mapping[str, np.ndarray]) -> dict[str, np
             raise ValueError(
                 f"the model was built for {cfg.num_source_views} source view(s), got {v} --source"
             )
-    view = nnx.view(model, deterministic=True, use_running_average=True, raise_if_not_found=False)
-    graphdef, state = nnx.split(view)
     batch = {k: np.asarray(v)[None] for k, v in sample.items()}
-    out = jax.device_get(_forward(graphdef, state, batch))
+    out = jax.device_get(forward_maps(model, batch))
     return {k: np.asarray(v[0], np.float32) for k, v in out.items()}
 
 

@@ -44,16 +44,41 @@ IMAGE_KINDS: tuple[str, ...] = (
 )
 
 
+# The per-pixel maps the forward pass hands back to the host (not the (B, D, H, W) probability volumes).
+MAP_KEYS: tuple[str, ...] = (*PRED_KEYS, "conf_multi", "conf_single")
+
+
 @functools.partial(jax.jit, static_argnums=0)
-def _eval_step(graphdef: nnx.GraphDef, state: nnx.State, batch: dict[str, jax.Array]):
-    """Forward pass + per-image metrics of every prediction. Returns (metrics, maps), all (B,) / (B,H,W)."""
-    model = nnx.merge(graphdef, state)
-    out = model(batch)
-    preds = {k: out[k] for k in PRED_KEYS}
-    preds["raw"] = batch["depth_raw"]
-    metrics = {name: per_image_metrics(p, batch["depth_gt"], batch["mask"]) for name, p in preds.items()}
-    maps = {k: out[k] for k in (*PRED_KEYS, "conf_multi")}
-    return metrics, maps
+def _forward_maps(
+    graphdef: nnx.GraphDef, state: nnx.State, batch: dict[str, jax.Array]
+) -> dict[str, jax.Array]:
+    out = nnx.merge(graphdef, state)(batch)
+    return {k: out[k] for k in MAP_KEYS}
+
+
+def _eval_split(model: nnx.Module) -> tuple[nnx.GraphDef, nnx.State]:
+    """GraphDef + state of `model` in eval mode, through a view: the caller's module is not modified."""
+    view = nnx.view(model, deterministic=True, use_running_average=True, raise_if_not_found=False)
+    return nnx.split(view)
+
+
+def forward_maps(model: nnx.Module, batch: Mapping[str, np.ndarray]) -> dict[str, jax.Array]:
+    """Jitted eval-mode forward pass: batch (leading B, numeric arrays only) -> MAP_KEYS maps (B, H, W).
+
+    One compiled program per (network structure, batch shapes), shared by `evaluate` and
+    `tdc_jax.predict`: the jit cache is keyed on the static GraphDef, so reloading a checkpoint of the
+    same network reuses it.
+    """
+    graphdef, state = _eval_split(model)
+    return _forward_maps(graphdef, state, dict(batch))
+
+
+@jax.jit
+def _batch_metrics(maps: dict[str, jax.Array], depth_raw: jax.Array, depth_gt: jax.Array, mask: jax.Array):
+    """Per-image metrics (B,) of every prediction and of the raw input depth."""
+    preds = {k: maps[k] for k in PRED_KEYS}
+    preds["raw"] = depth_raw
+    return {name: per_image_metrics(p, depth_gt, mask) for name, p in preds.items()}
 
 
 def _numeric(batch: Mapping[str, Any]) -> dict[str, np.ndarray]:
@@ -140,8 +165,7 @@ def evaluate(
     Returns {"depth", "depth_single", "depth_multi", "raw"} -> metrics.depth_metrics-style dicts
     (METRIC_KEYS means over non-empty images, num_images, num_empty).
     """
-    view = nnx.view(model, deterministic=True, use_running_average=True, raise_if_not_found=False)
-    graphdef, state = nnx.split(view)
+    graphdef, state = _eval_split(model)
     accs = {k: MetricAccumulator() for k in RESULT_KEYS}
     image_dir = Path(image_dir) if image_dir is not None else None
     sheet_rows: list[list[np.ndarray]] = []
@@ -157,8 +181,11 @@ def evaluate(
             n = arrays["depth_gt"].shape[0]
             if compiled_batch is None or n > compiled_batch:
                 compiled_batch = n
-            metrics, maps = _eval_step(graphdef, state, _pad_to(arrays, compiled_batch))
-            metrics = jax.device_get(metrics)
+            padded = _pad_to(arrays, compiled_batch)
+            maps = _forward_maps(graphdef, state, padded)
+            metrics = jax.device_get(
+                _batch_metrics(maps, padded["depth_raw"], padded["depth_gt"], padded["mask"])
+            )
             for name in RESULT_KEYS:
                 accs[name].update({k: np.asarray(v)[:n] for k, v in metrics[name].items()})
 
@@ -301,8 +328,9 @@ def eval_batches(source: Any, batch_size: int, max_batches: int | None = None) -
     return itertools.islice(iter(dataset), max_batches)
 
 
-def resolve_step(workdir: str | Path, step: int | None = None) -> int:
-    """The checkpoint step `tdc-jax evaluate` will load (latest for None); FileNotFoundError if absent."""
+def resolve_step(workdir: str | Path, step: int | None = None) -> tuple[int, Any]:
+    """(checkpoint step, its TrainConfig) of run `workdir` (latest step for None), without loading arrays;
+    FileNotFoundError naming what is missing."""
     from tdc_jax.train.checkpoint import CHECKPOINT_DIR, Checkpointer
 
     ckpt_dir = Path(workdir) / CHECKPOINT_DIR
@@ -310,7 +338,8 @@ def resolve_step(workdir: str | Path, step: int | None = None) -> int:
         raise FileNotFoundError(f"{workdir} is not a training run directory: {ckpt_dir} does not exist")
     checkpointer = Checkpointer(ckpt_dir, create=False, async_save=False)
     try:
-        return checkpointer.resolve_step(step)
+        step = checkpointer.resolve_step(step)
+        return step, checkpointer.read_config(step)
     finally:
         checkpointer.close()
 
@@ -344,9 +373,10 @@ def evaluate_run(
     workdir, step, config name, the data description, batch_size and "metrics" (`evaluate`'s result)."""
     from tdc_jax.train.checkpoint import load_for_inference
 
-    step = resolve_step(workdir, step)
-    model, config = load_for_inference(workdir, step)
+    step, config = resolve_step(workdir, step)
+    # The data is checked before the (slower) model load, so a wrong --data fails at once.
     source, data_info = make_eval_source(config, dataset, root, split, category, extrinsic_path)
+    model, _ = load_for_inference(workdir, step)
     batch_size = batch_size or config.eval_batch_size
     out_dir = Path(out_dir)
     results = evaluate(
@@ -373,11 +403,13 @@ def evaluate_run(
 
 __all__ = [
     "IMAGE_KINDS",
+    "MAP_KEYS",
     "PRED_KEYS",
     "RESULT_KEYS",
     "eval_batches",
     "evaluate",
     "evaluate_run",
+    "forward_maps",
     "format_metrics_table",
     "json_safe",
     "make_eval_source",
