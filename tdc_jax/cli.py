@@ -22,11 +22,75 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"tdc-jax {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     # subcommands are registered here as they land: _add_<name>(sub)
+    _add_train(sub)
     _add_render(sub)
     _add_check_data(sub)
     _add_evaluate(sub)
     _add_predict(sub)
     return parser
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train (or resume) a network in a run directory",
+        description="Train, or resume from the latest checkpoint in --workdir. With no --data the built-in "
+        "synthetic set is rendered once into the user cache and reused. A finished run is only reported "
+        "(raise --steps to continue it, or --overwrite to start afresh).",
+    )
+    p.add_argument("--workdir", required=True, help="run directory (checkpoints, metrics.jsonl, images)")
+    p.add_argument("--config", default="demo", help="name in experiments/ or a .py path (default: demo)")
+    p.add_argument("--data", help="dataset root directory (default: the built-in synthetic set)")
+    p.add_argument("--dataset", choices=("transcg", "clearpose", "synthetic"),
+                   help="layout of --data (default: transcg when --data is given)")
+    p.add_argument("--steps", type=int, help="number of optimizer steps (overrides the config)")
+    p.add_argument("--batch-size", type=int, help="global batch size (overrides the config)")
+    p.add_argument("--checkpoint-every", type=int, help="steps between checkpoints")
+    p.add_argument("--log-every", type=int, help="steps between metrics.jsonl records")
+    p.add_argument("--eval-every", type=int, help="steps between validations (0 = only at the end)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override, repeatable (e.g. --set model.num_planes=8 --set seed=1)")
+    p.add_argument("--overwrite", action="store_true", help="delete earlier run artefacts first")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar (e.g. for log files)")
+    p.add_argument("--coordinator", help="multi-host: coordinator host:port (or $TDC_COORDINATOR)")
+    p.add_argument("--num-processes", type=int, help="multi-host: process count (or $TDC_NUM_PROCESSES)")
+    p.add_argument("--process-id", type=int, help="multi-host: this process's index (or $TDC_PROCESS_ID)")
+    p.set_defaults(handler=_train)
+
+
+def _train(args: argparse.Namespace) -> int:
+    from tdc_jax.train import distributed
+
+    # Before anything touches a device: jax.distributed must come first.
+    distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    from tdc_jax.train.config import load_config
+    from tdc_jax.train.loop import NonFiniteLossError, train
+
+    flags = {
+        "steps": args.steps,
+        "batch_size": args.batch_size,
+        "checkpoint_every": args.checkpoint_every,
+        "log_every": args.log_every,
+        "eval_every": args.eval_every,
+    }
+    overrides = [f"{k}={v}" for k, v in flags.items() if v is not None]
+    if args.steps is not None:
+        overrides.append("epochs=None")  # an explicit step count wins over an epoch-based recipe
+    if args.data is not None:
+        overrides += [f"data.dataset={args.dataset or 'transcg'}", f"data.root={args.data}"]
+    elif args.dataset not in (None, "synthetic"):
+        print(f"error: --dataset {args.dataset} needs --data ROOT (the dataset directory)", file=sys.stderr)
+        return 2
+    try:
+        config = load_config(args.config, overrides + args.overrides)
+        summary = train(config, args.workdir, overwrite=args.overwrite, progress=not args.no_progress)
+    except NonFiniteLossError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1
+    except (ValueError, FileNotFoundError, FileExistsError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    return 130 if summary.get("interrupted") else 0
 
 
 def _parse_size(text: str) -> tuple[int, int]:

@@ -1,0 +1,31 @@
+"""The paper's TransCG recipe (its Table 5, part 3): 320x240, 45 planes, Adam 1e-4, batch 4, 20 epochs.
+
+Reference = D435 (camera 1), source = L515 (camera 2); losses and metrics on the transparent mask.
+Needs the TransCG dataset (not downloadable on the project machines) and an accelerator:
+
+    tdc-jax train --config transcg --data /path/to/transcg --workdir runs/transcg
+
+20 epochs over TransCG's training split (~34k D435 frames) are ~170k steps at batch 4. Expected test
+result (the paper): RMSE 0.010, REL 0.014, MAE 0.006, delta_1.05 94.64, delta_1.10 98.83,
+delta_1.25 99.97. Validation here runs on the test split every 10k steps (first 100 batches).
+"""
+
+from tdc_jax.model import ModelConfig
+from tdc_jax.train.config import DataConfig, TrainConfig
+
+
+def get_config() -> TrainConfig:
+    return TrainConfig(
+        name="transcg",
+        model=ModelConfig.preset("paper", image_size=(320, 240)),
+        data=DataConfig(dataset="transcg", root="/path/to/transcg", num_workers=4),
+        batch_size=4,
+        epochs=20,
+        learning_rate=1e-4,
+        log_every=100,
+        checkpoint_every=5000,
+        keep_checkpoints=3,
+        eval_every=10000,
+        eval_batches=100,
+        eval_batch_size=4,
+    )

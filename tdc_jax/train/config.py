@@ -1,0 +1,273 @@
+"""Training configuration: one typed, frozen dataclass tree, loaded from small Python files.
+
+A config file `experiments/<name>.py` defines `get_config() -> TrainConfig`; its docstring gives the command
+and the expected result (big_vision's convention). `load_config` finds it by name or path and applies
+`key=value` overrides (dotted for nested fields: `model.num_planes=8`, `data.root=/data/transcg`).
+The config is data: it goes into every checkpoint as JSON (`to_dict` / `from_dict`).
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import importlib.util
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from tdc_jax.losses import LossWeights
+from tdc_jax.model import ModelConfig
+
+DATASETS = ("synthetic", "transcg", "clearpose")
+LR_SCHEDULES = ("constant", "cosine")
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Where the samples come from. Image size and depth range are the model's (one source of truth).
+
+    Attributes:
+      dataset: "synthetic" (the built-in set, rendered once into the user cache with `tdc_jax.data.render`),
+        "transcg" or "clearpose" (then `root` is required).
+      root: dataset root directory; for "synthetic" an explicit root overrides the cache location.
+      train_split, val_split: split names (TransCG layout: "train" / "test"; the synthetic set has both).
+      clearpose_val_category: ClearPose test category for validation (None = all test scenes).
+      frame_gap: ClearPose source frame = reference frame + frame_gap (the paper: 40).
+      extrinsic_path: TransCG D435->L515 extrinsic when not at its standard place.
+      augment: photometric augmentation of training samples (tdc_jax.data.pipeline); flip_prob: with
+        augment, the probability of a geometry-consistent horizontal flip.
+      num_workers: grain worker processes (0 = in-process; tests use 0).
+      synthetic_scenes, synthetic_perspectives, synthetic_spp, synthetic_seed: render parameters of the
+        built-in set (their hash names its cache directory, so changing one renders a new set).
+    """
+
+    dataset: str = "synthetic"
+    root: str | None = None
+    train_split: str = "train"
+    val_split: str = "test"
+    clearpose_val_category: str | None = None
+    frame_gap: int = 40
+    extrinsic_path: str | None = None
+    augment: bool = False
+    flip_prob: float = 0.0
+    num_workers: int = 0
+    synthetic_scenes: int = 12
+    synthetic_perspectives: int = 6
+    synthetic_spp: int = 16
+    synthetic_seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.dataset not in DATASETS:
+            raise ValueError(f"data.dataset={self.dataset!r}: expected one of {DATASETS}")
+        if self.dataset != "synthetic" and not self.root:
+            raise ValueError(f"data.dataset={self.dataset!r} needs data.root (the dataset directory)")
+        if not 0.0 <= self.flip_prob <= 1.0:
+            raise ValueError(f"data.flip_prob={self.flip_prob}: must be in [0, 1]")
+        if self.num_workers < 0:
+            raise ValueError(f"data.num_workers={self.num_workers}: must be >= 0")
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run depends on (DESIGN.md §2 recipe: Adam, lr 1e-4, batch 4).
+
+    Attributes:
+      name: label of the recipe (printed and stored; not used for anything else).
+      model, loss, data: the network, the loss weights (paper: 1, 0.8, 0.5, 0.0005) and the data source.
+      batch_size: global batch (all processes and devices together); must divide by the device count.
+      steps: number of optimizer steps; epochs: when set, overrides `steps` with
+        ceil(epochs * len(train set) / batch_size) (the paper's recipes are stated in epochs).
+      learning_rate: peak Adam learning rate; lr_schedule: "constant" or "cosine" (decay to 0 at the end);
+        warmup_steps: linear warm-up from 0; grad_clip_norm: global-norm clipping (None = off).
+      seed: parameter init, data order and step RNG all derive from it.
+      log_every: steps between metrics.jsonl / TensorBoard records (each is the mean over those steps).
+      checkpoint_every: steps between checkpoints (one is always written at the end);
+        keep_checkpoints: how many recent checkpoints survive.
+      eval_every: steps between validations (0 = only at the end); eval_batches: validation batches per
+        validation (None = the whole split, 0 = no validation at all); eval_batch_size: validation batch;
+        eval_images: images written at the final validation.
+    """
+
+    name: str = "custom"
+    model: ModelConfig = dataclasses.field(default_factory=lambda: ModelConfig.preset("small"))
+    loss: LossWeights = dataclasses.field(default_factory=LossWeights)
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    batch_size: int = 4
+    steps: int = 1000
+    epochs: float | None = None
+    learning_rate: float = 1e-4
+    lr_schedule: str = "constant"
+    warmup_steps: int = 0
+    grad_clip_norm: float | None = None
+    seed: int = 0
+    log_every: int = 10
+    checkpoint_every: int = 500
+    keep_checkpoints: int = 3
+    eval_every: int = 0
+    eval_batches: int | None = None
+    eval_batch_size: int = 4
+    eval_images: int = 8
+
+    def __post_init__(self) -> None:
+        positive = (
+            "batch_size",
+            "steps",
+            "log_every",
+            "checkpoint_every",
+            "keep_checkpoints",
+            "eval_batch_size",
+        )
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name}={getattr(self, name)}: must be >= 1")
+        if self.epochs is not None and self.epochs <= 0:
+            raise ValueError(f"TrainConfig.epochs={self.epochs}: must be > 0 (or None to use steps)")
+        if self.learning_rate <= 0:
+            raise ValueError(f"TrainConfig.learning_rate={self.learning_rate}: must be > 0")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"TrainConfig.lr_schedule={self.lr_schedule!r}: expected one of {LR_SCHEDULES}")
+        if self.grad_clip_norm is not None and self.grad_clip_norm <= 0:
+            raise ValueError(f"TrainConfig.grad_clip_norm={self.grad_clip_norm}: must be > 0 or None")
+        for name in ("warmup_steps", "eval_every", "eval_images"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"TrainConfig.{name}={getattr(self, name)}: must be >= 0")
+        if self.eval_batches is not None and self.eval_batches < 0:
+            raise ValueError(f"TrainConfig.eval_batches={self.eval_batches}: must be >= 0 or None")
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able nested dict (tuples become lists)."""
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.name == "model":
+                value = value.to_dict()
+            elif dataclasses.is_dataclass(value):
+                value = dataclasses.asdict(value)
+            out[f.name] = value
+        return out
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
+        """Inverse of `to_dict`; unknown keys are an error (a config from a newer/older version)."""
+        d = dict(d)
+        _check_keys(cls, d, "TrainConfig")
+        if "model" in d:
+            d["model"] = ModelConfig.from_dict(d["model"])
+        if "loss" in d:
+            _check_keys(LossWeights, d["loss"], "TrainConfig.loss")
+            d["loss"] = LossWeights(**d["loss"])
+        if "data" in d:
+            _check_keys(DataConfig, d["data"], "TrainConfig.data")
+            d["data"] = DataConfig(**d["data"])
+        return cls(**d)
+
+
+def _check_keys(cls: type, d: dict[str, Any], what: str) -> None:
+    unknown = set(d) - {f.name for f in dataclasses.fields(cls)}
+    if unknown:
+        raise ValueError(f"{what}: unknown fields {sorted(unknown)}")
+
+
+def experiments_dirs() -> list[Path]:
+    """Where config names are looked up: ./experiments, then the repository's experiments/ folder."""
+    repo = Path(__file__).resolve().parents[2] / "experiments"
+    dirs = [Path.cwd() / "experiments", repo]
+    return list(dict.fromkeys(d.resolve() for d in dirs if d.is_dir()))
+
+
+def _config_file(name_or_path: str) -> Path:
+    path = Path(name_or_path).expanduser()
+    if path.suffix == ".py" or path.parent != Path("."):
+        if not path.is_file():
+            raise FileNotFoundError(f"config file {path} does not exist")
+        return path
+    for d in experiments_dirs():
+        candidate = d / f"{name_or_path}.py"
+        if candidate.is_file():
+            return candidate
+    known = sorted(
+        {p.stem for d in experiments_dirs() for p in d.glob("*.py") if not p.stem.startswith(("_", "bench"))}
+    )
+    raise FileNotFoundError(
+        f"no config named {name_or_path!r} in {[str(d) for d in experiments_dirs()]}; known configs: {known}"
+    )
+
+
+def _parse_value(text: str, current: Any, key: str) -> Any:
+    """A literal (number, tuple, True/None, quoted string) or else the raw string, coerced to the field's
+    current type so `steps=10` stays an int and `learning_rate=1` becomes a float."""
+    lowered = text.strip().lower()
+    if lowered in ("none", "null"):
+        return None
+    if lowered in ("true", "false"):
+        value: Any = lowered == "true"
+    else:
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = text
+    if isinstance(current, bool) and not isinstance(value, bool):
+        raise ValueError(f"override {key}={text!r}: expected true or false")
+    if isinstance(current, tuple) and isinstance(value, list | tuple):
+        return tuple(value)
+    if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    if isinstance(current, int | float) and not isinstance(current, bool) and isinstance(value, str):
+        raise ValueError(f"override {key}={text!r}: expected a number")
+    return value
+
+
+def apply_overrides(config: TrainConfig, overrides: Sequence[str]) -> TrainConfig:
+    """Apply `key=value` overrides (dotted keys reach nested dataclasses); unknown keys are an error."""
+    for item in overrides:
+        if "=" not in item:
+            raise ValueError(f"override {item!r}: expected key=value (e.g. model.num_planes=8)")
+        key, text = item.split("=", 1)
+        config = _set(config, key.strip().split("."), text, key.strip())
+    return config
+
+
+def _set(obj: Any, parts: list[str], text: str, key: str) -> Any:
+    names = {f.name for f in dataclasses.fields(obj)}
+    if parts[0] not in names:
+        raise ValueError(
+            f"override {key!r}: {type(obj).__name__} has no field {parts[0]!r}; fields: {sorted(names)}"
+        )
+    current = getattr(obj, parts[0])
+    if len(parts) == 1:
+        if dataclasses.is_dataclass(current):
+            raise ValueError(
+                f"override {key!r}: {parts[0]} is a group; set one of its fields ({key}.<field>=...)"
+            )
+        value = _parse_value(text, current, key)
+    else:
+        if not dataclasses.is_dataclass(current):
+            raise ValueError(f"override {key!r}: {parts[0]} is not a group of fields")
+        value = _set(current, parts[1:], text, key)
+    return dataclasses.replace(obj, **{parts[0]: value})
+
+
+def load_config(name_or_path: str, overrides: Sequence[str] = ()) -> TrainConfig:
+    """Load `experiments/<name>.py` (or a path to any .py file) and apply `key=value` overrides.
+
+    Raises FileNotFoundError for a missing file/name, ValueError for a file without `get_config()`
+    returning a TrainConfig or for a bad override.
+    """
+    path = _config_file(name_or_path)
+    spec = importlib.util.spec_from_file_location(f"tdc_jax_config_{path.stem}", path)
+    if spec is None or spec.loader is None:
+        raise ValueError(f"config file {path}: cannot be imported as a Python module")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    get_config = getattr(module, "get_config", None)
+    if not callable(get_config):
+        raise ValueError(f"config file {path}: defines no get_config() function")
+    config = get_config()
+    if not isinstance(config, TrainConfig):
+        raise ValueError(
+            f"config file {path}: get_config() returned {type(config).__name__}, not TrainConfig"
+        )
+    return apply_overrides(config, overrides)
