@@ -40,7 +40,7 @@ from tdc_jax.data.transcg import DEPTH_SCALE, EXTRINSIC_NAME, INTRINSICS_NAMES
 
 PathLike = str | os.PathLike
 
-RENDER_VERSION = 2  # bump when the scene generator changes: a resumed render must not mix versions
+RENDER_VERSION = 3  # bump when the scene generator changes: a resumed render must not mix versions
 VIEW_FILES = ("rgb{c}.png", "depth{c}.png", "depth{c}-gt.png", "depth{c}-gt-mask.png", "depth{c}-gt-sn.png")
 # TransCG's published calibration at 1280x720 (DESIGN.md section 4), the template of our rig.
 _D435 = (927.17, 651.32, 349.62)
@@ -149,11 +149,11 @@ def _profile(kind: str, radius: float, height: float, rng: np.random.Generator) 
     if kind == "cup":
         t, rb = rng.uniform(0.003, 0.006), r * rng.uniform(0.7, 1.0)
         return np.array([[0, 0], [rb, 0], [r, h], [r - t, h], [rb - t, t], [0, t]], float)
-    if kind == "bottle":
-        neck = r * rng.uniform(0.3, 0.45)
-        return np.array(
-            [[0, 0], [r, 0], [r, 0.55 * h], [r * 0.8, 0.68 * h], [neck, 0.8 * h], [neck, h], [0, h]], float
-        )
+    if kind == "bottle":  # hollow, open at the neck: up the outside, over the lip, down the inside
+        neck, t = r * rng.uniform(0.3, 0.45), rng.uniform(0.002, 0.004)
+        outer = [[r, 0.55 * h], [r * 0.8, 0.68 * h], [neck, 0.8 * h], [neck, h]]
+        inner = [[x - t, z] for x, z in outer[::-1]]
+        return np.array([[0, 0], [r, 0], *outer, *inner, [r - t, t], [0, t]], float)
     raise ValueError(f"no lathe profile for object kind {kind!r}")
 
 
