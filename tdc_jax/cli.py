@@ -153,6 +153,7 @@ def _add_check_data(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("root", help="dataset root directory")
     p.add_argument("--format", choices=("transcg", "clearpose"), default="transcg", help="dataset layout")
+    p.add_argument("--threads", type=int, help="parallel readers (default: one per CPU core)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(handler=_check_data)
 
@@ -160,7 +161,7 @@ def _add_check_data(sub: argparse._SubParsersAction) -> None:
 def _check_data(args: argparse.Namespace) -> int:
     from tdc_jax.data.check import check_dataset
 
-    report = check_dataset(args.root, args.format, progress=not args.no_progress)
+    report = check_dataset(args.root, args.format, progress=not args.no_progress, threads=args.threads)
     for line in report.problems + report.notes:
         print(line)
     print(report.summary())

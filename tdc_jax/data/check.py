@@ -25,9 +25,7 @@ class Report:
     root: Path
     format: str
     problems: list[str] = field(default_factory=list)
-    notes: list[str] = field(
-        default_factory=list
-    )  # findings that are not errors (printed before the summary)
+    notes: list[str] = field(default_factory=list)  # findings that are not errors
     files_checked: int = 0
     units_checked: int = 0  # perspectives (TransCG) or frames (ClearPose)
 
@@ -62,9 +60,27 @@ def _read_view(report: Report, files: dict[str, Path], readers: dict[str, Callab
         _attempt(report, io.check_same_size, shapes)
 
 
-def check_transcg(root: PathLike, progress: bool = True) -> Report:
-    """Scan a TransCG-layout dataset (real or rendered): metadata, calibration, every perspective's PNGs."""
+def _scan(
+    report: Report, units: list, check_unit: Callable[[Any], Report], progress: bool, unit: str, threads: int
+) -> None:
+    """Run check_unit over units on a thread pool (PNG decoding releases the GIL), merging the per-unit
+    reports in order so the problem list reads the same however many threads ran."""
+    from concurrent.futures import ThreadPoolExecutor
+
     from tqdm.auto import tqdm
+
+    with ThreadPoolExecutor(max_workers=max(1, threads)) as pool:
+        results = pool.map(check_unit, units)
+        for r in tqdm(
+            results, total=len(units), desc="check-data", unit=unit, disable=not progress, dynamic_ncols=True
+        ):
+            report.problems += r.problems
+            report.files_checked += r.files_checked
+            report.units_checked += r.units_checked
+
+
+def check_transcg(root: PathLike, progress: bool = True, threads: int | None = None) -> Report:
+    """Scan a TransCG-layout dataset (real or rendered): metadata, calibration, every perspective's PNGs."""
 
     from tdc_jax.data import transcg
 
@@ -105,14 +121,18 @@ def check_transcg(root: PathLike, progress: bool = True) -> Report:
             work += [(int(sid), p) for p in persps]
 
     readers = {"rgb": io.read_rgb, "depth": io.read_depth16, "gt": io.read_depth16, "mask": io.read_mask}
-    for sid, p in tqdm(work, desc="check-data", unit="persp", disable=not progress, dynamic_ncols=True):
-        persp_dir = root / f"scene{sid}" / str(p)
-        report.units_checked += 1
+
+    def check_perspective(unit: tuple[int, int]) -> Report:
+        r = Report(root, "transcg", units_checked=1)
+        persp_dir = root / f"scene{unit[0]}" / str(unit[1])
         if not persp_dir.is_dir():
-            report.problems.append(f"perspective folder not found: {persp_dir}")
-            continue
+            r.problems.append(f"perspective folder not found: {persp_dir}")
+            return r
         for cam in transcg.CAMERAS:
-            _read_view(report, transcg.view_files(persp_dir, cam), readers)
+            _read_view(r, transcg.view_files(persp_dir, cam), readers)
+        return r
+
+    _scan(report, work, check_perspective, progress, "persp", threads or os.cpu_count() or 1)
     if T is not None and len(Ks) == 2 and all(K is not None for K in Ks.values()) and work:
         _check_extrinsic(report, root, work, Ks, T)
     return report
@@ -147,10 +167,8 @@ def _check_extrinsic(report: Report, root: Path, work: list[tuple[int, int]], Ks
         )
 
 
-def check_clearpose(root: PathLike, progress: bool = True) -> Report:
+def check_clearpose(root: PathLike, progress: bool = True, threads: int | None = None) -> Report:
     """Scan every setK/sceneM of a ClearPose root: metadata.mat and each frame's four PNGs."""
-    from tqdm.auto import tqdm
-
     from tdc_jax.data.clearpose import FRAME_SUFFIXES, pose_convention_residuals, read_scene_metadata
 
     root = Path(root)
@@ -179,16 +197,21 @@ def check_clearpose(root: PathLike, progress: bool = True) -> Report:
                 f"{r['world_to_camera']:.3f} m read as world-to-camera): relative poses would be inverted"
             )
     readers = {"rgb": io.read_rgb, "depth": io.read_depth16, "gt": io.read_depth16, "label": io.read_gray}
-    for d, f in tqdm(work, desc="check-data", unit="frame", disable=not progress, dynamic_ncols=True):
-        report.units_checked += 1
-        _read_view(report, {k: d / (f + sfx) for k, sfx in FRAME_SUFFIXES.items()}, readers)
+
+    def check_frame(unit: tuple[Path, str]) -> Report:
+        r = Report(root, "clearpose", units_checked=1)
+        d, f = unit
+        _read_view(r, {k: d / (f + sfx) for k, sfx in FRAME_SUFFIXES.items()}, readers)
+        return r
+
+    _scan(report, work, check_frame, progress, "frame", threads or os.cpu_count() or 1)
     return report
 
 
-def check_dataset(root: PathLike, format: str, progress: bool = True) -> Report:
-    """Scan a dataset of `format` "transcg" or "clearpose"; see Report."""
+def check_dataset(root: PathLike, format: str, progress: bool = True, threads: int | None = None) -> Report:
+    """Scan a dataset of `format` "transcg" or "clearpose" with `threads` readers (default: one per CPU)."""
     if format == "transcg":
-        return check_transcg(root, progress)
+        return check_transcg(root, progress, threads)
     if format == "clearpose":
-        return check_clearpose(root, progress)
+        return check_clearpose(root, progress, threads)
     raise ValueError(f"format must be 'transcg' or 'clearpose', got {format!r}")
