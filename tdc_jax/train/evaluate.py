@@ -152,16 +152,18 @@ def evaluate(
     image_dir: str | Path | None = None,
     max_images: int = 8,
     progress: bool = True,
+    total_batches: int | None = None,
 ) -> dict[str, dict[str, float | int]]:
     """Score `model` on `batches` and optionally write PNGs of the first `max_images` images.
 
-    model: a TDCNet (any nnx.Module whose call on a batch returns depth, depth_single, depth_multi,
-        conf_multi of shape (B, H, W)); it is evaluated in eval mode through a view, the caller's
-        module is not modified.
+    model: a TDCNet (any nnx.Module whose call on a batch returns MAP_KEYS: depth, depth_single,
+        depth_multi, conf_multi, conf_single of shape (B, H, W)); it runs in eval mode through a view,
+        the caller's module is not modified.
     batches: dicts of numpy arrays with a leading batch axis (tdc_jax.data.pipeline.ARRAY_KEYS) and
         optionally "sample_id" (B,) str, used in the image file names.
     image_dir: where to write `NNN_<sample_id>_<kind>.png` (kinds: IMAGE_KINDS) and `contact_sheet.png`
         (one row per image); None writes nothing.
+    total_batches: length of `batches` for the progress bar when it has no len() (e.g. a grain iterator).
     Returns {"depth", "depth_single", "depth_multi", "raw"} -> metrics.depth_metrics-style dicts
     (METRIC_KEYS means over non-empty images, num_images, num_empty).
     """
@@ -173,8 +175,44 @@ def evaluate(
     written = 0
     compiled_batch: int | None = None
 
-    total = len(batches) if hasattr(batches, "__len__") else None  # type: ignore[arg-type]
+    total = total_batches
+    if total is None and hasattr(batches, "__len__"):
+        total = len(batches)  # type: ignore[arg-type]
     bar = tqdm(total=total, desc="evaluate", unit="batch", disable=not progress, dynamic_ncols=True)
+
+    def consume(
+        batch: Mapping[str, Any], arrays: dict[str, np.ndarray], n: int, maps: Any, metrics: Any
+    ) -> None:
+        """Host side of one batch: accumulate its metrics, write its first images."""
+        nonlocal written
+        metrics = jax.device_get(metrics)
+        for name in RESULT_KEYS:
+            accs[name].update({k: np.asarray(v)[:n] for k, v in metrics[name].items()})
+        if image_dir is not None and written < max_images:
+            k = min(n, max_images - written)
+            maps_np = {key: np.asarray(v)[:k] for key, v in jax.device_get(maps).items()}
+            ids = batch.get("sample_id")
+            d_min, d_max = _depth_range(model, arrays["depth_gt"])
+            for i in range(k):
+                sid = str(np.asarray(ids)[i]) if ids is not None else f"image{written}"
+                sample = {key: arrays[key][i] for key in _REQUIRED_KEYS}
+                imgs = render_sample_images(sample, {key: v[i] for key, v in maps_np.items()}, d_min, d_max)
+                stem = f"{written:03d}_{_safe_name(sid)}"
+                for kind, img in imgs.items():
+                    vis.write_png_atomic(image_dir / f"{stem}_{kind}.png", img)
+                sheet_rows.append([imgs[kind] for kind in IMAGE_KINDS])
+                sheet_labels.append(
+                    [f"{sid[:24]} {kind}" if j == 0 else kind for j, kind in enumerate(IMAGE_KINDS)]
+                )
+                written += 1
+        bar.update(1)
+        rmse = accs["depth"].result()["rmse"]
+        if not math.isnan(rmse):
+            bar.set_postfix(rmse=f"{rmse:.4f}", images=accs["depth"].num_images)
+
+    # Batch i is fetched only after batch i+1 is dispatched, so the device never waits for the host's
+    # metric bookkeeping, PNG writing or data loading.
+    pending: tuple | None = None
     try:
         for batch in batches:
             arrays = _numeric(batch)
@@ -183,36 +221,12 @@ def evaluate(
                 compiled_batch = n
             padded = _pad_to(arrays, compiled_batch)
             maps = _forward_maps(graphdef, state, padded)
-            metrics = jax.device_get(
-                _batch_metrics(maps, padded["depth_raw"], padded["depth_gt"], padded["mask"])
-            )
-            for name in RESULT_KEYS:
-                accs[name].update({k: np.asarray(v)[:n] for k, v in metrics[name].items()})
-
-            if image_dir is not None and written < max_images:
-                k = min(n, max_images - written)
-                maps_np = {key: np.asarray(v)[:k] for key, v in jax.device_get(maps).items()}
-                ids = batch.get("sample_id")
-                d_min, d_max = _depth_range(model, arrays["depth_gt"])
-                for i in range(k):
-                    sid = str(np.asarray(ids)[i]) if ids is not None else f"image{written}"
-                    sample = {key: arrays[key][i] for key in _REQUIRED_KEYS}
-                    imgs = render_sample_images(
-                        sample, {key: v[i] for key, v in maps_np.items()}, d_min, d_max
-                    )
-                    stem = f"{written:03d}_{_safe_name(sid)}"
-                    for kind, img in imgs.items():
-                        vis.write_png_atomic(image_dir / f"{stem}_{kind}.png", img)
-                    sheet_rows.append([imgs[kind] for kind in IMAGE_KINDS])
-                    sheet_labels.append(
-                        [f"{sid[:24]} {kind}" if j == 0 else kind for j, kind in enumerate(IMAGE_KINDS)]
-                    )
-                    written += 1
-
-            bar.update(1)
-            rmse = accs["depth"].result()["rmse"]
-            if not math.isnan(rmse):
-                bar.set_postfix(rmse=f"{rmse:.4f}", images=accs["depth"].num_images)
+            metrics = _batch_metrics(maps, padded["depth_raw"], padded["depth_gt"], padded["mask"])
+            if pending is not None:
+                consume(*pending)
+            pending = (batch, arrays, n, maps, metrics)
+        if pending is not None:
+            consume(*pending)
     finally:
         bar.close()
 
@@ -379,9 +393,11 @@ def evaluate_run(
     model, _ = load_for_inference(workdir, step)
     batch_size = batch_size or config.eval_batch_size
     out_dir = Path(out_dir)
+    num_batches = -(-len(source) // batch_size)
     results = evaluate(
         model,
         eval_batches(source, batch_size, max_batches),
+        total_batches=min(num_batches, max_batches) if max_batches else num_batches,
         image_dir=out_dir / "images" if max_images else None,
         max_images=max_images,
         progress=progress,
