@@ -209,16 +209,12 @@ def predict(model: nnx.Module, sample: Mapping[str, np.ndarray]) -> dict[str, np
 
     Returns float32 numpy (H, W) maps: depth, depth_single, depth_multi (metres), conf_multi, conf_single.
     """
+    # Any number of source views works (the cost volume is a variance over views); the image size must
+    # be the trained one (the SPP pooling windows and receptive fields were learnt at that scale).
     cfg = getattr(model, "config", None)
     h, w = sample["depth_raw"].shape
-    if cfg is not None:
-        if (w, h) != tuple(cfg.image_size):
-            raise ValueError(f"sample is {w}x{h} but the model expects image_size {tuple(cfg.image_size)}")
-        v = sample["rgb_src"].shape[0]
-        if v != cfg.num_source_views:
-            raise ValueError(
-                f"the model was built for {cfg.num_source_views} source view(s), got {v} --source"
-            )
+    if cfg is not None and (w, h) != tuple(cfg.image_size):
+        raise ValueError(f"sample is {w}x{h} but the model expects image_size {tuple(cfg.image_size)}")
     batch = {k: np.asarray(v)[None] for k, v in sample.items()}
     out = jax.device_get(forward_maps(model, batch))
     return {k: np.asarray(v[0], np.float32) for k, v in out.items()}
