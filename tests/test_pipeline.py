@@ -9,7 +9,7 @@ import pickle
 import numpy as np
 import pytest
 
-from tdc_jax.data.pipeline import ARRAY_KEYS, PhotometricAugment, flip_sample, make_dataset
+from tdc_jax.data.pipeline import ARRAY_KEYS, Augment, flip_sample, make_dataset
 
 H, W = 6, 8
 
@@ -91,13 +91,15 @@ def test_evaluation_order_and_remainder():
     assert list(np.concatenate([b["sample_id"] for b in batches])) == [f"s{i}" for i in range(7)]
 
 
-def test_photometric_augment_changes_rgb_only():
+def test_augment_photometric_changes_rgb_only():
     s = ToySource()[0]
-    out = PhotometricAugment().random_map(s, np.random.default_rng(0))
+    out = Augment().random_map(s, np.random.default_rng(0))
     assert not np.array_equal(out["rgb_ref"], s["rgb_ref"]) and out["rgb_ref"].dtype == np.float32
     assert out["rgb_ref"].min() >= 0 and out["rgb_ref"].max() <= 1
     for k in ("depth_raw", "depth_gt", "mask", "K_ref", "K_src", "T_src_ref"):
         assert np.array_equal(out[k], s[k])
+    flipped = Augment(photometric=False, flip_prob=1.0).random_map(s, np.random.default_rng(0))
+    assert np.array_equal(flipped["rgb_ref"], s["rgb_ref"][:, ::-1])  # flip alone: colours untouched
 
 
 def test_flip_keeps_correspondences():

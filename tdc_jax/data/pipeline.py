@@ -1,6 +1,6 @@
 """The grain input pipeline: source -> process shard -> seeded shuffle -> epochs -> augmentation -> batches.
 
-    ds = make_dataset(TransCG(root), batch_size=4, seed=0, augment=True)
+    ds = make_dataset(TransCG(root), batch_size=4, seed=0, augment=True, flip_prob=0.5)
     it = iter(ds)            # grain DatasetIterator: it.get_state() / it.set_state(state), and
     batch = next(it)         # grain.checkpoint.CheckpointSave(it) / CheckpointRestore(it) under Orbax
     jax_batch = {k: batch[k] for k in ARRAY_KEYS}
@@ -31,8 +31,9 @@ def process_shard(shard_by_process: bool) -> tuple[int, int]:
     return int(opts.shard_index), int(opts.shard_count)
 
 
-class PhotometricAugment(grain.transforms.RandomMap):
-    """Random photometric jitter of every view's RGB, and an optional consistent horizontal flip.
+class Augment(grain.transforms.RandomMap):
+    """Random photometric jitter of every view's RGB (if `photometric`) and a consistent horizontal flip
+    (with probability `flip_prob`).
 
     Photometric (each view independently, as two cameras differ): brightness x U(0.75, 1.25), contrast
     x U(0.75, 1.25) about the image mean, saturation x U(0.7, 1.3), additive Gaussian noise sigma U(0, 0.02);
@@ -43,7 +44,10 @@ class PhotometricAugment(grain.transforms.RandomMap):
     plane-sweep correspondences stay exact.
     """
 
-    def __init__(self, flip_prob: float = 0.0):
+    def __init__(self, photometric: bool = True, flip_prob: float = 0.0):
+        if not 0.0 <= flip_prob <= 1.0:
+            raise ValueError(f"flip_prob must be in [0, 1], got {flip_prob}")
+        self.photometric = bool(photometric)
         self.flip_prob = float(flip_prob)
 
     @staticmethod
@@ -58,8 +62,9 @@ class PhotometricAugment(grain.transforms.RandomMap):
 
     def random_map(self, element: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
         out = dict(element)
-        out["rgb_ref"] = self._jitter(element["rgb_ref"], rng)
-        out["rgb_src"] = np.stack([self._jitter(v, rng) for v in element["rgb_src"]])
+        if self.photometric:
+            out["rgb_ref"] = self._jitter(element["rgb_ref"], rng)
+            out["rgb_src"] = np.stack([self._jitter(v, rng) for v in element["rgb_src"]])
         if self.flip_prob > 0 and rng.random() < self.flip_prob:
             out = flip_sample(out)
         return out
@@ -107,7 +112,8 @@ def make_dataset(
         batch_size: samples per batch on this process.
         seed: shuffle order (reshuffled every epoch) and augmentation draws.
         shuffle: False for evaluation (source order).
-        augment: photometric jitter of the RGB (PhotometricAugment); `flip_prob` > 0 adds geometric flips.
+        augment: photometric jitter of the RGB (see Augment).
+        flip_prob: probability of a left-right flip with intrinsics and poses transformed to match.
         num_epochs: passes over the data; None = repeat forever (training).
         drop_remainder: drop a last partial batch (keep it for evaluation).
         shard_by_process: each JAX process reads a disjoint equal-size slice (grain ShardByJaxProcess).
@@ -126,8 +132,8 @@ def make_dataset(
         ds = ds.shuffle(seed=seed)
     if num_epochs != 1:
         ds = ds.repeat(num_epochs)
-    if augment:
-        ds = ds.random_map(PhotometricAugment(flip_prob), seed=seed + 1)
+    if augment or flip_prob > 0:
+        ds = ds.random_map(Augment(augment, flip_prob), seed=seed + 1)
     threads = read_threads or min(4, os.cpu_count() or 1)
     # A small prefetch buffer: grain's default of 500 samples would hold gigabytes of 640x480 views.
     it = ds.to_iter_dataset(
