@@ -23,7 +23,13 @@ from tdc_jax.data.render import look_at
 W, H = 640, 480
 K = np.array([[601.5, 0, 319.7], [0, 601.9, 241.3], [0, 0, 1.0]])
 POINT = np.array([0.03, -0.02, 0.05, 1.0])  # the marked world point
-EYES = {0: [0.55, -0.1, 0.5], 1: [0.5, 0.0, 0.55], 40: [0.2, 0.5, 0.45], 41: [0.25, 0.45, 0.5]}
+EYES = {
+    0: [0.55, -0.1, 0.5],
+    1: [0.5, 0.0, 0.55],
+    40: [0.2, 0.5, 0.45],
+    41: [0.25, 0.45, 0.5],
+    80: [-0.3, 0.4, 0.5],
+}
 
 
 def _frame(root: Path, frame: int) -> dict:
@@ -83,10 +89,11 @@ def _find_mark(rgb: np.ndarray) -> tuple[int, int]:
 def test_pairs_and_absent_scenes_warn(cp_root):
     with pytest.warns(UserWarning, match=r"set1/scene2.*set7/scene5"):
         ds = ClearPose(cp_root, "train")
-    assert len(ds) == 2  # frames 0->40 and 1->41; 40 and 41 have no frame 40 later
-    assert [ds[i]["sample_id"] for i in range(2)] == [
+    assert len(ds) == 3  # 0->40, 1->41, 40->80; 41 and 80 have no frame 40 later
+    assert [ds[i]["sample_id"] for i in range(3)] == [
         "set1/scene1/000000+000040",
         "set1/scene1/000001+000041",
+        "set1/scene1/000040+000080",
     ]
 
 
@@ -102,21 +109,40 @@ def test_values_units_mask(cp_root):
     np.testing.assert_allclose(s["K_ref"], K, rtol=1e-6)
 
 
+def _check_directions(s: dict) -> None:
+    """The reference mark, back-projected and moved by T_src_ref, lands on every source view's mark."""
+    u, v = _find_mark(s["rgb_ref"])
+    z = s["depth_gt"][v, u]
+    X = z * np.linalg.inv(s["K_ref"]) @ np.array([u, v, 1.0])
+    for k in range(len(s["rgb_src"])):
+        errs = []
+        for T in (s["T_src_ref"][k], np.linalg.inv(s["T_src_ref"][k])):  # ours, and the opposite convention
+            Xs = T[:3, :3] @ X + T[:3, 3]
+            proj = (s["K_src"][k] @ Xs)[:2] / Xs[2]
+            errs.append(np.linalg.norm(proj - np.array(_find_mark(s["rgb_src"][k]))))
+        assert errs[0] < 1.5, errs  # rounding of the two marks and of the depth (1 mm)
+        assert errs[1] > 20, errs  # the test can tell the directions apart
+
+
 def test_pose_direction_geometric(cp_root):
     with pytest.warns(UserWarning):
         ds = ClearPose(cp_root, "train")
     for i in range(len(ds)):
-        s = ds[i]
-        u, v = _find_mark(s["rgb_ref"])
-        z = s["depth_gt"][v, u]
-        X = z * np.linalg.inv(s["K_ref"]) @ np.array([u, v, 1.0])
-        errs = []
-        for T in (s["T_src_ref"][0], np.linalg.inv(s["T_src_ref"][0])):  # ours, and the opposite convention
-            Xs = T[:3, :3] @ X + T[:3, 3]
-            proj = (s["K_src"][0] @ Xs)[:2] / Xs[2]
-            errs.append(np.linalg.norm(proj - np.array(_find_mark(s["rgb_src"][0]))))
-        assert errs[0] < 1.5, errs  # rounding of the two marks and of the depth (1 mm)
-        assert errs[1] > 20, errs  # the test can tell the directions apart
+        _check_directions(ds[i])
+
+
+def test_several_source_views(cp_root):
+    with pytest.warns(UserWarning):
+        ds = ClearPose(cp_root, "train", num_source_views=2)
+    assert len(ds) == 1  # only frame 0 has both 40 and 80
+    s = ds[0]
+    assert s["sample_id"] == "set1/scene1/000000+000040+000080"
+    assert (
+        s["rgb_src"].shape == (2, H, W, 3)
+        and s["K_src"].shape == (2, 3, 3)
+        and s["T_src_ref"].shape == (2, 4, 4)
+    )
+    _check_directions(s)
 
 
 def test_pose_convention_matches_object_poses(cp_root):
@@ -149,7 +175,7 @@ def test_splits_and_categories(cp_root):
     )
     assert split_scenes("set1_train") == [(1, [1, 2, 3, 4])]
     with pytest.warns(UserWarning):
-        assert len(ClearPose(cp_root, "test", category="translucent_cover")) == 2
+        assert len(ClearPose(cp_root, "test", category="translucent_cover")) == 3
     with pytest.warns(UserWarning):
         assert len(ClearPose(cp_root, "set1_train", frame_gap=1)) == 2  # 0->1, 40->41
     with pytest.raises(ValueError, match="category must be one of"):
@@ -192,7 +218,7 @@ def test_check_data_clearpose(fresh_root):
     cv2.imwrite(str(fresh_root / "set8" / "scene4" / "000040-depth.png"), np.zeros((H, W), np.uint8))
     (fresh_root / "set1" / "scene1" / "000041-label.png").unlink()
     report = check_dataset(fresh_root, "clearpose", progress=False)
-    assert len(report.problems) == 2 and report.units_checked == 8
+    assert len(report.problems) == 2 and report.units_checked == 10
     assert any("000040-depth.png" in p and "16-bit" in p for p in report.problems)
 
 

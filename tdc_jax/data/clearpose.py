@@ -151,9 +151,11 @@ class ClearPose:
         frame_gap: the source is frame i + frame_gap (the paper: 40).
         image_size: output (W, H); ClearPose is 640x480.
         depth_range: (d_min, d_max) metres; outside becomes 0.
+        num_source_views: V source frames i + k * frame_gap, k = 1..V (the paper: 1); a reference frame
+            is used only when all V exist.
 
     Scenes of the split absent on disk are skipped with one warning naming them.
-    Sample ids: "setK/sceneM/NNNNNN+NNNNNN" (reference + source frame).
+    Sample ids: "setK/sceneM/NNNNNN+NNNNNN" (reference + source frames).
     """
 
     def __init__(
@@ -164,13 +166,17 @@ class ClearPose:
         frame_gap: int = 40,
         image_size: tuple[int, int] = (640, 480),
         depth_range: tuple[float, float] = (0.3, 1.5),
+        num_source_views: int = 1,
     ):
         self.root = Path(root)
         if not self.root.is_dir():
             raise FileNotFoundError(f"ClearPose root directory not found: {self.root}")
         if int(frame_gap) != frame_gap or frame_gap < 1:
             raise ValueError(f"frame_gap must be a positive integer, got {frame_gap!r}")
+        if int(num_source_views) != num_source_views or num_source_views < 1:
+            raise ValueError(f"num_source_views must be a positive integer, got {num_source_views!r}")
         self.split, self.category, self.frame_gap = split, category, int(frame_gap)
+        self.num_source_views = int(num_source_views)
         self.image_size = io.validate_image_size(image_size)
         self.d_min, self.d_max = io.validate_depth_range(depth_range)
 
@@ -200,24 +206,28 @@ class ClearPose:
                 stacklevel=2,
             )
         self.meta: dict[Path, dict[str, dict[str, Any]]] = {}
-        self._items: list[tuple[Path, str, str]] = []
+        self._items: list[tuple[Path, str, list[str]]] = []
         for d in scene_dirs:
             frames = read_scene_metadata(d / "metadata.mat")
             self.meta[d] = frames
             names = set(os.listdir(d))
             ids = sorted(frames, key=int)
             for f in ids:
-                g = f"{int(f) + self.frame_gap:0{len(f)}d}"
-                if g not in frames:
+                srcs = [
+                    f"{int(f) + k * self.frame_gap:0{len(f)}d}" for k in range(1, self.num_source_views + 1)
+                ]
+                if any(g not in frames for g in srcs):
                     continue
-                need = [f + FRAME_SUFFIXES[k] for k in FRAME_SUFFIXES] + [g + FRAME_SUFFIXES["rgb"]]
+                need = [f + FRAME_SUFFIXES[k] for k in FRAME_SUFFIXES] + [
+                    g + FRAME_SUFFIXES["rgb"] for g in srcs
+                ]
                 missing = [n for n in need if n not in names]
                 if missing:
                     raise FileNotFoundError(
                         f"ClearPose frame files listed in {d / 'metadata.mat'} are missing: "
                         + ", ".join(str(d / n) for n in missing)
                     )
-                self._items.append((d, f, g))
+                self._items.append((d, f, srcs))
 
     def __len__(self) -> int:
         return len(self._items)
@@ -225,8 +235,8 @@ class ClearPose:
     def __getitem__(self, index: int) -> dict[str, Any]:
         if not -len(self) <= index < len(self):
             raise IndexError(f"ClearPose index {index} out of range for {len(self)} samples")
-        d, f, g = self._items[index]
-        mf, mg = self.meta[d][f], self.meta[d][g]
+        d, f, srcs = self._items[index]
+        mf = self.meta[d][f]
         paths = {k: d / (f + sfx) for k, sfx in FRAME_SUFFIXES.items()}
         rgb8 = io.read_rgb(paths["rgb"])
         raw = io.read_depth16(paths["depth"])
@@ -235,8 +245,6 @@ class ClearPose:
         h, w = io.check_same_size(
             {paths[k]: a.shape for k, a in zip(paths, (rgb8, raw, gt, label), strict=True)}
         )
-        src_path = d / (g + FRAME_SUFFIXES["rgb"])
-        src8 = io.read_rgb(src_path)
         size = self.image_size
 
         def depth(a: np.ndarray, factor: float) -> np.ndarray:
@@ -247,22 +255,27 @@ class ClearPose:
         depth_raw, depth_gt = depth(raw, mf["factor_depth"]), depth(gt, mf["factor_depth"])
         mask = (io.resize_nearest(label, size) > 0) & (depth_gt > 0)
         K_ref = io.scale_intrinsics(mf["K"], size[0] / w, size[1] / h)
-        K_src = io.scale_intrinsics(mg["K"], size[0] / src8.shape[1], size[1] / src8.shape[0])
-        T_src_ref = np.linalg.inv(mg["C"]) @ mf["C"]
 
         def rgb(a: np.ndarray) -> np.ndarray:
             return io.resize_area(a, size).astype(np.float32) * (1.0 / 255.0)
 
+        rgb_src, K_src, T_src_ref = [], [], []
+        for g in srcs:
+            mg, src8 = self.meta[d][g], io.read_rgb(d / (g + FRAME_SUFFIXES["rgb"]))
+            rgb_src.append(rgb(src8))
+            K_src.append(io.scale_intrinsics(mg["K"], size[0] / src8.shape[1], size[1] / src8.shape[0]))
+            T_src_ref.append(np.linalg.inv(mg["C"]) @ mf["C"])  # X_src = inv(C_src) @ C_ref @ X_ref
+
         return {
             "rgb_ref": rgb(rgb8),
-            "rgb_src": rgb(src8)[None],
+            "rgb_src": np.stack(rgb_src),
             "depth_raw": depth_raw,
             "depth_gt": depth_gt,
             "mask": mask,
             "K_ref": K_ref.astype(np.float32),
-            "K_src": K_src[None].astype(np.float32),
-            "T_src_ref": T_src_ref[None].astype(np.float32),
-            "sample_id": f"{d.parent.name}/{d.name}/{f}+{g}",
+            "K_src": np.stack(K_src).astype(np.float32),
+            "T_src_ref": np.stack(T_src_ref).astype(np.float32),
+            "sample_id": f"{d.parent.name}/{d.name}/{f}+" + "+".join(srcs),
         }
 
     def __repr__(self) -> str:
