@@ -302,6 +302,7 @@ def make_eval_source(
             frame_gap=d.frame_gap,
             image_size=m.image_size,
             depth_range=depth_range,
+            num_source_views=m.num_source_views,
         )
     else:
         from tdc_jax.data.transcg import TransCG
