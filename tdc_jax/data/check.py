@@ -110,9 +110,8 @@ def check_transcg(root: PathLike, progress: bool = True, threads: int | None = N
                 continue
             if smeta.get("split", split) != split:
                 report.problems.append(
-                    f"{scene_dir / 'metadata.json'}: split '{smeta.get('split')}' but the root metadata "
-                    "lists "
-                    f"the scene under '{split}'"
+                    f"{scene_dir / 'metadata.json'}: split '{smeta.get('split')}' but the root "
+                    f"metadata lists the scene under '{split}'"
                 )
             persps = sorted(
                 {int(p) for p in smeta.get("D435_valid_perspective_list", [])}
