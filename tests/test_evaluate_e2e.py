@@ -46,7 +46,7 @@ def run_dir(tmp_path_factory):
         os.environ["TDC_JAX_CACHE_DIR"] = old
 
 
-def test_evaluate_cli_on_the_runs_own_test_split(run_dir, capsys):
+def test_evaluate_cli_on_the_runs_own_test_split(run_dir, tmp_path, capsys):
     from tdc_jax.data.transcg import TransCG
     from tdc_jax.train.config import load_config
     from tdc_jax.train.inputs import synthetic_root
@@ -84,6 +84,14 @@ def test_evaluate_cli_on_the_runs_own_test_split(run_dir, capsys):
     assert main(args) == 2
     assert "--overwrite" in capsys.readouterr().err
     assert main([*args, "--overwrite"]) == 0
+
+    # The same files named explicitly as a TransCG-layout --data root give the same scores.
+    explicit = tmp_path / "explicit"
+    root = str(synthetic_root(config))
+    args = ["evaluate", "--workdir", str(run_dir), "--data", root, "--no-progress", "--batch-size", "1"]
+    assert main([*args, "--max-images", "0", "--out", str(explicit)]) == 0
+    again = json.loads((explicit / "metrics.json").read_text())
+    assert again["dataset"] == "transcg" and again["metrics"] == report["metrics"]
 
 
 def test_evaluate_cli_errors(run_dir, tmp_path, capsys):
