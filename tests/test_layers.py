@@ -1,0 +1,98 @@
+"""The fast 3D conv equals XLA's native one (forward and gradient); resampling helpers are exact."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from tdc_jax.model.layers import (
+    Conv3D,
+    avg_pool_factor,
+    conv3d,
+    pixel_shuffle,
+    resolve_conv3d_impl,
+    same_padding,
+    upsample_bilinear,
+)
+
+
+@pytest.mark.parametrize(
+    "x_shape, k_shape, strides",
+    [
+        ((2, 6, 8, 10, 3), (3, 3, 3, 3, 4), 1),  # stride 1
+        ((2, 6, 8, 10, 3), (3, 3, 3, 3, 4), 2),  # stride 2, even sizes
+        ((1, 7, 5, 9, 2), (3, 1, 5, 2, 3), (2, 1, 2)),  # odd sizes, mixed strides, non-cubic kernel
+    ],
+)
+def test_folded_conv3d_equals_native_forward_and_gradient(x_shape, k_shape, strides):
+    kx, kw, kr = jax.random.split(jax.random.key(0), 3)
+    x = jax.random.normal(kx, x_shape)
+    w = jax.random.normal(kw, k_shape)
+
+    def run(impl):
+        y = conv3d(x, w, strides, impl)
+        r = jax.random.normal(kr, y.shape)  # a random cotangent exercises every output
+        gx, gw = jax.grad(lambda x_, w_: jnp.sum(conv3d(x_, w_, strides, impl) * r), argnums=(0, 1))(x, w)
+        return y, gx, gw
+
+    native = jax.jit(lambda: run("native"))()
+    folded = jax.jit(lambda: run("folded"))()
+    expect_shape = (
+        x_shape[0],
+        *[
+            same_padding(n, k, s)[0]
+            for n, k, s in zip(
+                x_shape[1:4],
+                k_shape[:3],
+                (strides,) * 3 if isinstance(strides, int) else strides,
+                strict=True,
+            )
+        ],
+        k_shape[-1],
+    )
+    assert native[0].shape == expect_shape
+    for a, b in zip(native, folded, strict=True):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-4, atol=1e-4)
+
+
+def test_conv3d_impl_resolution_and_module_dtype():
+    assert resolve_conv3d_impl("auto") == ("folded" if jax.default_backend() == "cpu" else "native")
+    with pytest.raises(ValueError, match="impl"):
+        resolve_conv3d_impl("fft")
+    layer = Conv3D(2, 3, 3, strides=2, dtype=jnp.bfloat16, use_bias=True, rngs=nnx.Rngs(0))
+    y = layer(jnp.ones((1, 5, 6, 7, 2)))
+    assert y.shape == (1, 3, 3, 4, 3) and y.dtype == jnp.bfloat16
+    assert layer.kernel[...].dtype == jnp.float32  # parameters stay float32
+
+
+def test_pixel_shuffle_places_channels_as_subpixels():
+    # 2D: channel c of pixel (i, j) goes to (2i + c // 2, 2j + c % 2).
+    x = jnp.arange(2 * 3 * 4, dtype=jnp.float32).reshape(1, 2, 3, 4)
+    y = pixel_shuffle(x, 2)
+    assert y.shape == (1, 4, 6, 1)
+    np.testing.assert_array_equal(y[0, 2:4, 2:4, 0].ravel(), x[0, 1, 1])
+    # 3D: (B, D, H, W, 8C) -> (B, 2D, 2H, 2W, C), each input voxel fills one 2x2x2 cube.
+    v = jnp.arange(8, dtype=jnp.float32).reshape(1, 1, 1, 1, 8)
+    np.testing.assert_array_equal(pixel_shuffle(v, 2).ravel(), np.arange(8))
+
+
+def test_upsample_bilinear_matches_image_resize_and_preserves_sums():
+    x = jax.random.uniform(jax.random.key(1), (2, 5, 6, 3))
+    ref = jax.image.resize(x, (2, 10, 12, 3), "bilinear")
+    np.testing.assert_allclose(upsample_bilinear(x, 2), ref, atol=1e-6)
+    # Probability volumes (B, D, h, w) stay normalised over D after 4x spatial upsampling.
+    p = jax.nn.softmax(jax.random.normal(jax.random.key(2), (1, 7, 3, 4)), axis=1)
+    up = upsample_bilinear(p, 4, axes=(2, 3))
+    assert up.shape == (1, 7, 12, 16)
+    np.testing.assert_allclose(up.sum(axis=1), 1.0, atol=1e-6)
+    with pytest.raises(ValueError, match="power of two"):
+        upsample_bilinear(x, 3)
+
+
+def test_avg_pool_factor():
+    x = jnp.arange(16.0).reshape(1, 4, 4, 1)
+    np.testing.assert_array_equal(avg_pool_factor(x, 2)[0, :, :, 0], [[2.5, 4.5], [10.5, 12.5]])
+    with pytest.raises(ValueError, match="divisible"):
+        avg_pool_factor(jnp.ones((1, 5, 4, 1)), 2)

@@ -1,0 +1,67 @@
+"""The paper's loss: masked L1 terms with the right weights, normal term, empty masks give 0 (not NaN)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tdc_jax.losses import LossWeights, depth_completion_loss, masked_mean
+
+B, H, W = 2, 6, 8
+K = np.array([[8.0, 0, 3.5], [0, 8.0, 2.5], [0, 0, 1]], np.float32)
+
+
+def _batch(gt, mask):
+    return {"depth_gt": gt, "mask": mask, "K_ref": np.tile(K, (B, 1, 1))}
+
+
+def _outputs(depth, multi, single):
+    return {"depth": depth, "depth_multi": multi, "depth_single": single}
+
+
+def test_terms_are_masked_l1_and_weighted():
+    gt = np.full((B, H, W), 1.0, np.float32)
+    gt[0, 0, 0] = 0.0  # invalid ground truth inside the mask is left out
+    mask = np.zeros((B, H, W), bool)
+    mask[:, 1:4, 2:6] = True
+    mask[0, 0, 0] = True
+    far = np.full((B, H, W), 5.0, np.float32)  # outside the mask errors must not count
+    depth = np.where(mask, 1.1, far).astype(np.float32)
+    multi = np.where(mask, 0.8, far).astype(np.float32)
+    single = gt.copy()  # identical planes: the normal term is 0 too
+    total, terms = depth_completion_loss(_outputs(depth, multi, single), _batch(gt, mask), LossWeights())
+    np.testing.assert_allclose(terms["restored"], 0.1, rtol=1e-5)
+    np.testing.assert_allclose(terms["multi"], 0.2, rtol=1e-5)
+    np.testing.assert_allclose(terms["single"], 0.0, atol=1e-7)
+    np.testing.assert_allclose(terms["normal"], 0.0, atol=1e-7)
+    np.testing.assert_allclose(total, 0.1 + 0.8 * 0.2, rtol=1e-5)
+    w = LossWeights(restored=0.0, multi=1.0, single=0.0, normal=0.0)
+    np.testing.assert_allclose(
+        depth_completion_loss(_outputs(depth, multi, single), _batch(gt, mask), w)[0], 0.2
+    )
+
+
+def test_normal_term_sees_a_tilted_single_view_depth():
+    gt = np.ones((B, H, W), np.float32)
+    mask = np.ones((B, H, W), bool)
+    tilted = (1.0 + 0.2 * np.arange(W, dtype=np.float32))[None, None].repeat(H, 1).repeat(B, 0)
+    _, terms = depth_completion_loss(_outputs(gt, gt, tilted), _batch(gt, mask), LossWeights())
+    assert terms["normal"] > 0.1
+    # Its weight is applied: single-only weights give 0.5 * L1(single) + 0.0005 * L_normal.
+    total, _ = depth_completion_loss(
+        _outputs(gt, gt, tilted), _batch(gt, mask), LossWeights(restored=0, multi=0, single=0.5)
+    )
+    np.testing.assert_allclose(total, 0.5 * terms["single"] + 0.0005 * terms["normal"], rtol=1e-5)
+
+
+def test_empty_mask_gives_zero_loss_and_finite_gradients():
+    gt = np.ones((B, H, W), np.float32)
+    mask = np.zeros((B, H, W), bool)
+    pred = jnp.full((B, H, W), 0.7)
+
+    def f(p):
+        return depth_completion_loss(_outputs(p, p, p), _batch(gt, mask), LossWeights())[0]
+
+    loss, grad = jax.value_and_grad(f)(pred)
+    assert float(loss) == 0.0
+    assert np.isfinite(np.asarray(grad)).all() and not np.any(np.asarray(grad))
+    assert float(masked_mean(jnp.ones(3), jnp.zeros(3, bool))) == 0.0
