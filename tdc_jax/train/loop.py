@@ -328,7 +328,8 @@ def train(
     step_fn = jit_train_step(
         make_train_step(graphdef, tx, schedule, config.loss), repl, distributed.batch_sharding(mesh)
     )
-    rng = jax.device_put(jax.random.key(config.seed), repl)
+    # Made by a jitted function so that it is a global array even when the mesh spans several processes.
+    rng = jax.jit(lambda: jax.random.key(config.seed), out_shardings=repl)()
 
     from tqdm import tqdm
 

@@ -11,6 +11,7 @@ random initialisers of the network as one program, while op-by-op they take seco
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 
 import jax
@@ -39,23 +40,36 @@ class TrainState:
 
 def learning_rate_schedule(config: TrainConfig, total_steps: int) -> optax.Schedule:
     """Linear warm-up to `learning_rate`, then constant or cosine decay to 0 at `total_steps`."""
-    peak = config.learning_rate
-    warmup = min(config.warmup_steps, max(total_steps - 1, 0))
-    if config.lr_schedule == "cosine":
-        return optax.warmup_cosine_decay_schedule(0.0, peak, warmup, max(total_steps, warmup + 1), 0.0)
-    if warmup == 0:
-        return optax.constant_schedule(peak)
-    return optax.join_schedules(
-        [optax.linear_schedule(0.0, peak, warmup), optax.constant_schedule(peak)], [warmup]
-    )
+    return make_optimizer(config, total_steps)[1]
 
 
 def make_optimizer(
     config: TrainConfig, total_steps: int
 ) -> tuple[optax.GradientTransformation, optax.Schedule]:
-    """Adam (the paper's optimizer) with the config's schedule and optional global-norm clipping."""
-    schedule = learning_rate_schedule(config, total_steps)
-    parts = [optax.clip_by_global_norm(config.grad_clip_norm)] if config.grad_clip_norm else []
+    """Adam (the paper's optimizer) with the config's schedule and optional global-norm clipping.
+
+    Equal hyper-parameters give the very same objects, so a step built from them is traced only once
+    per process (a second `train()` in a notebook or test reuses the compiled step).
+    """
+    warmup = min(config.warmup_steps, max(total_steps - 1, 0))
+    # A constant schedule does not depend on the run length: leave it out of the cache key.
+    length = total_steps if (config.lr_schedule == "cosine" or warmup) else 0
+    return _optimizer(config.learning_rate, config.lr_schedule, warmup, config.grad_clip_norm, length)
+
+
+@functools.lru_cache(maxsize=16)
+def _optimizer(
+    peak: float, kind: str, warmup: int, clip: float | None, total_steps: int
+) -> tuple[optax.GradientTransformation, optax.Schedule]:
+    if kind == "cosine":
+        schedule = optax.warmup_cosine_decay_schedule(0.0, peak, warmup, max(total_steps, warmup + 1), 0.0)
+    elif warmup == 0:
+        schedule = optax.constant_schedule(peak)
+    else:
+        schedule = optax.join_schedules(
+            [optax.linear_schedule(0.0, peak, warmup), optax.constant_schedule(peak)], [warmup]
+        )
+    parts = [optax.clip_by_global_norm(clip)] if clip else []
     return optax.chain(*parts, optax.adam(schedule)), schedule
 
 
@@ -65,6 +79,7 @@ def _build(model_config: ModelConfig, seed: jax.Array | int) -> TDCNet:
     return model
 
 
+@functools.lru_cache(maxsize=16)
 def train_graphdef(model_config: ModelConfig) -> nnx.GraphDef:
     """The static structure of the network in train mode (no arrays are allocated)."""
     graphdef, _, _ = nnx.split(nnx.eval_shape(lambda: _build(model_config, 0)), nnx.Param, ...)

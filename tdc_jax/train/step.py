@@ -7,6 +7,7 @@ result (the loss is a mean over the global batch).
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Mapping
 
 import jax
@@ -30,6 +31,7 @@ def _reseed_streams(model: nnx.Module, key: jax.Array) -> None:
         nnx.reseed(model, **{tag: jax.random.fold_in(key, i) for i, tag in enumerate(tags)})
 
 
+@functools.lru_cache(maxsize=16)
 def make_train_step(
     graphdef: nnx.GraphDef,
     tx: optax.GradientTransformation,
@@ -37,6 +39,8 @@ def make_train_step(
     weights: LossWeights,
 ) -> StepFn:
     """The pure step for the network described by `graphdef` (train mode) and optimizer `tx`.
+
+    Cached: equal arguments give the same function, hence one trace per process (see `jit_train_step`).
 
     batch: dict of (B, ...) arrays with the sample keys the model and loss read.
     metrics: scalars "loss", "restored", "multi", "single", "normal", "grad_norm", "lr" (of this step).
@@ -60,7 +64,7 @@ def make_train_step(
         metrics = {
             "loss": loss,
             **{k: jnp.asarray(v, jnp.float32) for k, v in terms.items()},
-            "grad_norm": optax.global_norm(grads),
+            "grad_norm": optax.tree.norm(grads),
             "lr": jnp.asarray(schedule(state.step), jnp.float32),
         }
         new_state = state.replace(step=state.step + 1, params=params, rest=rest, opt_state=opt_state)
@@ -69,6 +73,7 @@ def make_train_step(
     return train_step
 
 
+@functools.lru_cache(maxsize=16)
 def jit_train_step(
     step_fn: StepFn, state_sharding: jax.sharding.Sharding, batch_sharding: jax.sharding.Sharding
 ) -> StepFn:

@@ -1,0 +1,405 @@
+"""Training end to end on experiments/smoke.py: resume exactness, kills, NaN stop, data parallelism.
+
+One uninterrupted reference run (in this process) is what the interrupted runs are compared with. Runs
+that must be killed, or need other device counts / several processes, are subprocesses: they share the
+compiled programs through the persistent compilation cache that tests/conftest.py exports.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+# 12 steps, checkpoints at 4, 8, 12: a kill after the first checkpoint leaves steps to redo.
+SMOKE = ["steps=12", "checkpoint_every=4", "keep_checkpoints=3"]
+# Extra compiles (other device counts) need no optimized code: this roughly halves their compile time.
+FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory) -> Path:
+    """A private tdc-jax user cache (synthetic renders) for this module and its subprocesses."""
+    path = tmp_path_factory.mktemp("tdc-cache")
+    old = os.environ.get("TDC_JAX_CACHE_DIR")
+    os.environ["TDC_JAX_CACHE_DIR"] = str(path)
+    yield path
+    if old is None:
+        os.environ.pop("TDC_JAX_CACHE_DIR")
+    else:
+        os.environ["TDC_JAX_CACHE_DIR"] = old
+
+
+@pytest.fixture(scope="module")
+def reference(cache_dir, tmp_path_factory) -> tuple[Path, dict]:
+    """An uninterrupted smoke run: (workdir, summary)."""
+    from tdc_jax.train.config import load_config
+    from tdc_jax.train.loop import train
+
+    workdir = tmp_path_factory.mktemp("reference")
+    summary = train(load_config("smoke", SMOKE), workdir, progress=False)
+    return workdir, summary
+
+
+def _losses(workdir: Path) -> dict[int, float]:
+    records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    return {r["step"]: r["loss"] for r in records if "loss" in r}
+
+
+def _cli(workdir: Path, *extra: str) -> list[str]:
+    sets = [a for s in SMOKE for a in ("--set", s)]
+    return [
+        sys.executable,
+        "-m",
+        "tdc_jax",
+        "train",
+        "--config",
+        "smoke",
+        "--workdir",
+        str(workdir),
+        "--no-progress",
+        *sets,
+        *extra,
+    ]
+
+
+def test_run_directory_holds_logs_curve_images_and_metrics(reference):
+    workdir, summary = reference
+    records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    train_recs = [r for r in records if "loss" in r]
+    assert [r["step"] for r in train_recs] == list(range(1, 13))
+    for r in train_recs:
+        assert {"loss", "restored", "multi", "single", "normal", "grad_norm", "lr", "steps_per_sec"} <= set(r)
+        assert np.isfinite(r["loss"])
+    val = [r for r in records if "val/depth/rmse" in r]
+    assert val and val[-1]["step"] == 12
+    for out in ("depth", "depth_single", "depth_multi", "raw"):
+        assert set(summary["val"][out]) >= {"rmse", "rel", "mae", "delta_1.05", "delta_1.10", "delta_1.25"}
+    assert (workdir / "loss_curve.png").stat().st_size > 1000
+    assert (workdir / "images" / "step_12" / "contact_sheet.png").is_file()
+    assert json.loads((workdir / "summary.json").read_text())["params_sha256"] == summary["params_sha256"]
+    from tdc_jax.train.checkpoint import Checkpointer
+
+    assert Checkpointer(workdir / "checkpoints", create=False).all_steps() == [4, 8, 12]
+
+
+def test_load_for_inference_gives_the_trained_network(reference):
+    import hashlib
+
+    import jax
+    from flax import nnx
+
+    from tdc_jax.train.checkpoint import load_for_inference
+    from tdc_jax.train.config import load_config
+
+    workdir, summary = reference
+    model, config = load_for_inference(workdir)
+    assert config == load_config("smoke", SMOKE) and model.config == config.model
+    digest = hashlib.sha256()
+    for leaf in jax.tree.leaves(nnx.state(model, nnx.Param)):
+        digest.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    assert digest.hexdigest() == summary["params_sha256"]
+    with pytest.raises(FileNotFoundError, match="no checkpoint for step 5"):
+        load_for_inference(workdir, step=5)
+    with pytest.raises(FileNotFoundError, match="not a training run directory"):
+        load_for_inference(workdir / "images")
+
+
+def test_workdir_rules(reference, tmp_path, capsys):
+    from tdc_jax.cli import main
+    from tdc_jax.train.config import load_config
+    from tdc_jax.train.loop import train
+
+    workdir, summary = reference
+    again = train(load_config("smoke", SMOKE), workdir, progress=False)  # finished: only reported
+    assert again["params_sha256"] == summary["params_sha256"]
+    assert "already holds a finished run" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="different model config.*num_planes: checkpoint 8 vs requested 4"):
+        train(load_config("smoke", [*SMOKE, "steps=16", "model.num_planes=4"]), workdir, progress=False)
+    foreign = tmp_path / "notes"
+    foreign.mkdir()
+    (foreign / "thesis.tex").write_text("keep me")
+    assert main(["train", "--config", "smoke", "--workdir", str(foreign)]) == 2
+    assert "not a tdc-jax run directory" in capsys.readouterr().err
+    assert (foreign / "thesis.tex").read_text() == "keep me"
+
+
+# The child kills itself (SIGKILL) after its first checkpoint (4), at the moment Orbax has started writing
+# checkpoint 8 (its temporary directory exists) and before that write is complete.
+_KILL_MID_SAVE = """
+import os, signal, sys, threading, time
+from pathlib import Path
+ckpts = Path(sys.argv[1]) / "checkpoints"
+def watch():
+    while True:
+        names = os.listdir(ckpts) if ckpts.is_dir() else []
+        if "4" in names and any(n.startswith("8.") and "tmp" in n for n in names):
+            os.kill(os.getpid(), signal.SIGKILL)
+        time.sleep(0.0005)
+threading.Thread(target=watch, daemon=True).start()
+from tdc_jax.cli import main
+main(sys.argv[2:])
+"""
+
+
+@pytest.fixture(scope="module")
+def killed_run(reference, tmp_path_factory) -> Path:
+    """A smoke run SIGKILLed mid-save of its second checkpoint (so after its first)."""
+    workdir = tmp_path_factory.mktemp("killed") / "run"
+    proc = subprocess.run(
+        [sys.executable, "-c", _KILL_MID_SAVE, str(workdir), *_cli(workdir)[3:]],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == -signal.SIGKILL, proc.stdout + proc.stderr
+    return workdir
+
+
+def test_kill_mid_save_leaves_previous_checkpoint_usable(reference, killed_run):
+    import jax
+
+    from tdc_jax.train import distributed
+    from tdc_jax.train.checkpoint import Checkpointer
+    from tdc_jax.train.config import load_config
+    from tdc_jax.train.state import abstract_train_state, make_optimizer
+
+    names = sorted(os.listdir(killed_run / "checkpoints"))
+    assert any(n.startswith("8.") and "tmp" in n for n in names), f"not killed mid-save: {names}"
+    assert Checkpointer(killed_run / "checkpoints", create=False).latest_step() == 4
+    assert max(_losses(killed_run)) >= 8, "the killed run logged past its last usable checkpoint"
+    config = load_config("smoke", SMOKE)
+    tx, _ = make_optimizer(config, config.steps)
+    target = abstract_train_state(config, tx, distributed.replicated(distributed.make_mesh()))
+    restored = [
+        Checkpointer(d / "checkpoints", create=False).restore(4, target) for d in (killed_run, reference[0])
+    ]
+    for a, b in zip(*(jax.tree.leaves(r) for r in restored), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_resume_after_sigkill_repeats_the_same_losses(reference, killed_run, capsys):
+    from tdc_jax.cli import main
+
+    ref_dir, ref_summary = reference
+    assert main(_cli(killed_run)[3:]) == 0  # the same command again
+    assert "resuming" in capsys.readouterr().out
+    resumed = _losses(killed_run)
+    assert sorted(resumed) == list(range(1, 13)), "metrics.jsonl must be cut back to the checkpoint on resume"
+    np.testing.assert_allclose(
+        [resumed[s] for s in range(1, 13)], [_losses(ref_dir)[s] for s in range(1, 13)], rtol=1e-6
+    )
+    assert (
+        json.loads((killed_run / "summary.json").read_text())["params_sha256"] == ref_summary["params_sha256"]
+    )
+    assert not any("tmp" in n for n in os.listdir(killed_run / "checkpoints")), (
+        "leftover temporary checkpoint"
+    )
+
+
+class _InterruptAfter:
+    """A source that sends this process SIGINT (Ctrl-C) on its n-th read, returning the samples unchanged."""
+
+    def __init__(self, source, n: int):
+        self.source, self.n, self.reads = source, n, 0
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __getitem__(self, index: int) -> dict:
+        self.reads += 1
+        if self.reads == self.n:
+            os.kill(os.getpid(), signal.SIGINT)
+        return self.source[index]
+
+
+def test_ctrl_c_saves_a_checkpoint_and_resumes_exactly(reference, tmp_path):
+    from tdc_jax.train import inputs
+    from tdc_jax.train.checkpoint import Checkpointer
+    from tdc_jax.train.config import load_config
+    from tdc_jax.train.loop import train
+
+    ref_dir, ref_summary = reference
+    config = load_config("smoke", SMOKE)
+    train_source, val_source = inputs.make_sources(config)
+    # The 10th sample read is for step 3 (or a little earlier with prefetching): well before step 12.
+    stopped = train(
+        config,
+        tmp_path,
+        train_source=_InterruptAfter(train_source, 10),
+        val_source=val_source,
+        progress=False,
+    )
+    assert stopped["interrupted"] and 1 <= stopped["step"] < 12
+    assert Checkpointer(tmp_path / "checkpoints", create=False).latest_step() == stopped["step"]
+    summary = train(config, tmp_path, progress=False)
+    assert summary["params_sha256"] == ref_summary["params_sha256"]
+    np.testing.assert_allclose(list(_losses(tmp_path).values()), list(_losses(ref_dir).values()), rtol=1e-6)
+
+
+class _NaNInputs:
+    """A source whose samples carry NaN colour and raw depth (the data checks bypassed)."""
+
+    def __init__(self, source):
+        self.source = source
+
+    def __len__(self) -> int:
+        return len(self.source)
+
+    def __getitem__(self, index: int) -> dict:
+        sample = dict(self.source[index])
+        sample["rgb_ref"] = np.full_like(sample["rgb_ref"], np.nan)
+        sample["depth_raw"] = np.full_like(sample["depth_raw"], np.nan)
+        return sample
+
+
+def test_nan_loss_stops_the_run_naming_the_step(cache_dir, tmp_path):
+    from tdc_jax.train import inputs
+    from tdc_jax.train.checkpoint import Checkpointer
+    from tdc_jax.train.config import load_config
+    from tdc_jax.train.loop import NonFiniteLossError, train
+
+    good = load_config("smoke", ["steps=2", "checkpoint_every=2"])
+    train(good, tmp_path, progress=False)
+    train_source, val_source = inputs.make_sources(good)
+    with pytest.raises(NonFiniteLossError, match=r"at step 3 \(.*loss=nan.*last good checkpoint is step 2"):
+        train(
+            good.replace(steps=4),
+            tmp_path,
+            train_source=_NaNInputs(train_source),
+            val_source=val_source,
+            progress=False,
+        )
+    assert Checkpointer(tmp_path / "checkpoints", create=False).all_steps() == [2]
+
+
+_DATA_PARALLEL = """
+import json
+import jax, numpy as np, optax
+from jax.sharding import Mesh
+from tdc_jax.train import distributed, state as S, step as St
+from tdc_jax.train.config import load_config
+assert jax.device_count() == 4, jax.devices()
+cfg = load_config("smoke")
+W, H = cfg.model.image_size
+B = 4
+rs = np.random.default_rng(0)
+K = np.array([[30.0, 0, W / 2 - 0.5], [0, 30.0, H / 2 - 0.5], [0, 0, 1]], np.float32)
+T = np.eye(4, dtype=np.float32)
+T[0, 3] = -0.1
+gt = rs.uniform(0.5, 1.2, (B, H, W)).astype(np.float32)
+mask = rs.random((B, H, W)) < 0.4
+batch = dict(rgb_ref=rs.random((B, H, W, 3), np.float32), rgb_src=rs.random((B, 1, H, W, 3), np.float32),
+             depth_raw=np.where(mask, 0, gt).astype(np.float32), depth_gt=gt, mask=mask,
+             K_ref=np.tile(K, (B, 1, 1)), K_src=np.tile(K, (B, 1, 1, 1)), T_src_ref=np.tile(T, (B, 1, 1, 1)))
+out = {}
+for name, devices in (("four", jax.devices()), ("one", jax.devices()[:1])):
+    mesh = Mesh(np.asarray(devices), ("data",))
+    tx, schedule = S.make_optimizer(cfg, cfg.steps)
+    repl = distributed.replicated(mesh)
+    state = S.create_train_state(cfg, tx, repl)
+    fn = St.jit_train_step(St.make_train_step(S.train_graphdef(cfg.model), tx, schedule, cfg.loss), repl,
+                           distributed.batch_sharding(mesh))
+    gbatch = distributed.to_global(batch, mesh)
+    assert len(gbatch["rgb_ref"].sharding.device_set) == len(devices)
+    state, metrics = fn(state, gbatch, jax.device_put(jax.random.key(0), repl))
+    out[name] = (jax.device_get(state), float(metrics["loss"]))
+four, one = out["four"][0], out["one"][0]
+def maxdiff(a, b):
+    pairs = zip(jax.tree.leaves(a), jax.tree.leaves(b))
+    return max(float(np.max(np.abs(np.float64(x) - np.float64(y)))) for x, y in pairs)
+def adam(state):
+    is_adam = lambda x: isinstance(x, optax.ScaleByAdamState)
+    return next(s for s in jax.tree.leaves(state.opt_state, is_leaf=is_adam) if is_adam(s))
+# Adam's first update is lr * g / (|g| + eps): where |g| is at rounding-noise level its sign is noise, so
+# parameters are compared where the gradient (10 x Adam's first moment) is clearly non-zero.
+grads = jax.tree.map(lambda m: 10 * np.asarray(m), adam(one).mu)
+param_diff = max(
+    float(np.max(np.where(np.abs(g) > 1e-5, np.abs(np.float64(a) - np.float64(b)), 0.0)))
+    for a, b, g in zip(jax.tree.leaves(four.params), jax.tree.leaves(one.params), jax.tree.leaves(grads))
+)
+print(json.dumps({
+    "loss": [out["four"][1], out["one"][1]],
+    "grad_diff": maxdiff(adam(four).mu, adam(one).mu) * 10,
+    "grad_scale": max(float(np.max(np.abs(g))) for g in jax.tree.leaves(grads)),
+    "batch_stats_diff": maxdiff(four.rest, one.rest),
+    "param_diff": param_diff,
+    "n": len(jax.tree.leaves(four.params)),
+}))
+"""
+
+
+def test_data_parallel_step_equals_single_device():
+    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count=4 {FAST_COMPILE}"}
+    proc = subprocess.run(
+        [sys.executable, "-c", _DATA_PARALLEL], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    result = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert result["n"] > 10
+    np.testing.assert_allclose(result["loss"][0], result["loss"][1], rtol=1e-5)
+    # Gradients (all-reduced over 4 devices vs computed on one), BatchNorm statistics, parameters.
+    assert result["grad_diff"] < 1e-5 * result["grad_scale"], result
+    assert result["batch_stats_diff"] < 1e-5, result
+    assert result["param_diff"] < 1e-6, result
+
+
+_PROCESS = """
+import json, sys
+from tdc_jax.train import distributed
+distributed.initialize(sys.argv[1], 2, int(sys.argv[2]))
+import jax
+from tdc_jax.train.config import load_config
+from tdc_jax.train.loop import train
+assert jax.process_count() == 2 and jax.device_count() == 2
+summary = train(load_config("smoke", ["steps=3", "checkpoint_every=3", "eval_batches=0", "batch_size=2"]),
+                sys.argv[3], progress=False)
+print("RESULT " + json.dumps({"process": jax.process_index(), "sha": summary["params_sha256"]}))
+"""
+
+
+def test_two_processes_train_together_and_agree(cache_dir, tmp_path):
+    from tdc_jax.train.config import load_config
+    from tdc_jax.train.inputs import synthetic_root
+
+    synthetic_root(load_config("smoke"))  # render here once, so neither process waits on the other for it
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**os.environ, "XLA_FLAGS": FAST_COMPILE}
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", _PROCESS, f"127.0.0.1:{port}", str(i), str(tmp_path)],
+            cwd=ROOT,
+            env=env,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for i in range(2)
+    ]
+    outs = []
+    for p in procs:
+        try:
+            outs.append(p.communicate(timeout=600)[0])
+        finally:
+            p.kill()
+    for p, out in zip(procs, outs, strict=True):
+        assert p.returncode == 0, out[-4000:]
+    results = [
+        json.loads(line[7:]) for out in outs for line in out.splitlines() if line.startswith("RESULT ")
+    ]
+    assert sorted(r["process"] for r in results) == [0, 1]
+    assert results[0]["sha"] == results[1]["sha"]
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [1, 2, 3] and all(np.isfinite(r["loss"]) for r in records)
+    assert (tmp_path / "checkpoints" / "3").is_dir()

@@ -1,0 +1,100 @@
+"""TrainConfig, load_config and overrides: fast, nothing is compiled."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from tdc_jax.train.config import DataConfig, TrainConfig, apply_overrides, experiments_dirs, load_config
+
+EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
+CONFIG_FILES = sorted(p for p in EXPERIMENTS.glob("*.py") if not p.stem.startswith(("bench", "_")))
+
+
+@pytest.mark.parametrize("path", CONFIG_FILES, ids=lambda p: p.stem)
+def test_every_experiment_config_loads_and_round_trips_json(path: Path):
+    config = load_config(path.stem)
+    assert isinstance(config, TrainConfig)
+    assert config == load_config(str(path))
+    assert TrainConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
+    assert path.read_text().lstrip().startswith('"""') and "tdc-jax train" in path.read_text(), (
+        "each config's docstring gives its command"
+    )
+
+
+def test_paper_recipes_follow_the_paper():
+    transcg, clearpose = load_config("transcg"), load_config("clearpose")
+    for c in (transcg, clearpose):
+        assert (c.batch_size, c.learning_rate, c.model.num_planes) == (4, 1e-4, 45)
+        assert (c.loss.multi, c.loss.single, c.loss.normal) == (0.8, 0.5, 0.0005)
+    assert (transcg.model.image_size, transcg.epochs, transcg.data.dataset) == ((320, 240), 20, "transcg")
+    assert (clearpose.model.image_size, clearpose.epochs, clearpose.data.frame_gap) == ((640, 480), 4, 40)
+    assert load_config("clearpose_no_injection").model.injection is False
+    assert load_config("clearpose_no_refinement").model.refinement is False
+    assert load_config("clearpose_no_injection").model.replace(injection=True) == clearpose.model
+
+
+def test_overrides_are_typed_and_dotted():
+    c = load_config(
+        "smoke",
+        [
+            "steps=3",
+            "learning_rate=1",
+            "model.num_planes=4",
+            "data.augment=true",
+            "model.image_size=(64, 48)",
+            "grad_clip_norm=None",
+            "name=x y",
+        ],
+    )
+    assert c.steps == 3 and isinstance(c.steps, int)
+    assert c.learning_rate == 1.0 and isinstance(c.learning_rate, float)
+    assert c.model.num_planes == 4 and c.model.image_size == (64, 48)
+    assert c.data.augment is True and c.grad_clip_norm is None and c.name == "x y"
+
+
+@pytest.mark.parametrize(
+    "override, message",
+    [
+        ("stepz=3", "has no field 'stepz'"),
+        ("model.planes=3", "has no field 'planes'"),
+        ("steps", "expected key=value"),
+        ("steps=many", "expected a number"),
+        ("data.augment=1", "expected true or false"),
+        ("model=3", "is a group"),
+        ("steps=0", "steps=0: must be >= 1"),
+        ("model.image_size=(30, 24)", "multiples of"),
+        ("data.dataset=transcg", "needs data.root"),
+        ("lr_schedule=linear", "lr_schedule"),
+    ],
+)
+def test_bad_overrides_name_the_problem(override: str, message: str):
+    with pytest.raises(ValueError, match=message.replace("(", r"\(").replace(")", r"\)")):
+        apply_overrides(load_config("smoke"), [override])
+
+
+def test_missing_and_malformed_config_files(tmp_path: Path):
+    with pytest.raises(FileNotFoundError, match="known configs: .*smoke"):
+        load_config("no_such_config")
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        load_config(str(tmp_path / "missing.py"))
+    bad = tmp_path / "bad.py"
+    bad.write_text("X = 1\n")
+    with pytest.raises(ValueError, match="defines no get_config"):
+        load_config(str(bad))
+    wrong = tmp_path / "wrong.py"
+    wrong.write_text("def get_config():\n    return {}\n")
+    with pytest.raises(ValueError, match="returned dict, not TrainConfig"):
+        load_config(str(wrong))
+    assert EXPERIMENTS.resolve() in experiments_dirs()
+
+
+def test_from_dict_rejects_unknown_fields():
+    d = TrainConfig().to_dict()
+    with pytest.raises(ValueError, match="unknown fields"):
+        TrainConfig.from_dict({**d, "extra": 1})
+    with pytest.raises(ValueError, match="TrainConfig.data: unknown fields"):
+        TrainConfig.from_dict({**d, "data": {**d["data"], "bogus": 2}})
+    assert DataConfig().dataset == "synthetic"
