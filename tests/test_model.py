@@ -133,13 +133,14 @@ def plain():
 
 
 @pytest.fixture(scope="module", params=list(VARIANTS), ids=list(VARIANTS))
-def variant(request, trained, plain):
+def variant(request):
     """(config, outputs) of one switch combination on a 2-sample batch (train mode)."""
     cfg = ModelConfig(**TINY, **VARIANTS[request.param])
+    # Reuse the compiles the gradient tests need anyway (looked up lazily, so -k selects cheaply).
     if request.param == "injection+refinement":
-        return cfg, trained["outputs"]
+        return cfg, request.getfixturevalue("trained")["outputs"]
     if request.param == "plain-remat":
-        return plain[:2]
+        return request.getfixturevalue("plain")[:2]
     net = TDCNet(cfg, rngs=nnx.Rngs(0))
     return cfg, jax.device_get(nnx.jit(lambda m, b: m(b))(net, make_batch(2, 1, seed=5)))
 

@@ -35,9 +35,11 @@ def build_cost_volume(
       K_ref: (B, 3, 3), K_src: (B, V, 3, 3) intrinsics at the feature resolution; T_src_ref: (B, V, 4, 4).
       depths: (D,) plane depths.
     Returns:
-      (B, D, h, w, C) variance over the V + 1 views.
+      (B, D, h, w, C) float32 variance over the V + 1 views.
     """
     hw = ref_feat.shape[1:3]
+    # float32 whatever the compute dtype: E[f^2] - E[f]^2 cancels catastrophically in bfloat16.
+    ref_feat, src_feat = ref_feat.astype(jnp.float32), src_feat.astype(jnp.float32)
 
     def one(ref, src, k_ref, k_src, t):
         sweep = jax.vmap(lambda s, ks, ts: geometry.plane_sweep(s, k_ref, ks, ts, depths, out_hw=hw)[0])
