@@ -23,7 +23,8 @@ class ModelConfig:
       image_size: (W, H) of the input images; both must be multiples of 2**max(sv_levels, 2).
       num_planes: number D of fronto-parallel depth hypotheses.
       depth_min, depth_max: metres, range of the planes in the reference camera.
-      num_source_views: V, the number of source images the net expects (any V >= 1 works).
+      num_source_views: V, the number of source images the data provides; the network itself accepts any
+        V >= 1 (the variance cost is view-count agnostic), so this is bookkeeping for data and checkpoints.
       injection: fuse the single-view probability volume into the cost-volume encoder/decoder;
         False = the paper's "w/o injection" baseline (plain 3D convolutions of comparable depth).
       refinement: confidence fusion of the two depths; False = "w/o refinement" (depth = depth_multi).
