@@ -1,11 +1,11 @@
 """TDCNet: single-view completion + plane-sweep stereo with depth injection + confidence fusion.
 
-    rgb_ref, depth_raw, mask -> SingleViewUNet -> softmax -> prob_single -> soft-argmin -> depth_single
-    rgb_ref, rgb_src -> SPPFeatures (shared weights, 1/4 res) -> plane sweep -> variance cost volume
-    cost volume (+ prob_single avg-pooled to 1/4) -> CostRegularizer (injection) -> softmax -> prob_multi
-    prob_multi -> bilinear upsampling -> soft-argmin -> depth_multi
-    ConfidenceFusion(F0, prob_multi) -> conf_multi, conf_single (sum to 1)
-    depth = conf_multi * depth_multi + conf_single * depth_single      (refinement=False: depth = depth_multi)
+rgb_ref, depth_raw, mask -> SingleViewUNet -> softmax -> prob_single -> soft-argmin -> depth_single
+rgb_ref, rgb_src -> SPPFeatures (shared weights, 1/4 res) -> plane sweep -> variance cost volume
+cost volume (+ prob_single avg-pooled to 1/4) -> CostRegularizer (injection) -> softmax -> prob_multi
+prob_multi -> bilinear upsampling -> soft-argmin -> depth_multi
+ConfidenceFusion(F0, prob_multi) -> conf_multi, conf_single (sum to 1)
+depth = conf_multi * depth_multi + conf_single * depth_single      (refinement=False: depth = depth_multi)
 """
 
 from __future__ import annotations
