@@ -17,7 +17,7 @@ def get_config() -> TrainConfig:
         model=ModelConfig.preset("small"),
         data=DataConfig(synthetic_scenes=12, synthetic_perspectives=6, synthetic_spp=16),
         batch_size=4,
-        steps=300,
+        steps=500,
         learning_rate=1e-3,
         log_every=10,
         checkpoint_every=100,

@@ -49,6 +49,45 @@ def reference(cache_dir, tmp_path_factory) -> tuple[Path, dict]:
     return workdir, summary
 
 
+@pytest.fixture(scope="module", autouse=True)
+def background(cache_dir, tmp_path_factory):
+    """Start the runs that need other device counts (4 fake devices; 2 processes) at once, in parallel
+    with this process's reference run: XLA compiles on one core, so overlapping the compiles saves
+    minutes on a small machine. Their tests wait for them."""
+    from tdc_jax.train.config import load_config
+    from tdc_jax.train.inputs import synthetic_root
+
+    synthetic_root(load_config("smoke"))  # render once, before anyone else reads the set
+    tmp = tmp_path_factory.mktemp("background")
+
+    def start(name: str, args: list[str], xla_flags: str) -> tuple[subprocess.Popen, Path]:
+        log = tmp / f"{name}.log"
+        with log.open("w") as f:
+            env = {**os.environ, "XLA_FLAGS": xla_flags}
+            proc = subprocess.Popen([sys.executable, "-c", *args], cwd=ROOT, env=env, stdout=f, stderr=f)
+        return proc, log
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    workdir = tmp / "two_processes"
+    jobs = {
+        "data_parallel": start(
+            "data_parallel", [_DATA_PARALLEL], f"--xla_force_host_platform_device_count=4 {FAST_COMPILE}"
+        ),
+        "processes": [
+            start(f"process{i}", [_PROCESS, f"127.0.0.1:{port}", str(i), str(workdir)], FAST_COMPILE)
+            for i in range(2)
+        ],
+        "workdir": workdir,
+    }
+    yield jobs
+    for proc, _ in [jobs["data_parallel"], *jobs["processes"]]:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 def _losses(workdir: Path) -> dict[int, float]:
     records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
     return {r["step"]: r["loss"] for r in records if "loss" in r}
@@ -338,13 +377,10 @@ print(json.dumps({
 """
 
 
-def test_data_parallel_step_equals_single_device():
-    env = {**os.environ, "XLA_FLAGS": f"--xla_force_host_platform_device_count=4 {FAST_COMPILE}"}
-    proc = subprocess.run(
-        [sys.executable, "-c", _DATA_PARALLEL], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600
-    )
-    assert proc.returncode == 0, proc.stderr[-4000:]
-    result = json.loads(proc.stdout.strip().splitlines()[-1])
+def test_data_parallel_step_equals_single_device(background):
+    proc, log = background["data_parallel"]
+    assert proc.wait(timeout=600) == 0, log.read_text()[-4000:]
+    result = json.loads(log.read_text().strip().splitlines()[-1])
     assert result["n"] > 10
     np.testing.assert_allclose(result["loss"][0], result["loss"][1], rtol=1e-5)
     # Gradients (all-reduced over 4 devices vs computed on one), BatchNorm statistics, parameters.
@@ -367,39 +403,18 @@ print("RESULT " + json.dumps({"process": jax.process_index(), "sha": summary["pa
 """
 
 
-def test_two_processes_train_together_and_agree(cache_dir, tmp_path):
-    from tdc_jax.train.config import load_config
-    from tdc_jax.train.inputs import synthetic_root
-
-    synthetic_root(load_config("smoke"))  # render here once, so neither process waits on the other for it
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    env = {**os.environ, "XLA_FLAGS": FAST_COMPILE}
-    procs = [
-        subprocess.Popen(
-            [sys.executable, "-c", _PROCESS, f"127.0.0.1:{port}", str(i), str(tmp_path)],
-            cwd=ROOT,
-            env=env,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-        )
-        for i in range(2)
-    ]
-    outs = []
-    for p in procs:
-        try:
-            outs.append(p.communicate(timeout=600)[0])
-        finally:
-            p.kill()
-    for p, out in zip(procs, outs, strict=True):
-        assert p.returncode == 0, out[-4000:]
+def test_two_processes_train_together_and_agree(background):
+    workdir = background["workdir"]
+    for proc, log in background["processes"]:
+        assert proc.wait(timeout=600) == 0, log.read_text()[-4000:]
     results = [
-        json.loads(line[7:]) for out in outs for line in out.splitlines() if line.startswith("RESULT ")
+        json.loads(line[7:])
+        for _, log in background["processes"]
+        for line in log.read_text().splitlines()
+        if line.startswith("RESULT ")
     ]
     assert sorted(r["process"] for r in results) == [0, 1]
     assert results[0]["sha"] == results[1]["sha"]
-    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == [1, 2, 3] and all(np.isfinite(r["loss"]) for r in records)
-    assert (tmp_path / "checkpoints" / "3").is_dir()
+    assert (workdir / "checkpoints" / "3").is_dir()

@@ -25,15 +25,23 @@ CHECKPOINT_DIR = "checkpoints"
 
 
 class Checkpointer:
-    """A CheckpointManager over `directory` keeping the `keep` most recent steps."""
+    """A CheckpointManager over `directory` keeping the `keep` most recent steps.
+
+    create=False makes a reader (inference, evaluation) of a directory that a training run may be writing
+    at the same time: nothing is created, deleted or cleaned up there (so a writer's in-progress
+    temporary checkpoint stays untouched), and a missing directory is a FileNotFoundError.
+    """
 
     def __init__(self, directory: str | Path, *, keep: int = 3, async_save: bool = True, create: bool = True):
         self.directory = Path(directory).absolute()
+        if not create and not self.directory.is_dir():
+            raise FileNotFoundError(f"checkpoint directory {self.directory} does not exist")
         options = ocp.CheckpointManagerOptions(
             max_to_keep=keep,
             create=create,
-            enable_async_checkpointing=async_save,
-            cleanup_tmp_directories=True,
+            read_only=not create,
+            enable_async_checkpointing=async_save and create,
+            cleanup_tmp_directories=create,
         )
         self._manager = ocp.CheckpointManager(self.directory, options=options)
 
@@ -110,7 +118,7 @@ def load_for_inference(workdir: str | Path, step: int | None = None) -> tuple[TD
     ckpt_dir = workdir / CHECKPOINT_DIR
     if not ckpt_dir.is_dir():
         raise FileNotFoundError(f"{workdir} is not a training run directory: {ckpt_dir} does not exist")
-    checkpointer = Checkpointer(ckpt_dir, create=False, async_save=False)
+    checkpointer = Checkpointer(ckpt_dir, create=False)
     try:
         step = checkpointer.resolve_step(step)
         config = checkpointer.read_config(step)

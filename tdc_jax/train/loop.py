@@ -41,6 +41,7 @@ from typing import Any
 
 import jax
 import numpy as np
+from tqdm import tqdm
 
 from tdc_jax.train import distributed, inputs
 from tdc_jax.train.checkpoint import CHECKPOINT_DIR, Checkpointer, check_same_model
@@ -259,8 +260,9 @@ def _host_metrics(metrics: Mapping[str, jax.Array]) -> dict[str, float]:
 
 
 def _say(msg: str) -> None:
+    """Print on process 0 only, without tearing an active progress bar."""
     if distributed.is_main_process():
-        print(msg, flush=True)
+        tqdm.write(msg)
 
 
 def train(
@@ -331,8 +333,6 @@ def train(
     # Made by a jitted function so that it is a global array even when the mesh spans several processes.
     rng = jax.jit(lambda: jax.random.key(config.seed), out_shardings=repl)()
 
-    from tqdm import tqdm
-
     bar = tqdm(total=steps, initial=start, disable=not (progress and main), unit="step", dynamic_ncols=True)
     window: list[dict[str, float]] = []
     pending: tuple[int, Any] | None = None
@@ -395,7 +395,7 @@ def train(
                             config, graphdef, state, val_source, step, workdir, images=False, progress=False
                         )
                         log.write({"step": step, **_flatten_val(results)})
-                        bar.write(f"validation at step {step}:\n{format_val(results)}")
+                        _say(f"validation at step {step}:\n{format_val(results)}")
                     _sync(f"tdc-jax validated {step}")
             settle(pending)
             pending = None

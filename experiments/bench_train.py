@@ -1,0 +1,124 @@
+"""Benchmark of the training step: time to first step (trace + compile + run) and steady steps per second,
+for model presets, with a cold and a warm persistent compilation cache.
+
+    python experiments/bench_train.py                          # small and paper presets, batch 4
+    python experiments/bench_train.py --presets small --steps 20 --json bench_train.json
+
+Each measurement runs in a fresh subprocess (the cache is configured at JAX start-up): "cold" starts with
+an empty cache directory and fills it, "warm" is the same command again reading that directory. Inputs are
+random arrays of the preset's image size (data loading is not part of the step). The step is the real one
+(tdc_jax.train.step: forward, the paper's loss, backward, Adam), jitted with the state donated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+
+_CHILD = r"""
+import json, sys, time
+t_start = time.perf_counter()
+import jax, numpy as np
+from tdc_jax.model import ModelConfig
+from tdc_jax.train import distributed, state as S, step as St
+from tdc_jax.train.config import TrainConfig
+preset, batch_size, steps = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
+cfg = TrainConfig(model=ModelConfig.preset(preset), batch_size=batch_size)
+W, H = cfg.model.image_size
+B = batch_size
+rs = np.random.default_rng(0)
+K = np.array([[0.9 * W, 0, W / 2 - 0.5], [0, 0.9 * W, H / 2 - 0.5], [0, 0, 1]], np.float32)
+T = np.eye(4, dtype=np.float32)
+T[0, 3] = -0.1
+gt = rs.uniform(0.4, 1.4, (B, H, W)).astype(np.float32)
+mask = rs.random((B, H, W)) < 0.3
+batch = dict(rgb_ref=rs.random((B, H, W, 3), np.float32), rgb_src=rs.random((B, 1, H, W, 3), np.float32),
+             depth_raw=np.where(mask, 0, gt).astype(np.float32), depth_gt=gt, mask=mask,
+             K_ref=np.tile(K, (B, 1, 1)), K_src=np.tile(K, (B, 1, 1, 1)), T_src_ref=np.tile(T, (B, 1, 1, 1)))
+mesh = distributed.make_mesh()
+repl = distributed.replicated(mesh)
+tx, schedule = S.make_optimizer(cfg, cfg.steps)
+t0 = time.perf_counter()
+state = S.create_train_state(cfg, tx, repl)
+t_init = time.perf_counter() - t0
+fn = St.jit_train_step(St.make_train_step(S.train_graphdef(cfg.model), tx, schedule, cfg.loss), repl,
+                       distributed.batch_sharding(mesh))
+rng = jax.jit(lambda: jax.random.key(0), out_shardings=repl)()
+gbatch = distributed.to_global(batch, mesh)
+t0 = time.perf_counter()
+state, metrics = fn(state, gbatch, rng)
+jax.block_until_ready(metrics)
+t_first = time.perf_counter() - t0
+t0 = time.perf_counter()
+for _ in range(steps):
+    state, metrics = fn(state, gbatch, rng)
+jax.block_until_ready(metrics)
+dt = time.perf_counter() - t0
+n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.params))
+print("RESULT " + json.dumps({
+    "preset": preset, "batch_size": B, "image_size": [W, H], "num_planes": cfg.model.num_planes,
+    "params": n_params, "device": str(jax.devices()[0].device_kind), "init_s": t_init,
+    "first_step_s": t_first, "steps_per_s": steps / dt, "samples_per_s": steps * B / dt,
+    "process_to_first_step_s": time.perf_counter() - t_start - dt, "loss": float(metrics["loss"]),
+}))
+"""
+
+
+def run_child(preset: str, batch_size: int, steps: int, cache_dir: str, timeout: float) -> dict:
+    env = {
+        **os.environ,
+        "JAX_COMPILATION_CACHE_DIR": cache_dir,
+        "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+        "JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES": "0",
+    }
+    t0 = time.perf_counter()
+    proc = subprocess.run(
+        [sys.executable, "-c", _CHILD, preset, str(batch_size), str(steps)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    if proc.returncode != 0:
+        raise RuntimeError(f"benchmark child for {preset} failed:\n{proc.stderr[-3000:]}")
+    line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT "))
+    return {**json.loads(line[7:]), "wall_s": time.perf_counter() - t0}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--presets", nargs="+", default=["small", "paper"])
+    parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--steps", type=int, default=10, help="timed steps (paper: at most 3)")
+    parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per subprocess")
+    parser.add_argument("--json", help="also write the results to this JSON file")
+    args = parser.parse_args(argv)
+
+    results = []
+    for preset in args.presets:
+        steps = min(args.steps, 3) if preset == "paper" else args.steps
+        with tempfile.TemporaryDirectory(prefix=f"bench-train-{preset}-") as cache:
+            for mode in ("cold", "warm"):
+                r = {**run_child(preset, args.batch_size, steps, cache, args.timeout), "cache": mode}
+                results.append(r)
+                print(
+                    f"{preset:6s} {mode:4s} batch {r['batch_size']} "
+                    f"{r['image_size'][0]}x{r['image_size'][1]} "
+                    f"D={r['num_planes']}: first step {r['first_step_s']:.1f} s, process start to first step "
+                    f"{r['process_to_first_step_s']:.1f} s, {r['steps_per_s']:.3f} steps/s "
+                    f"({r['samples_per_s']:.2f} samples/s) on {r['device']}",
+                    flush=True,
+                )
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
