@@ -2,9 +2,19 @@
 
     pip install -e . && tdc-jax train --workdir runs/demo
 
-Renders the synthetic set once into the user cache, trains the small preset, validates on the test
-scenes and prints the metrics table; writes runs/demo/{metrics.jsonl, loss_curve.png, images/step_N/}.
-Expected on the 2-core project machine: about 8 minutes in all (render, compile, train, validate).
+Renders the synthetic set (12 scenes x 6 views at 64x48) once into the user cache, trains the small preset
+500 steps, validates on the 12 held-out views and prints the metrics table; writes
+runs/demo/{metrics.jsonl, loss_curve.png, images/step_500/, summary.json}. Running it again only reports
+the finished run.
+
+Expected on the 2-core project machine (measured, fresh caches, shared machine): about 4-5 minutes in
+all (render 20 s, first step 48 s, 3-4 steps/s), final validation (transparent-mask pixels):
+
+                  rmse     rel     mae  delta_1.05  delta_1.10  delta_1.25
+    depth        0.072   0.093   0.064        26.1        54.1        95.4
+    depth_single 0.093   0.118   0.078        26.5        49.8        84.5
+    depth_multi  0.083   0.108   0.074        24.9        49.9        90.0
+    raw          0.516   0.704   0.480         3.1         6.8        21.0
 """
 
 from tdc_jax.model import ModelConfig

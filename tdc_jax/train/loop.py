@@ -303,14 +303,10 @@ def train(
     ckpt = Checkpointer(workdir / CHECKPOINT_DIR, keep=config.keep_checkpoints)
     iterator = inputs.train_iterator(train_source, config, local_bs)
     start = ckpt.latest_step() or 0
+    summary_path = workdir / "summary.json"
     if start:
         check_same_model(ckpt.read_config(start), config, workdir)
-        state = ckpt.restore(start, abstract_train_state(config, tx, repl), iterator)
-        _say(f"resuming {workdir} from step {start} of {steps}")
-    else:
-        state = create_train_state(config, tx, repl)
-    summary_path = workdir / "summary.json"
-    if start >= steps and summary_path.exists():
+    if start >= steps and summary_path.exists():  # finished: report it, nothing to restore
         summary = json.loads(summary_path.read_text())
         _say(
             f"{workdir} already holds a finished run ({start} steps; config asks for {steps}). Pass a larger "
@@ -318,6 +314,11 @@ def train(
         )
         ckpt.close()
         return summary
+    if start:
+        state = ckpt.restore(start, abstract_train_state(config, tx, repl), iterator)
+        _say(f"resuming {workdir} from step {start} of {steps}")
+    else:
+        state = create_train_state(config, tx, repl)
 
     if main:
         _write_json_atomic(workdir / "config.json", config.to_dict())
