@@ -50,12 +50,17 @@ def reference(cache_dir, tmp_path_factory) -> tuple[Path, dict]:
 
 
 @pytest.fixture(scope="module", autouse=True)
-def background(cache_dir, tmp_path_factory):
+def background(request, cache_dir, tmp_path_factory):
     """Start the runs that need other device counts (4 fake devices; 2 processes) at once, in parallel
     with this process's reference run: XLA compiles on one core, so overlapping the compiles saves
-    minutes on a small machine. Their tests wait for them."""
+    minutes on a small machine. Their tests wait for them; nothing starts when neither is selected."""
     from tdc_jax.train.config import load_config
     from tdc_jax.train.inputs import synthetic_root
+
+    users = {"test_data_parallel_step_equals_single_device", "test_two_processes_train_together_and_agree"}
+    if not users & {item.name for item in request.session.items}:
+        yield None
+        return
 
     synthetic_root(load_config("smoke"))  # render once, before anyone else reads the set
     tmp = tmp_path_factory.mktemp("background")

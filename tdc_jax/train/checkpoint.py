@@ -36,10 +36,11 @@ class Checkpointer:
         self.directory = Path(directory).absolute()
         if not create and not self.directory.is_dir():
             raise FileNotFoundError(f"checkpoint directory {self.directory} does not exist")
+        # Readers: no directory creation, no clean-up of temporary checkpoints (Orbax's read_only mode
+        # would do the same but logs warnings on every open).
         options = ocp.CheckpointManagerOptions(
             max_to_keep=keep,
             create=create,
-            read_only=not create,
             enable_async_checkpointing=async_save and create,
             cleanup_tmp_directories=create,
         )
