@@ -9,10 +9,8 @@ $XDG_CACHE_HOME/tdc-jax, else ~/.cache/tdc-jax.
 from __future__ import annotations
 
 import hashlib
-import itertools
 import json
 import os
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -110,21 +108,3 @@ def train_iterator(source: Any, config: TrainConfig, local_batch_size: int) -> A
         num_workers=config.data.num_workers,
     )
     return iter(dataset)
-
-
-def val_batches(source: Any, config: TrainConfig) -> Iterator[dict[str, Any]]:
-    """One ordered pass over the validation set (at most `eval_batches` batches), unsharded."""
-    from tdc_jax.data.pipeline import make_dataset
-
-    dataset = make_dataset(
-        source,
-        batch_size=config.eval_batch_size,
-        seed=config.seed,
-        shuffle=False,
-        augment=False,
-        num_epochs=1,
-        drop_remainder=False,
-        shard_by_process=False,
-        num_workers=0,
-    )
-    return itertools.islice(iter(dataset), config.eval_batches)

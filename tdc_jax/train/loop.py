@@ -218,13 +218,13 @@ def _validate(
     progress: bool,
 ) -> dict[str, Any]:
     """Score the current network on the validation set (process 0, on its first device)."""
-    from tdc_jax.train.evaluate import evaluate
+    from tdc_jax.train.evaluate import eval_batches, evaluate
 
     model = merge_model(graphdef, distributed.local_copy(state), train=False)
     image_dir = workdir / "images" / f"step_{step}" if images and config.eval_images else None
     return evaluate(
         model,
-        inputs.val_batches(val_source, config),
+        eval_batches(val_source, config.eval_batch_size, config.eval_batches),
         image_dir=image_dir,
         max_images=config.eval_images,
         progress=progress,
