@@ -14,6 +14,7 @@ import cv2
 import grain
 import numpy as np
 import pytest
+from predict_inputs import predict_cli_args
 
 from tdc_jax.cli import main
 from tdc_jax.metrics import depth_metrics
@@ -129,25 +130,7 @@ def test_predict_cli_and_library_agree(run_dir, tmp_path, capsys):
     d = tmp_path / "frame"
     _write_user_frame(d)
     out = tmp_path / "pred"
-    args = [
-        "predict",
-        "--workdir",
-        str(run_dir),
-        "--rgb",
-        str(d / "rgb.png"),
-        "--depth",
-        str(d / "depth.png"),
-        "--mask",
-        str(d / "mask.png"),
-        "--source",
-        str(d / "src.png"),
-        "--intrinsics",
-        str(d / "K.json"),
-        "--pose",
-        str(d / "T.npy"),
-        "--out",
-        str(out),
-    ]
+    args = predict_cli_args(run_dir, d, out, intrinsics="K.json")
     assert main(args) == 0, capsys.readouterr().err
     assert "restored depth 32x24" in capsys.readouterr().out
     depth = np.load(out / "depth.npy")

@@ -11,6 +11,7 @@ import json
 import cv2
 import numpy as np
 import pytest
+from predict_inputs import predict_cli_args
 
 from tdc_jax import predict as pred
 from tdc_jax.cli import main
@@ -186,26 +187,7 @@ def test_depth_to_png16_rounds_and_clips():
 
 
 def _cli_args(f, out, workdir):
-    d = f["dir"]
-    return [
-        "predict",
-        "--workdir",
-        str(workdir),
-        "--rgb",
-        str(d / "rgb.png"),
-        "--depth",
-        str(d / "depth.png"),
-        "--mask",
-        str(d / "mask.png"),
-        "--source",
-        str(d / "src.png"),
-        "--intrinsics",
-        str(d / "K.npy"),
-        "--pose",
-        str(d / "T.npy"),
-        "--out",
-        str(out),
-    ]
+    return predict_cli_args(workdir, f["dir"], out)
 
 
 def test_cli_predict_reports_bad_inputs(tmp_path, frame_files, capsys):

@@ -194,19 +194,25 @@ def sample_scene(rng: np.random.Generator) -> dict[str, Any]:
         placed.append((x, y, footprint))  # crowded table: allow an overlap rather than loop forever
         return float(x), float(y)
 
+    def new_object(kind: str, radius: float, height: float, footprint: float) -> dict[str, Any]:
+        """The fields every object has; draws its position, then its yaw (the draw order fixes the scene)."""
+        x, y = place(footprint)
+        return {
+            "kind": kind,
+            "radius": radius,
+            "height": height,
+            "x": x,
+            "y": y,
+            "yaw": float(rng.uniform(0, 2 * math.pi)),
+        }
+
     objects = []
     for _ in range(int(rng.integers(1, 7))):
         kind = str(rng.choice(GLASS_KINDS))
         radius, height = float(rng.uniform(0.025, 0.06)), float(rng.uniform(0.06, 0.2))
-        x, y = place(radius * (1.45 if kind == "box" else 1.0))
         objects.append(
             {
-                "kind": kind,
-                "radius": radius,
-                "height": height,
-                "x": x,
-                "y": y,
-                "yaw": float(rng.uniform(0, 2 * math.pi)),
+                **new_object(kind, radius, height, radius * (1.45 if kind == "box" else 1.0)),
                 "ior": float(rng.uniform(1.33, 1.55)),
                 "profile": _profile(kind, radius, height, rng).tolist()
                 if kind in ("cylinder", "cup", "bottle")
@@ -217,15 +223,9 @@ def sample_scene(rng: np.random.Generator) -> dict[str, Any]:
     for _ in range(int(rng.integers(0, 4))):
         kind = str(rng.choice(OPAQUE_KINDS))
         radius, height = float(rng.uniform(0.02, 0.05)), float(rng.uniform(0.03, 0.12))
-        x, y = place(radius * 1.45)
         objects.append(
             {
-                "kind": kind,
-                "radius": radius,
-                "height": height,
-                "x": x,
-                "y": y,
-                "yaw": float(rng.uniform(0, 2 * math.pi)),
+                **new_object(kind, radius, height, radius * 1.45),
                 "color": rng.uniform(0.05, 0.95, 3).tolist(),
                 "profile": _profile("cylinder", radius, height, rng).tolist() if kind == "cylinder" else None,
                 "glass": False,
