@@ -5,12 +5,15 @@
 Prints, for the paper's 1/4-resolution cost volume at 320x240 (45 planes x 32 channels x 60x80), the median
 time of the forward warp and of forward+backward (gradient w.r.t. the source features and the plane depths)
 for both, measured in this one run, and the ratio JAX / PyTorch. Both compute the homography grid inside the
-timed function, as a network does. Expected on the 2-core project CPU: see the README's Performance table.
+timed function, as a network does. On the CPU plane_sweep's gradient is tdc_jax.kernels' C++ pass; a second
+row times XLA's own gradient of the gathers (TDC_JAX_CPU_KERNELS=0) in the same run.
+Expected on the 2-core project CPU: see the README's Performance table.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 
@@ -18,7 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tdc_jax import geometry
+from tdc_jax import geometry, kernels
 
 
 def median_seconds(fn, repeats: int) -> float:
@@ -46,7 +49,9 @@ def scene(planes: int, channels: int, h: int, w: int):
     return src, K, T, depths, weights
 
 
-def bench_jax(src, K, T, depths, weights, repeats: int) -> tuple[float, float]:
+def bench_jax(src, K, T, depths, weights, repeats: int, cpu_kernels: bool) -> tuple[float, float]:
+    """Times plane_sweep forward and forward+backward, traced here (the kernel setting applies then)."""
+    os.environ["TDC_JAX_CPU_KERNELS"] = "1" if cpu_kernels else "0"
     src, K, T, depths, weights = map(jnp.asarray, (src, K, T, depths, weights))
 
     @jax.jit
@@ -113,8 +118,13 @@ def main() -> None:
         f"plane sweep: {args.planes} planes x {args.channels} channels x {args.hw[0]}x{args.hw[1]}, "
         f"backend {jax.default_backend()}, median of {args.repeats}"
     )
-    jax_fwd, jax_bwd = bench_jax(*data, args.repeats)
-    rows = [("tdc_jax.geometry.plane_sweep", jax_fwd, jax_bwd)]
+    os.environ["TDC_JAX_CPU_KERNELS"] = "1"
+    with_kernel = kernels.use_cpu_kernels()  # builds the kernel on first use (not timed)
+    jax_fwd, jax_bwd = bench_jax(*data, args.repeats, cpu_kernels=True)
+    gradient = "C++ CPU gradient" if with_kernel else "XLA's gradient: no CPU kernel"
+    rows = [(f"tdc_jax plane_sweep ({gradient})", jax_fwd, jax_bwd)]
+    if with_kernel:
+        rows.append(("tdc_jax plane_sweep (XLA's own gradient)", *bench_jax(*data, args.repeats, False)))
     try:
         import torch
 

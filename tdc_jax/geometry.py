@@ -8,7 +8,8 @@ Conventions used throughout:
 - Every function is unbatched and pure: batch with `jax.vmap`. Coordinates are computed in float32 even
   when images or features are bfloat16 (in float64 when the camera inputs are float64 under `jax_enable_x64`).
 
-This module imports nothing else from tdc_jax, so other JAX projects can use it on its own.
+From tdc_jax this module imports only `tdc_jax.kernels` (the CPU gradient kernel, which needs nothing but
+jax), so other JAX projects can use it on its own.
 """
 
 from __future__ import annotations
@@ -18,6 +19,8 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 
+from tdc_jax import kernels
+
 Array = jax.Array
 
 # Points closer than this to the source camera plane count as behind it (also avoids dividing by ~0).
@@ -25,6 +28,8 @@ _MIN_Z = 1e-6
 # A projection this close (in pixels) outside the span of pixel centres still counts as inside, so that the
 # float32 rounding of K^-1 then K does not drop the border pixels of an identity warp.
 _EDGE_TOLERANCE_PX = 1e-3
+# A pixel coordinate whose four bilinear taps are all outside any image.
+_OUTSIDE_UV = -4.0
 
 
 def _check_shape(name: str, x: Array, shape: Sequence[int | None]) -> None:
@@ -109,19 +114,10 @@ def project(points: Array, K: Array) -> tuple[Array, Array]:
     return p[..., :2] / z_safe[..., None], z
 
 
-def bilinear_sample(image: Array, uv: Array) -> tuple[Array, Array]:
-    """Samples `image (Hs, Ws, C)` at pixel coordinates `uv (..., 2)` (u = column, v = row).
-
-    Pixel centres are at integer coordinates; taps outside the image contribute zero (like
-    `grid_sample(padding_mode="zeros", align_corners=True)`). Returns `(values (..., C), inside (...))`
-    where `inside` means `0 <= u <= Ws - 1` and `0 <= v <= Hs - 1` (to within 1e-3 px), i.e. all four taps
-    exist.
-    A 4-tap gather: its gradient flows to `image` (scatter-add) and to `uv` (through the weights).
-    """
-    image = jnp.asarray(image)
+def _sample_xla(image: Array, uv: Array) -> Array:
+    """The values of `bilinear_sample`, as four XLA gathers."""
     hs, ws, c = image.shape
     # Clip far-away coordinates first so the integer cast cannot overflow; they sample zeros anyway.
-    uv = jnp.asarray(uv, _coord_dtype(uv))
     u = jnp.clip(uv[..., 0], -2.0, ws + 1.0)
     v = jnp.clip(uv[..., 1], -2.0, hs + 1.0)
     u0f, v0f = jnp.floor(u), jnp.floor(v)
@@ -136,15 +132,75 @@ def bilinear_sample(image: Array, uv: Array) -> tuple[Array, Array]:
         weight = jnp.where(in_image, weight, 0.0).astype(image.dtype)
         return flat[index] * weight[..., None]
 
-    values = (
+    return (
         tap(0, 0, (1 - fu) * (1 - fv))
         + tap(1, 0, fu * (1 - fv))
         + tap(0, 1, (1 - fu) * fv)
         + tap(1, 1, fu * fv)
     )
+
+
+def _sample_grad_xla(image: Array, uv: Array, cotangent: Array) -> tuple[Array, Array]:
+    return jax.vjp(_sample_xla, image, uv)[1](cotangent)
+
+
+def _sample_grad_cpu(image: Array, uv: Array, cotangent: Array) -> tuple[Array, Array]:
+    """The gradient in one pass of tdc_jax/kernels' C++ handler (float32, or float64 under x64)."""
+    dtype = jnp.promote_types(image.dtype, uv.dtype)
+    dtype = dtype if dtype in (jnp.float32, jnp.float64) else jnp.dtype(jnp.float32)
+    c = image.shape[-1]
+    grad_image, grad_uv = jax.ffi.ffi_call(
+        "tdc_bilinear_sample_grad",
+        (jax.ShapeDtypeStruct(image.shape, dtype), jax.ShapeDtypeStruct((uv.size // 2, 2), dtype)),
+        vmap_method="broadcast_all",
+    )(image.astype(dtype), uv.reshape(-1, 2).astype(dtype), cotangent.reshape(-1, c).astype(dtype))
+    return grad_image.astype(image.dtype), grad_uv.reshape(uv.shape).astype(uv.dtype)
+
+
+@jax.custom_vjp
+def _sample(image: Array, uv: Array) -> Array:
+    return _sample_xla(image, uv)
+
+
+def _sample_fwd(image: Array, uv: Array) -> tuple[Array, tuple[Array, Array]]:
+    return _sample_xla(image, uv), (image, uv)
+
+
+def _sample_bwd(residuals: tuple[Array, Array], cotangent: Array) -> tuple[Array, Array]:
+    # XLA's own gradient of the gathers is a scatter-add per tap, slow on the CPU; where the C++ kernel could
+    # be built, CPU lowerings use it and other platforms keep XLA's (fast there).
+    if kernels.use_cpu_kernels():
+        return jax.lax.platform_dependent(
+            *residuals, cotangent, cpu=_sample_grad_cpu, default=_sample_grad_xla
+        )
+    return _sample_grad_xla(*residuals, cotangent)
+
+
+_sample.defvjp(_sample_fwd, _sample_bwd)
+
+
+def bilinear_sample(image: Array, uv: Array) -> tuple[Array, Array]:
+    """Samples `image (Hs, Ws, C)` at pixel coordinates `uv (..., 2)` (u = column, v = row).
+
+    Pixel centres are at integer coordinates; taps outside the image contribute zero (like
+    `grid_sample(padding_mode="zeros", align_corners=True)`). Returns `(values (..., C), inside (...))`
+    where `inside` means `0 <= u <= Ws - 1` and `0 <= v <= Hs - 1` (to within 1e-3 px), i.e. all four taps
+    exist.
+
+    The forward pass is a 4-tap XLA gather (which XLA fuses into its consumers). The gradient (to `image`
+    and to `uv`) is reverse-mode only (`jax.grad`, `vjp`, `jacrev`; not `jvp`/`jacfwd`, and not twice): on
+    the CPU it is one pass of a C++ kernel (`tdc_jax.kernels`), elsewhere XLA's scatter-add.
+    """
+    image = jnp.asarray(image)
+    _check_shape("image", image, (None, None, None))
+    uv = jnp.asarray(uv, _coord_dtype(uv))
+    if uv.ndim < 1 or uv.shape[-1] != 2:
+        raise ValueError(f"uv must have shape (..., 2), got {uv.shape}")
+    hs, ws, _ = image.shape
+    u, v = uv[..., 0], uv[..., 1]
     tol = _EDGE_TOLERANCE_PX
     inside = (u >= -tol) & (u <= ws - 1 + tol) & (v >= -tol) & (v <= hs - 1 + tol)
-    return values, inside
+    return _sample(image, uv), inside
 
 
 def plane_sweep(
@@ -174,8 +230,9 @@ def plane_sweep(
       `valid (D, H, W)` bool: the projection lies in front of the source camera and inside the source image
       (within the span of its pixel centres, where all four bilinear taps exist, to within 1e-3 px).
 
-    Pure and unbatched (`jax.vmap` over a batch or over source views); differentiable in `src`, the
-    intrinsics, the pose and `depths`. The homography is written per plane under `jax.vmap` over `depths`.
+    Pure and unbatched (`jax.vmap` over a batch or over source views); differentiable (reverse mode, see
+    `bilinear_sample`) in `src`, the intrinsics, the pose and `depths`. The homography is written per plane
+    under `jax.vmap` over `depths`.
     """
     _check_shape("src", src, (None, None, None))
     _check_shape("K_ref", K_ref, (3, 3))
@@ -198,11 +255,14 @@ def plane_sweep(
         return project(depth * rotated_rays + t, K_src)
 
     uv, z = jax.vmap(project_one_plane)(jnp.asarray(depths, dtype))  # (D, H, W, 2), (D, H, W)
-    # All planes are sampled by one gather, so the backward pass is one scatter-add into `src` rather than
-    # the batched scatter (one output per plane, then summed) that a sampler under vmap would become.
-    values, inside = bilinear_sample(src, uv)
     in_front = z > _MIN_Z
-    return jnp.where(in_front[..., None], values, jnp.zeros((), src.dtype)), inside & in_front
+    # Points behind the camera sample far outside the image (zeros, zero gradient) rather than being masked
+    # afterwards: that saves a pass over the (D, H, W, C) volume forwards and over its cotangent backwards.
+    uv = jnp.where(in_front[..., None], uv, _OUTSIDE_UV)
+    # All planes are sampled by one gather, so the backward pass is one pass over all of them rather than
+    # the batched scatter (one output per plane, then summed) that a sampler under vmap would become.
+    warped, inside = bilinear_sample(src, uv)
+    return warped, inside & in_front
 
 
 def soft_argmin(prob: Array, depths: Array, axis: int = -3) -> Array:

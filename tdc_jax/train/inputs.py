@@ -2,29 +2,21 @@
 
 With `data.dataset = "synthetic"` (the default) the built-in set is rendered once by `tdc_jax.data.render`
 into `<user cache>/synthetic/<hash of the render parameters and renderer version>` and reused by later
-runs; its test scenes are the validation set. The user cache is $TDC_JAX_CACHE_DIR, else
-$XDG_CACHE_HOME/tdc-jax, else ~/.cache/tdc-jax.
+runs; its test scenes are the validation set. The user cache is `tdc_jax.cache.user_cache_dir()`:
+$TDC_JAX_CACHE_DIR, else $XDG_CACHE_HOME/tdc-jax, else ~/.cache/tdc-jax.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 import jax
 
+from tdc_jax.cache import user_cache_dir
 from tdc_jax.train.config import TrainConfig
-
-
-def user_cache_dir() -> Path:
-    """Root of everything tdc-jax caches (synthetic renders, compiled XLA programs)."""
-    if os.environ.get("TDC_JAX_CACHE_DIR"):
-        return Path(os.environ["TDC_JAX_CACHE_DIR"]).expanduser()
-    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
-    return Path(base).expanduser() / "tdc-jax"
 
 
 def synthetic_render_params(config: TrainConfig) -> dict[str, Any]:

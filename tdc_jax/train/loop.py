@@ -43,6 +43,7 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
+from tdc_jax.cache import user_cache_dir
 from tdc_jax.train import distributed, inputs
 from tdc_jax.train.checkpoint import CHECKPOINT_DIR, Checkpointer, check_same_model
 from tdc_jax.train.config import TrainConfig
@@ -77,7 +78,7 @@ def enable_compilation_cache() -> str:
     $JAX_COMPILATION_CACHE_DIR); default `<user cache>/jax`. Returns the directory."""
     current = jax.config.jax_compilation_cache_dir
     if not current:
-        current = str(inputs.user_cache_dir() / "jax")
+        current = str(user_cache_dir() / "jax")
         jax.config.update("jax_compilation_cache_dir", current)
     return current
 

@@ -1,0 +1,135 @@
+"""The C++ CPU gradient of bilinear sampling (tdc_jax.kernels) against XLA's own gradient of the gathers."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tdc_jax import geometry, kernels
+
+TARGET = "tdc_bilinear_sample_grad"
+
+
+def sample_values(image, uv):
+    return geometry.bilinear_sample(image, uv)[0]
+
+
+def sample_vjp(image, uv, cotangent):
+    return jax.vjp(sample_values, image, uv)[1](cotangent)
+
+
+def run_both_ways(fn, *args, monkeypatch):
+    """`fn(*args)` jitted with the kernel and without it; asserts the kernel is in the first program only."""
+    results = []
+    for use_kernel in (True, False):
+        monkeypatch.setenv("TDC_JAX_CPU_KERNELS", "1" if use_kernel else "0")
+        # A fresh function each time: jit's cache does not know the setting, which applies at trace time.
+        compiled = jax.jit(lambda *a: fn(*a)).lower(*args).compile()
+        assert (TARGET in compiled.as_text()) == use_kernel
+        results.append(compiled(*args))
+    return results
+
+
+def coordinates(rng, shape, hs, ws):
+    """Coordinates inside, on the border, at integers, just and far outside the image."""
+    uv = rng.uniform([-3.0, -3.0], [ws + 2.0, hs + 2.0], (*shape, 2))
+    flat = uv.reshape(-1, 2)
+    special = [
+        [0, 0],
+        [ws - 1, hs - 1],
+        [ws - 1, 0],
+        [2, 3],
+        [-0.5, 1.5],
+        [ws - 0.5, 2.2],
+        [-50, 1e9],
+        [3, -1],
+    ]
+    flat[: len(special)] = special
+    return jnp.asarray(uv, jnp.float32)
+
+
+def assert_same_gradients(fn, *args, monkeypatch, rtol=1e-5, atol=1e-5):
+    kernel, xla = run_both_ways(fn, *args, monkeypatch=monkeypatch)
+    for k, x in zip(kernel, xla, strict=True):
+        assert k.dtype == x.dtype and k.shape == x.shape
+        np.testing.assert_allclose(np.asarray(k, np.float64), np.asarray(x, np.float64), rtol, atol)
+
+
+def test_kernel_builds_here():
+    # CI has g++: a kernel that silently stopped building would leave every CPU run on the slow path.
+    assert kernels.cpu_kernels_available()
+    assert kernels.use_cpu_kernels()
+
+
+def test_gradient_matches_xla_on_edges_and_outside(monkeypatch):
+    rng = np.random.default_rng(0)
+    image = jnp.asarray(rng.standard_normal((7, 9, 5)), jnp.float32)
+    uv = coordinates(rng, (6, 40), 7, 9)
+    cotangent = jnp.asarray(rng.standard_normal((6, 40, 5)), jnp.float32)
+    assert_same_gradients(sample_vjp, image, uv, cotangent, monkeypatch=monkeypatch)
+
+
+@pytest.mark.parametrize("batch", [1, 3], ids=["samples-split-across-threads", "batch-split-across-threads"])
+def test_gradient_matches_xla_when_threads_share_the_work(batch, monkeypatch):
+    # 20,000 samples per call is more than two of the kernel's 8,192-sample chunks: with one image the chunks
+    # add into private copies of its gradient; with three, each chunk owns whole batch elements.
+    rng = np.random.default_rng(1)
+    image = jnp.asarray(rng.standard_normal((batch, 11, 13, 8)), jnp.float32)
+    uv = coordinates(rng, (batch, 20_000 // batch), 11, 13)
+    cotangent = jnp.asarray(rng.standard_normal((*uv.shape[:-1], 8)), jnp.float32)
+    assert_same_gradients(
+        jax.vmap(sample_vjp), image, uv, cotangent, monkeypatch=monkeypatch, rtol=2e-5, atol=2e-5
+    )
+
+
+def test_gradient_under_nested_vmap_of_plane_sweep(monkeypatch):
+    # The network's use: vmap over the batch and over source views, one sampled volume per (batch, view).
+    rng = np.random.default_rng(2)
+    src = jnp.asarray(rng.standard_normal((2, 3, 6, 8, 4)), jnp.float32)
+    K = jnp.array([[6.0, 0, 3.5], [0, 6.0, 2.5], [0, 0, 1]])
+    T = jnp.tile(jnp.eye(4), (2, 3, 1, 1)).at[..., :3, 3].set(jnp.linspace(-0.2, 0.2, 18).reshape(2, 3, 3))
+    depths = jnp.linspace(0.5, 2.0, 5)
+    weights = jnp.asarray(rng.standard_normal((2, 3, 5, 6, 8, 4)), jnp.float32)
+
+    def loss(src, depths):
+        sweep = jax.vmap(jax.vmap(lambda s, t: geometry.plane_sweep(s, K, K, t, depths)[0]))
+        return jnp.sum(sweep(src, T) * weights)
+
+    assert_same_gradients(jax.grad(loss, argnums=(0, 1)), src, depths, monkeypatch=monkeypatch, atol=2e-4)
+
+
+def test_bfloat16_image_gradient_is_computed_in_float32(monkeypatch):
+    rng = np.random.default_rng(3)
+    image = jnp.asarray(rng.standard_normal((5, 6, 4)), jnp.bfloat16)
+    uv = coordinates(rng, (30,), 5, 6)
+    cotangent = jnp.asarray(rng.standard_normal((30, 4)), jnp.bfloat16)
+    # XLA's gradient runs in bfloat16 (8 mantissa bits), the kernel in float32 and rounds at the end.
+    assert_same_gradients(sample_vjp, image, uv, cotangent, monkeypatch=monkeypatch, rtol=3e-2, atol=5e-2)
+
+
+def test_float64_gradient_under_x64(monkeypatch):
+    with jax.enable_x64(True):
+        rng = np.random.default_rng(4)
+        image = jnp.asarray(rng.standard_normal((6, 5, 3)), jnp.float64)
+        uv = jnp.asarray(coordinates(rng, (25,), 6, 5), jnp.float64)
+        cotangent = jnp.asarray(rng.standard_normal((25, 3)), jnp.float64)
+        tol = dict(rtol=1e-12, atol=1e-12)
+        assert_same_gradients(sample_vjp, image, uv, cotangent, monkeypatch=monkeypatch, **tol)
+
+
+def test_failed_build_names_the_command_and_leaves_no_partial_file(tmp_path, monkeypatch):
+    monkeypatch.setenv("TDC_JAX_CACHE_DIR", str(tmp_path))
+    with pytest.raises(RuntimeError, match=r"false .*bilinear_sample_grad_cpu\.cc failed \(exit 1\)"):
+        kernels.build("false")
+    assert list((tmp_path / "kernels").iterdir()) == []
+
+
+def test_build_is_cached_by_source_flags_and_jaxlib(tmp_path, monkeypatch):
+    monkeypatch.setenv("TDC_JAX_CACHE_DIR", str(tmp_path))
+    compiler = kernels._compiler()
+    first = kernels.build(compiler)
+    stamp = first.stat().st_mtime_ns
+    assert kernels.build(compiler) == first and first.stat().st_mtime_ns == stamp  # found, not rebuilt
+    assert first.parent == tmp_path / "kernels" and first.suffix == ".so"
