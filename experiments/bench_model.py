@@ -30,32 +30,9 @@ import optax
 from flax import nnx
 
 from tdc_jax.losses import LossWeights
-from tdc_jax.model import ModelConfig, TDCNet
+from tdc_jax.model import ModelConfig, TDCNet, example_batch
 from tdc_jax.train.state import TrainState
 from tdc_jax.train.step import make_train_step
-
-
-def synthetic_batch(cfg: ModelConfig, b: int, seed: int = 0) -> dict[str, np.ndarray]:
-    """A batch of the sample-dict layout (DESIGN.md §3): random images, a plane, a 0.1 m baseline."""
-    w, h = cfg.image_size
-    v = cfg.num_source_views
-    rng = np.random.default_rng(seed)
-    K = np.array([[0.9 * w, 0, (w - 1) / 2], [0, 0.9 * w, (h - 1) / 2], [0, 0, 1]], np.float32)
-    T = np.tile(np.eye(4, dtype=np.float32), (b, v, 1, 1))
-    T[..., 0, 3] = -0.1
-    gt = np.full((b, h, w), 0.8, np.float32)
-    mask = np.zeros((b, h, w), bool)
-    mask[:, h // 4 : 3 * h // 4, w // 4 : 3 * w // 4] = True
-    return {
-        "rgb_ref": rng.random((b, h, w, 3), dtype=np.float32),
-        "rgb_src": rng.random((b, v, h, w, 3), dtype=np.float32),
-        "depth_raw": np.where(mask, 0.0, gt).astype(np.float32),
-        "depth_gt": gt,
-        "mask": mask,
-        "K_ref": np.tile(K, (b, 1, 1)),
-        "K_src": np.tile(K, (b, v, 1, 1)),
-        "T_src_ref": T,
-    }
 
 
 def _flops(compiled) -> float:
@@ -93,7 +70,7 @@ def bench(cfg: ModelConfig, batch_size: int, repeats: int, train: bool) -> dict[
             make_train_step(graphdef, tx, optax.constant_schedule(1e-4), LossWeights()), donate_argnums=0
         )
         state = TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest, opt_state=tx.init(params))
-        batch = jax.device_put(synthetic_batch(cfg, batch_size))
+        batch = jax.device_put(example_batch(batch_size, cfg.num_source_views, cfg.image_size))
         rng = jax.random.key(0)
         t = time.perf_counter()
         compiled = step_fn.lower(state, batch, rng).compile()
@@ -112,7 +89,7 @@ def bench(cfg: ModelConfig, batch_size: int, repeats: int, train: bool) -> dict[
     net.eval()
     graphdef, state = nnx.split(net)
     fwd = jax.jit(lambda s, b: nnx.merge(graphdef, s)(b)["depth"])
-    batch1 = jax.device_put(synthetic_batch(cfg, 1, seed=1))
+    batch1 = jax.device_put(example_batch(1, cfg.num_source_views, cfg.image_size, seed=1))
     t = time.perf_counter()
     compiled = fwd.lower(state, batch1).compile()
     res["infer_compile_s"] = time.perf_counter() - t

@@ -24,22 +24,12 @@ _CHILD = r"""
 import json, sys, time
 t_start = time.perf_counter()
 import jax, numpy as np
-from tdc_jax.model import ModelConfig
+from tdc_jax.model import ModelConfig, example_batch
 from tdc_jax.train import distributed, state as S, step as St
 from tdc_jax.train.config import TrainConfig
 preset, batch_size, steps = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
 cfg = TrainConfig(model=ModelConfig.preset(preset), batch_size=batch_size)
-W, H = cfg.model.image_size
-B = batch_size
-rs = np.random.default_rng(0)
-K = np.array([[0.9 * W, 0, W / 2 - 0.5], [0, 0.9 * W, H / 2 - 0.5], [0, 0, 1]], np.float32)
-T = np.eye(4, dtype=np.float32)
-T[0, 3] = -0.1
-gt = rs.uniform(0.4, 1.4, (B, H, W)).astype(np.float32)
-mask = rs.random((B, H, W)) < 0.3
-batch = dict(rgb_ref=rs.random((B, H, W, 3), np.float32), rgb_src=rs.random((B, 1, H, W, 3), np.float32),
-             depth_raw=np.where(mask, 0, gt).astype(np.float32), depth_gt=gt, mask=mask,
-             K_ref=np.tile(K, (B, 1, 1)), K_src=np.tile(K, (B, 1, 1, 1)), T_src_ref=np.tile(T, (B, 1, 1, 1)))
+batch = example_batch(batch_size, cfg.model.num_source_views, cfg.model.image_size)
 mesh = distributed.make_mesh()
 repl = distributed.replicated(mesh)
 tx, schedule = S.make_optimizer(cfg, cfg.steps)
@@ -61,9 +51,10 @@ jax.block_until_ready(metrics)
 dt = time.perf_counter() - t0
 n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.params))
 print("RESULT " + json.dumps({
-    "preset": preset, "batch_size": B, "image_size": [W, H], "num_planes": cfg.model.num_planes,
+    "preset": preset, "batch_size": batch_size, "image_size": list(cfg.model.image_size),
+    "num_planes": cfg.model.num_planes,
     "params": n_params, "device": str(jax.devices()[0].device_kind), "init_s": t_init,
-    "first_step_s": t_first, "steps_per_s": steps / dt, "samples_per_s": steps * B / dt,
+    "first_step_s": t_first, "steps_per_s": steps / dt, "samples_per_s": steps * batch_size / dt,
     "process_to_first_step_s": time.perf_counter() - t_start - dt, "loss": float(metrics["loss"]),
 }))
 """

@@ -14,7 +14,7 @@ import pytest
 from flax import nnx
 
 from tdc_jax.losses import LossWeights, depth_completion_loss
-from tdc_jax.model import ModelConfig, TDCNet
+from tdc_jax.model import ModelConfig, TDCNet, example_batch
 
 W, H, D = 32, 24, 8
 # The small preset's structure, shrunk further so each compile takes seconds.
@@ -32,28 +32,6 @@ TINY = dict(
     cost_widths=(4, 8, 8),
     fusion_width=8,
 )
-
-
-def make_batch(b: int, v: int, w: int = W, h: int = H, seed: int = 0) -> dict[str, np.ndarray]:
-    """A synthetic batch: a slanted plane seen from V sources shifted sideways, holes in the raw depth."""
-    rng = np.random.default_rng(seed)
-    K = np.array([[0.9 * w, 0, (w - 1) / 2], [0, 0.9 * w, (h - 1) / 2], [0, 0, 1]], np.float32)
-    T = np.tile(np.eye(4, dtype=np.float32), (b, v, 1, 1))
-    T[..., 0, 3] = -0.05 * (1 + np.arange(v))
-    gt = np.broadcast_to(np.linspace(0.5, 1.2, w, dtype=np.float32), (b, h, w)).copy()
-    mask = np.zeros((b, h, w), bool)
-    mask[:, h // 4 : 3 * h // 4, w // 4 : 3 * w // 4] = True
-    raw = np.where(mask & (rng.random((b, h, w)) < 0.7), 0.0, gt).astype(np.float32)
-    return {
-        "rgb_ref": rng.random((b, h, w, 3), dtype=np.float32),
-        "rgb_src": rng.random((b, v, h, w, 3), dtype=np.float32),
-        "depth_raw": raw,
-        "depth_gt": gt,
-        "mask": mask,
-        "K_ref": np.tile(K, (b, 1, 1)),
-        "K_src": np.tile(K, (b, v, 1, 1)),
-        "T_src_ref": T,
-    }
 
 
 def split(net: TDCNet):
@@ -109,7 +87,7 @@ def trained():
         return optax.apply_updates(params, updates), new_state, opt_state, {"loss": loss, "outputs": out}
 
     step = jax.jit(train_step, donate_argnums=(0, 1, 2))
-    batch = jax.device_put(make_batch(2, 1, seed=5))
+    batch = jax.device_put(example_batch(2, 1, (W, H), seed=5))
     rng = jax.random.key(0)
     initial = jax.device_get(params)  # host copy: the step donates (consumes) its inputs
     losses, first_outputs, after_first = [], None, None
@@ -128,7 +106,7 @@ def plain():
     """Outputs, params and gradients of the both-switches-off variant (with remat)."""
     cfg = ModelConfig(**TINY, **VARIANTS["plain-remat"])
     graphdef, params, state = split(TDCNet(cfg, rngs=nnx.Rngs(0)))
-    (_, out), grads = loss_and_grads_fn(graphdef)(params, state, make_batch(2, 1, seed=5))
+    (_, out), grads = loss_and_grads_fn(graphdef)(params, state, example_batch(2, 1, (W, H), seed=5))
     return cfg, jax.device_get(out), params, grads
 
 
@@ -142,7 +120,7 @@ def variant(request):
     if request.param == "plain-remat":
         return request.getfixturevalue("plain")[:2]
     net = TDCNet(cfg, rngs=nnx.Rngs(0))
-    return cfg, jax.device_get(nnx.jit(lambda m, b: m(b))(net, make_batch(2, 1, seed=5)))
+    return cfg, jax.device_get(nnx.jit(lambda m, b: m(b))(net, example_batch(2, 1, (W, H), seed=5)))
 
 
 def test_outputs_shapes_dtypes_and_invariants(variant):
@@ -217,7 +195,7 @@ def test_small_preset_two_views_eval_mode():
     assert cfg.image_size == (64, 48)
     net = TDCNet(cfg, rngs=nnx.Rngs(1))
     net.eval()
-    batch = make_batch(1, 2, w=64, h=48, seed=3)
+    batch = example_batch(1, 2, (64, 48), seed=3)
     out = jax.device_get(nnx.jit(lambda m, b: m(b))(net, batch))
     assert out["depth"].shape == (1, 48, 64)
     assert out["prob_multi"].shape == (1, cfg.num_planes, 48, 64)
@@ -253,7 +231,7 @@ def test_config_presets_validation_and_json_round_trip():
 
 def test_missing_batch_keys_are_named():
     net = TDCNet(ModelConfig(**TINY), rngs=nnx.Rngs(0))
-    batch = make_batch(1, 1)
+    batch = example_batch(1, 1, (W, H))
     del batch["K_src"]
     with pytest.raises(ValueError, match="K_src"):
         net(batch)

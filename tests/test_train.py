@@ -330,21 +330,12 @@ _DATA_PARALLEL = """
 import json
 import jax, numpy as np, optax
 from jax.sharding import Mesh
+from tdc_jax.model import example_batch
 from tdc_jax.train import distributed, state as S, step as St
 from tdc_jax.train.config import load_config
 assert jax.device_count() == 4, jax.devices()
 cfg = load_config("smoke")
-W, H = cfg.model.image_size
-B = 4
-rs = np.random.default_rng(0)
-K = np.array([[30.0, 0, W / 2 - 0.5], [0, 30.0, H / 2 - 0.5], [0, 0, 1]], np.float32)
-T = np.eye(4, dtype=np.float32)
-T[0, 3] = -0.1
-gt = rs.uniform(0.5, 1.2, (B, H, W)).astype(np.float32)
-mask = rs.random((B, H, W)) < 0.4
-batch = dict(rgb_ref=rs.random((B, H, W, 3), np.float32), rgb_src=rs.random((B, 1, H, W, 3), np.float32),
-             depth_raw=np.where(mask, 0, gt).astype(np.float32), depth_gt=gt, mask=mask,
-             K_ref=np.tile(K, (B, 1, 1)), K_src=np.tile(K, (B, 1, 1, 1)), T_src_ref=np.tile(T, (B, 1, 1, 1)))
+batch = example_batch(4, cfg.model.num_source_views, cfg.model.image_size)
 out = {}
 for name, devices in (("four", jax.devices()), ("one", jax.devices()[:1])):
     mesh = Mesh(np.asarray(devices), ("data",))

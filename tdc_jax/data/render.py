@@ -624,7 +624,7 @@ def render_dataset(
         initial=done,
         unit="view",
         desc="render",
-        disable=not progress,
+        disable=not progress or done == num_scenes * P,  # a complete set shows no bar on every reuse
         dynamic_ncols=True,
     )
     try:
