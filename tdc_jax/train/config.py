@@ -172,9 +172,15 @@ def _check_keys(cls: type, d: dict[str, Any], what: str) -> None:
 
 
 def experiments_dirs() -> list[Path]:
-    """Where config names are looked up: ./experiments, then the repository's experiments/ folder."""
-    repo = Path(__file__).resolve().parents[2] / "experiments"
-    dirs = [Path.cwd() / "experiments", repo]
+    """Where config names are looked up: ./experiments, then the installed configs.
+
+    The repository's experiments/ folder installs as the package `tdc_jax.experiments` (the folder itself
+    under `pip install -e .`, a copy otherwise).
+    """
+    dirs = [Path.cwd() / "experiments"]
+    spec = importlib.util.find_spec("tdc_jax.experiments")
+    if spec is not None and spec.submodule_search_locations:
+        dirs += [Path(p) for p in spec.submodule_search_locations]
     return list(dict.fromkeys(d.resolve() for d in dirs if d.is_dir()))
 
 
