@@ -189,7 +189,9 @@ def bilinear_sample(image: Array, uv: Array) -> tuple[Array, Array]:
 
     The forward pass is a 4-tap XLA gather (which XLA fuses into its consumers). The gradient (to `image`
     and to `uv`) is reverse-mode only (`jax.grad`, `vjp`, `jacrev`; not `jvp`/`jacfwd`, and not twice): on
-    the CPU it is one pass of a C++ kernel (`tdc_jax.kernels`), elsewhere XLA's scatter-add.
+    the CPU it is one pass of a C++ kernel (`tdc_jax.kernels`), elsewhere XLA's scatter-add. A NaN
+    coordinate samples NaN and gets a NaN coordinate gradient (the kernel adds nothing for it to the image
+    gradient; XLA's gradient may put NaN there too).
     """
     image = jnp.asarray(image)
     _check_shape("image", image, (None, None, None))

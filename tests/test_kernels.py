@@ -119,6 +119,20 @@ def test_float64_gradient_under_x64(monkeypatch):
         assert_same_gradients(sample_vjp, image, uv, cotangent, monkeypatch=monkeypatch, **tol)
 
 
+def test_nan_coordinates_give_nan_coordinate_gradients_and_leave_the_image_gradient(monkeypatch):
+    image = jnp.arange(24.0, dtype=jnp.float32).reshape(3, 4, 2)
+    uv = jnp.array([[jnp.nan, 1.0], [1.5, jnp.nan], [1.5, 1.5], [jnp.inf, 1.0], [-jnp.inf, 0.5]])
+    cotangent = jnp.ones((5, 2), jnp.float32)
+    monkeypatch.setenv("TDC_JAX_CPU_KERNELS", "1")
+    grad_image, grad_uv = jax.jit(lambda *a: sample_vjp(*a))(image, uv, cotangent)
+    assert np.isnan(np.asarray(grad_uv[:2])).all()
+    np.testing.assert_array_equal(grad_uv[2:], [[4.0, 16.0], [0.0, 0.0], [0.0, 0.0]])
+    # Only the finite, inside sample (1.5, 1.5) contributes: a quarter of its cotangent to each of 4 pixels.
+    np.testing.assert_array_equal(
+        np.asarray(grad_image).sum(-1), [[0, 0, 0, 0], [0, 0.5, 0.5, 0], [0, 0.5, 0.5, 0]]
+    )
+
+
 def test_failed_build_names_the_command_and_leaves_no_partial_file(tmp_path, monkeypatch):
     monkeypatch.setenv("TDC_JAX_CACHE_DIR", str(tmp_path))
     with pytest.raises(RuntimeError, match=r"false .*bilinear_sample_grad_cpu\.cc failed \(exit 1\)"):

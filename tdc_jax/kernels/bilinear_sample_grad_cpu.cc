@@ -20,6 +20,7 @@
 #include <atomic>
 #include <cmath>
 #include <cstdint>
+#include <limits>
 #include <memory>
 #include <thread>
 #include <vector>
@@ -42,10 +43,16 @@ struct Taps {
   T fu, fv;
 };
 
+// Clamps to [lo, hi]; NaN becomes lo (so the integer cast below is always defined).
+template <typename T>
+inline T clamp_or_low(T x, T lo, T hi) {
+  return x > lo ? (x < hi ? x : hi) : lo;
+}
+
 template <typename T>
 inline Taps<T> taps_at(T u, T v, int64_t hs, int64_t ws) {
-  u = std::min(std::max(u, T(-2)), T(ws + 1));
-  v = std::min(std::max(v, T(-2)), T(hs + 1));
+  u = clamp_or_low(u, T(-2), T(ws + 1));
+  v = clamp_or_low(v, T(-2), T(hs + 1));
   const T u0f = std::floor(u), v0f = std::floor(v);
   const int64_t u0 = static_cast<int64_t>(u0f), v0 = static_cast<int64_t>(v0f);
   Taps<T> t;
@@ -145,7 +152,9 @@ void sample_backward(const Geometry& g, const T* image, const T* uv, const T* ct
       du += gc * ((T(1) - fv) * (p1[c] - p0[c]) + fv * (p3[c] - p2[c]));
       dv += gc * ((T(1) - fu) * (p2[c] - p0[c]) + fu * (p3[c] - p1[c]));
     }
-    // The clip in taps_at has zero gradient outside [-2, size + 1], where every tap is outside anyway.
+    // The clip in taps_at has zero gradient outside [-2, size + 1], where every tap is outside anyway. A NaN
+    // coordinate (whose sampled value is NaN) adds nothing to the image gradient and gets a NaN gradient.
+    if (std::isnan(uv[2 * s]) || std::isnan(uv[2 * s + 1])) du = dv = std::numeric_limits<T>::quiet_NaN();
     grad_uv[2 * s] = du;
     grad_uv[2 * s + 1] = dv;
   }
