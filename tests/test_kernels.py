@@ -140,6 +140,17 @@ def test_failed_build_names_the_command_and_leaves_no_partial_file(tmp_path, mon
     assert list((tmp_path / "kernels").iterdir()) == []
 
 
+def test_no_compiler_or_a_failed_build_warns_and_falls_back(tmp_path, monkeypatch):
+    check = kernels.cpu_kernels_available.__wrapped__  # the uncached function
+    monkeypatch.setattr(kernels, "_compiler", lambda: None)
+    with pytest.warns(RuntimeWarning, match="no C.. compiler found"):
+        assert check() is False
+    monkeypatch.setenv("TDC_JAX_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(kernels, "_compiler", lambda: "false")
+    with pytest.warns(RuntimeWarning, match=r"building the CPU gradient kernel failed(.|\n)*exit 1"):
+        assert check() is False
+
+
 def test_build_is_cached_by_source_flags_and_jaxlib(tmp_path, monkeypatch):
     monkeypatch.setenv("TDC_JAX_CACHE_DIR", str(tmp_path))
     compiler = kernels._compiler()
