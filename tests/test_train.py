@@ -57,7 +57,10 @@ def background(request, cache_dir, tmp_path_factory):
     from tdc_jax.train.config import load_config
     from tdc_jax.train.inputs import synthetic_root
 
-    users = {"test_data_parallel_step_equals_single_device", "test_two_processes_train_together_and_agree"}
+    users = {
+        "test_data_parallel_step_equals_single_device",
+        "test_two_processes_stop_together_on_one_ctrl_c_and_resume_exactly",
+    }
     if not users & {item.name for item in request.session.items}:
         yield None
         return
@@ -72,22 +75,20 @@ def background(request, cache_dir, tmp_path_factory):
             proc = subprocess.Popen([sys.executable, "-c", *args], cwd=ROOT, env=env, stdout=f, stderr=f)
         return proc, log
 
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
     workdir = tmp / "two_processes"
     jobs = {
         "data_parallel": start(
             "data_parallel", [_DATA_PARALLEL], f"--xla_force_host_platform_device_count=4 {FAST_COMPILE}"
         ),
-        "processes": [
-            start(f"process{i}", [_PROCESS, f"127.0.0.1:{port}", str(i), str(workdir)], FAST_COMPILE)
-            for i in range(2)
-        ],
+        # The interrupted run, which the test resumes, and an uninterrupted one to compare with.
+        "processes": _two_processes(start, "process", workdir, interrupt_on_read=3),
+        "reference": _two_processes(start, "reference", tmp / "two_processes_reference", 0),
         "workdir": workdir,
+        "start": start,
     }
     yield jobs
-    for proc, _ in [jobs["data_parallel"], *jobs["processes"]]:
+    started = [jobs["data_parallel"], *jobs["processes"], *jobs["reference"], *jobs.get("resumed", [])]
+    for proc, _ in started:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
@@ -386,31 +387,69 @@ def test_data_parallel_step_equals_single_device(background):
 
 
 _PROCESS = """
-import json, sys
+import json, os, signal, sys
 from tdc_jax.train import distributed
 distributed.initialize(sys.argv[1], 2, int(sys.argv[2]))
 import jax
+from tdc_jax.train import inputs
 from tdc_jax.train.config import load_config
 from tdc_jax.train.loop import train
 assert jax.process_count() == 2 and jax.device_count() == 2
-summary = train(load_config("smoke", ["steps=3", "checkpoint_every=3", "eval_batches=0", "batch_size=2"]),
-                sys.argv[3], progress=False)
-print("RESULT " + json.dumps({"process": jax.process_index(), "sha": summary["params_sha256"]}))
+class InterruptAfter:  # Ctrl-C to this process alone, on its n-th sample read
+    def __init__(self, source, n):
+        self.source, self.n, self.reads = source, n, 0
+    def __len__(self):
+        return len(self.source)
+    def __getitem__(self, index):
+        self.reads += 1
+        if self.reads == self.n:
+            os.kill(os.getpid(), signal.SIGINT)
+        return self.source[index]
+config = load_config("smoke", ["steps=6", "checkpoint_every=6", "eval_batches=0", "batch_size=2"])
+train_source, val_source = inputs.make_sources(config)
+interrupt_on_read = int(sys.argv[4])
+if interrupt_on_read and jax.process_index() == 1:
+    train_source = InterruptAfter(train_source, interrupt_on_read)
+summary = train(config, sys.argv[3], train_source=train_source, val_source=val_source, progress=False)
+print("RESULT " + json.dumps({"process": jax.process_index(), **summary}))
 """
 
 
-def test_two_processes_train_together_and_agree(background):
-    workdir = background["workdir"]
-    for proc, log in background["processes"]:
+def _two_processes(start, name: str, workdir: Path, interrupt_on_read: int) -> list:
+    """Both processes of a 2-process smoke run (6 steps) on localhost; process 1 may get Ctrl-C alone."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    args = [f"127.0.0.1:{port}", str(workdir), str(interrupt_on_read)]
+    return [start(f"{name}{i}", [_PROCESS, args[0], str(i), *args[1:]], FAST_COMPILE) for i in range(2)]
+
+
+def _results(processes) -> list[dict]:
+    """Each process's summary, after asserting that it exited cleanly."""
+    for proc, log in processes:
         assert proc.wait(timeout=600) == 0, log.read_text()[-4000:]
     results = [
         json.loads(line[7:])
-        for _, log in background["processes"]
+        for _, log in processes
         for line in log.read_text().splitlines()
         if line.startswith("RESULT ")
     ]
     assert sorted(r["process"] for r in results) == [0, 1]
-    assert results[0]["sha"] == results[1]["sha"]
+    return results
+
+
+def test_two_processes_stop_together_on_one_ctrl_c_and_resume_exactly(background):
+    # Process 1 alone gets Ctrl-C. Both must stop at the same step (else the other would hang in the next
+    # collective), save one checkpoint, and a rerun must end where an uninterrupted run ends.
+    workdir = background["workdir"]
+    stopped = _results(background["processes"])
+    assert all(r["interrupted"] for r in stopped) and stopped[0]["step"] == stopped[1]["step"]
+    step = stopped[0]["step"]
+    assert 1 <= step < 6 and (workdir / "checkpoints" / str(step)).is_dir()
+    background["resumed"] = _two_processes(background["start"], "resumed", workdir, 0)  # killed if we fail
+    finished = _results(background["resumed"])
+    reference = _results(background["reference"])
+    assert {r["params_sha256"] for r in finished} == {reference[0]["params_sha256"]}
+    assert {r["params_sha256"] for r in reference} == {reference[0]["params_sha256"]}
     records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in records] == [1, 2, 3] and all(np.isfinite(r["loss"]) for r in records)
-    assert (workdir / "checkpoints" / "3").is_dir()
+    assert [r["step"] for r in records] == [1, 2, 3, 4, 5, 6] and all(np.isfinite(r["loss"]) for r in records)

@@ -21,8 +21,9 @@ Workdir rules:
 Robustness: metrics of step N are fetched after step N+1 is dispatched (the host never stalls the
 device); a non-finite loss or gradient stops the run naming the step, before any checkpoint of the bad
 state (pending metrics are checked before every save); SIGINT/SIGTERM finish the current step, save a
-checkpoint and exit (a second Ctrl-C aborts at once). Only process 0 logs and writes files other than
-checkpoints.
+checkpoint and exit (a second Ctrl-C aborts at once); with several processes, a signal to any one of them
+stops all of them at one common step (JAX's preemption service). Only process 0 logs and writes files
+other than checkpoints.
 """
 
 from __future__ import annotations
@@ -34,13 +35,14 @@ import os
 import shutil
 import signal
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
+from jax.experimental import multihost_utils
 from tqdm import tqdm
 
 from tdc_jax.cache import user_cache_dir
@@ -181,23 +183,39 @@ def _write_json_atomic(path: Path, obj: Any) -> None:
 
 
 @contextmanager
-def _stop_on_signals() -> Iterator[dict[str, Any]]:
-    """While active, SIGINT/SIGTERM set flag["signal"] (the loop saves and exits at the next step
-    boundary); a second SIGINT raises KeyboardInterrupt at once."""
-    flag: dict[str, Any] = {"signal": None}
+def _stop_on_signals() -> Iterator[Callable[[int], str | None]]:
+    """While active, SIGINT/SIGTERM ask the loop to save and exit; yields `should_stop(step)`, asked at every
+    step boundary, which returns the signal's name once the loop should stop (else None). A second SIGINT
+    raises KeyboardInterrupt at once.
+
+    With several processes every one must stop at the same step, or the others would wait forever in the
+    next collective. So there the signal goes to JAX's preemption service instead (SIGINT is passed on as
+    SIGTERM, which the service watches): it tells every process, they agree on the next common step, and
+    `should_stop` returns True on all of them at that step."""
+    seen: dict[str, str | None] = {"signal": None}
+    several = jax.process_count() > 1 and jax.config.jax_enable_preemption_service
+    watched = (signal.SIGINT,) if several else (signal.SIGINT, signal.SIGTERM)
 
     def handler(signum: int, frame: Any) -> None:
-        if flag["signal"] is not None and signum == signal.SIGINT:
+        if seen["signal"] is not None and signum == signal.SIGINT:
             raise KeyboardInterrupt
-        flag["signal"] = signal.Signals(signum).name
+        seen["signal"] = signal.Signals(signum).name
+        if several:
+            signal.raise_signal(signal.SIGTERM)  # to the preemption service's own handler
+
+    def should_stop(step: int) -> str | None:
+        if not several:
+            return seen["signal"]
+        reached = multihost_utils.reached_preemption_sync_point(step)
+        return (seen["signal"] or "a signal to another process") if reached else None
 
     try:
-        previous = {s: signal.signal(s, handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        previous = {s: signal.signal(s, handler) for s in watched}
     except ValueError:  # not the main thread: signals stay as they are
-        yield flag
+        yield should_stop
         return
     try:
-        yield flag
+        yield should_stop
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
@@ -368,10 +386,10 @@ def train(
 
     ok = False
     try:
-        with _stop_on_signals() as flag:
+        with _stop_on_signals() as should_stop:
             while step < steps:
-                if flag["signal"]:
-                    interrupted = flag["signal"]
+                interrupted = should_stop(step)
+                if interrupted:
                     break
                 batch = next(iterator)
                 batch = distributed.to_global({k: batch[k] for k in ARRAY_KEYS}, mesh)
