@@ -96,3 +96,28 @@ def test_avg_pool_factor():
     np.testing.assert_array_equal(avg_pool_factor(x, 2)[0, :, :, 0], [[2.5, 4.5], [10.5, 12.5]])
     with pytest.raises(ValueError, match="divisible"):
         avg_pool_factor(jnp.ones((1, 5, 4, 1)), 2)
+
+
+def _centre_tap(conv: nnx.Conv) -> None:
+    """Makes a 1-in, 1-out conv copy its kernel-centre input pixel."""
+    k = np.zeros(conv.kernel[...].shape, np.float32)
+    k[k.shape[0] // 2, k.shape[1] // 2, 0, 0] = 1.0
+    conv.kernel[...] = jnp.asarray(k)
+
+
+def test_feature_grid_strided_paths_agree_and_sit_on_input_pixel_4j_plus_1():
+    from tdc_jax.model.features import BasicBlock
+    from tdc_jax.model.layers import ConvBN
+
+    first = ConvBN(1, 1, 3, 2, dtype=jnp.float32, rngs=nnx.Rngs(0))  # the SPP extractor's first conv
+    block = BasicBlock(1, 1, 2, 1, dtype=jnp.float32, rngs=nnx.Rngs(0))  # its strided residual stage
+    for conv in (first.conv, block.conv1.conv, block.conv2.conv, block.proj.conv):
+        _centre_tap(conv)
+    first.eval()
+    block.eval()  # BatchNorm with its initial statistics: the identity up to eps
+    x = jnp.asarray(np.random.default_rng(0).uniform(0.1, 1.0, (1, 16, 24, 1)), jnp.float32)
+    half = first(x)
+    np.testing.assert_allclose(half, x[:, 1::2, 1::2], rtol=1e-4)  # "SAME": input pixel 2i + 1
+    # Main path and 1x1 projection pick the same half-resolution pixel 2j: the sum is twice it.
+    np.testing.assert_allclose(block(half), 2 * half[:, ::2, ::2], rtol=1e-4)
+    np.testing.assert_allclose(block(half), 2 * x[:, 1::4, 1::4], rtol=1e-4)  # input pixel 4j + 1

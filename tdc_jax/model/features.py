@@ -3,6 +3,12 @@
 PSMNet's layout: three 3x3 convs (the first with stride 2), four residual stages (the second with
 stride 2, the fourth dilated), then spatial pyramid pooling (average pools of several window sizes, a 1x1
 conv each, upsampled back) concatenated with the stage-2 and stage-4 outputs and fused by two convs.
+
+Grid: the first conv ("SAME", stride 2) centres half-resolution pixel i on input pixel 2i + 1, and the
+strided residual stage (symmetric padding) centres feature pixel j on half-resolution pixel 2j, so feature
+pixel j sits on input pixel 4j + 1 (tests/test_layers.py). The intrinsics, the pooling of the injected
+probabilities and the upsampling use the pixel-centre convention, 4j + 1.5: 0.5 input px away. All-"SAME"
+padding would put the grid at 4j + 3 and all-symmetric padding at 4j, 1.5 px away either way.
 """
 
 from __future__ import annotations
@@ -21,7 +27,11 @@ class BasicBlock(nnx.Module):
     """ResNet basic block as in PSMNet: conv-BN-ReLU, conv-BN, plus the (projected) input; no final ReLU."""
 
     def __init__(self, cin: int, cout: int, stride: int, dilation: int, *, dtype: Any, rngs: nnx.Rngs):
-        self.conv1 = ConvBN(cin, cout, 3, stride, dilation=dilation, dtype=dtype, rngs=rngs)
+        # Symmetric padding keeps a strided conv1 on the grid of the 1x1 strided projection (with "SAME"
+        # the two paths would be one input pixel apart). At stride 1 it equals "SAME".
+        self.conv1 = ConvBN(
+            cin, cout, 3, stride, dilation=dilation, padding="symmetric", dtype=dtype, rngs=rngs
+        )
         self.conv2 = ConvBN(cout, cout, 3, 1, dilation=dilation, relu=False, dtype=dtype, rngs=rngs)
         self.proj = (
             ConvBN(cin, cout, 1, stride, relu=False, dtype=dtype, rngs=rngs)

@@ -94,16 +94,26 @@ def conv2d(
     strides: int = 1,
     *,
     dilation: int = 1,
+    padding: str = "same",
     use_bias: bool = False,
     dtype: Any = jnp.float32,
     rngs: nnx.Rngs,
 ) -> nnx.Conv:
-    """`nnx.Conv` ("SAME" padding) with the He-normal host init and float32 parameters."""
+    """`nnx.Conv` with the He-normal host init and float32 parameters.
+
+    padding: "same" (TF/XLA "SAME": with stride 2 on an even size it pads only the far side, so output i
+    is centred on input 2i + 1 for a 3x3 kernel) or "symmetric" (dilation * (k - 1) / 2 on both sides, like
+    PyTorch's padding=1: output i centred on input 2i, the same grid as a 1x1 stride-2 conv).
+    """
+    if padding not in ("same", "symmetric"):
+        raise ValueError(f"padding must be 'same' or 'symmetric', got {padding!r}")
+    pad = dilation * (kernel_size - 1) // 2
     return nnx.Conv(
         in_features,
         out_features,
         (kernel_size, kernel_size),
         strides,
+        padding="SAME" if padding == "same" else ((pad, pad), (pad, pad)),
         kernel_dilation=dilation,
         use_bias=use_bias,
         dtype=dtype,
@@ -153,20 +163,28 @@ class ConvBN(nnx.Module):
         *,
         ndim: int = 2,
         dilation: int = 1,
+        padding: str = "same",
         relu: bool = True,
         dtype: Any = jnp.float32,
         impl: str = "auto",
         rngs: nnx.Rngs,
     ):
         if ndim == 3:
-            if dilation != 1:
-                raise ValueError("ConvBN: dilation is only supported for 2D convolutions")
+            if dilation != 1 or padding != "same":
+                raise ValueError("ConvBN: dilation and symmetric padding are only supported in 2D")
             self.conv = Conv3D(
                 in_features, out_features, kernel_size, strides, dtype=dtype, impl=impl, rngs=rngs
             )
         else:
             self.conv = conv2d(
-                in_features, out_features, kernel_size, strides, dilation=dilation, dtype=dtype, rngs=rngs
+                in_features,
+                out_features,
+                kernel_size,
+                strides,
+                dilation=dilation,
+                padding=padding,
+                dtype=dtype,
+                rngs=rngs,
             )
         self.bn = nnx.BatchNorm(out_features, momentum=0.9, dtype=dtype, rngs=rngs)
         self.relu = relu
