@@ -11,9 +11,9 @@ Expected on the 2-core project machine (measured, fresh caches, shared machine):
 all (render 20 s, first step 48 s, 3-4 steps/s), final validation (transparent-mask pixels):
 
                   rmse     rel     mae  delta_1.05  delta_1.10  delta_1.25
-    depth        0.074   0.097   0.065        31.0        59.6        94.7
-    depth_single 0.084   0.113   0.070        32.7        56.9        87.8
-    depth_multi  0.098   0.130   0.089        18.2        34.1        90.1
+    depth        0.076   0.104   0.067        24.5        52.9        95.1
+    depth_single 0.105   0.146   0.093        27.1        40.4        78.9
+    depth_multi  0.080   0.108   0.070        27.4        50.3        92.8
     raw          0.516   0.704   0.480         3.1         6.8        21.0
 """
 
