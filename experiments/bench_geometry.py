@@ -14,24 +14,13 @@ from __future__ import annotations
 
 import argparse
 import os
-import statistics
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+from tdc_jax.experiments._timing import median_seconds
 
 from tdc_jax import geometry, kernels
-
-
-def median_seconds(fn, repeats: int) -> float:
-    fn()  # warm-up (and compilation for JAX)
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def scene(planes: int, channels: int, h: int, w: int):

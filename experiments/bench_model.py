@@ -17,7 +17,6 @@ import argparse
 import json
 import os
 import resource
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -28,6 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import nnx
+from tdc_jax.experiments._timing import median_seconds
 
 from tdc_jax.losses import LossWeights
 from tdc_jax.model import ModelConfig, TDCNet, example_batch
@@ -40,16 +40,6 @@ def _flops(compiled) -> float:
     if isinstance(cost, list | tuple):  # older jax returned one dict per computation
         cost = cost[0] if cost else {}
     return float((cost or {}).get("flops", float("nan")))
-
-
-def _time(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
 
 
 def peak_rss_gib() -> float:
@@ -82,7 +72,7 @@ def bench(cfg: ModelConfig, batch_size: int, repeats: int, train: bool) -> dict[
             box[0], metrics = compiled(box[0], batch, rng)
             jax.block_until_ready(metrics["loss"])
 
-        res["train_step_s"] = _time(run_step, repeats)
+        res["train_step_s"] = median_seconds(run_step, repeats)
         res["train_gflops_per_s"] = res["train_gflop"] / res["train_step_s"]
         net = nnx.merge(graphdef, box[0].params, box[0].rest)
 
@@ -94,7 +84,7 @@ def bench(cfg: ModelConfig, batch_size: int, repeats: int, train: bool) -> dict[
     compiled = fwd.lower(state, batch1).compile()
     res["infer_compile_s"] = time.perf_counter() - t
     res["infer_gflop"] = _flops(compiled) / 1e9
-    res["infer_s"] = _time(lambda: jax.block_until_ready(compiled(state, batch1)), repeats)
+    res["infer_s"] = median_seconds(lambda: jax.block_until_ready(compiled(state, batch1)), repeats)
     res["infer_gflops_per_s"] = res["infer_gflop"] / res["infer_s"]
     res["peak_rss_gib"] = peak_rss_gib()
     return res
