@@ -104,7 +104,7 @@ def test_values_units_mask(cp_root):
     u, v = _find_mark(s["rgb_ref"])
     np.testing.assert_allclose(s["rgb_ref"][v, u], np.array([250, 10, 90]) / 255.0, atol=1e-6)  # RGB order
     assert s["depth_gt"][0, 0] == pytest.approx(0.9)  # mm / factor_depth
-    assert s["mask"].sum() == 121 and s["mask"][v, u]  # label > 0
+    assert s["mask"].sum() == 121 and s["mask"][v, u]  # the transparent object (id 3)
     assert s["depth_raw"][v, u] == 0 and s["depth_raw"][0, 0] == pytest.approx(0.9)
     np.testing.assert_allclose(s["K_ref"], K, rtol=1e-6)
 
@@ -239,3 +239,70 @@ def test_check_data_flags_world_to_camera_poses(fresh_root):
     report = check_dataset(fresh_root, "clearpose", progress=False)
     assert len(report.problems) == 1 and "set8/scene4/metadata.mat" in report.problems[0]
     assert "looks world-to-camera" in report.problems[0]
+
+
+def _rewrite(path: Path, edit) -> None:
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    edit(img)
+    cv2.imwrite(str(path), img)
+
+
+def test_mask_holds_transparent_objects_only(fresh_root):
+    """Ids above 63 are ClearPose's opaque YCB/HOPE objects: neither network input mask nor scored."""
+    from tdc_jax.data.clearpose import CLEARPOSE_MAX_TRANSPARENT_ID
+
+    assert CLEARPOSE_MAX_TRANSPARENT_ID == 63
+
+    def add_objects(label):
+        label[10:20, 10:20] = 64  # opaque
+        label[30:40, 10:20] = 200  # opaque
+        label[50:60, 10:20] = 63  # the last transparent id
+
+    _rewrite(fresh_root / "set1" / "scene1" / "000000-label.png", add_objects)
+    with pytest.warns(UserWarning):
+        s = ClearPose(fresh_root, "train")[0]
+    assert s["mask"].sum() == 121 + 100
+    assert not s["mask"][10:20, 10:20].any() and not s["mask"][30:40, 10:20].any()
+    assert s["mask"][50:60, 10:20].all()
+    report = check_dataset(fresh_root, "clearpose", progress=False)
+    assert report.ok and report.masked_pixels == 10 * 121 + 100  # 10 frames, one holds the id-63 patch
+
+
+def test_ground_truth_outside_the_plane_range_is_kept(fresh_root):
+    def far(depth):
+        depth[0:10, 0:10] = 2000  # 2 m: beyond d_max = 1.5 m
+
+    def label_far(label):
+        label[0:10, 0:10] = 5
+
+    d = fresh_root / "set1" / "scene1"
+    for name in ("000000-depth_true.png", "000000-depth.png"):
+        _rewrite(d / name, far)
+    _rewrite(d / "000000-label.png", label_far)
+    with pytest.warns(UserWarning):
+        s = ClearPose(fresh_root, "train")[0]
+    assert s["depth_gt"][0:10, 0:10] == pytest.approx(2.0)  # scored ground truth, not clipped
+    assert s["mask"][0:10, 0:10].all()
+    assert (s["depth_raw"][0:10, 0:10] == 0).all()  # the raw input is clipped to the plane range
+    report = check_dataset(fresh_root, "clearpose", progress=False)
+    assert (report.masked_out_of_range, report.masked_pixels) == (100, 10 * 121 + 100)
+    assert any(n.startswith("100 of 1310 masked ground-truth pixels (7.63%)") for n in report.notes)
+
+
+def test_check_data_clearpose_splits_and_empty_data(fresh_root):
+    report = check_dataset(fresh_root, "clearpose", progress=False)
+    assert "the paper's train split: 5 frames in 1 scenes on disk" in report.notes
+    assert "the paper's test split: 5 frames in 1 scenes on disk" in report.notes
+    shutil.rmtree(fresh_root / "set8")
+    notes = check_dataset(fresh_root, "clearpose", progress=False).notes
+    assert any(
+        n.startswith("the paper's test split: 0 frames in 0 scenes") and "no sample" in n for n in notes
+    )
+    for f in (fresh_root / "set1" / "scene1").glob("*-label.png"):
+        _rewrite(f, lambda label: label.__setitem__(label > 0, 70))  # only opaque objects left
+    report = check_dataset(fresh_root, "clearpose", progress=False)
+    assert len(report.problems) == 1 and "no transparent pixel in any of the 5 frames" in report.problems[0]
+    for f in (fresh_root / "set1" / "scene1").glob("*-depth.png"):
+        _rewrite(f, lambda depth: depth.fill(0))
+    problems = check_dataset(fresh_root, "clearpose", progress=False).problems
+    assert len(problems) == 2 and "raw depth is 0 in every one of the 5 frames" in problems[1]

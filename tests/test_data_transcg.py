@@ -7,7 +7,11 @@ Every image is made of constant 4x3 blocks, so both the area resize (RGB) and th
 from __future__ import annotations
 
 import json
+import pickle
 import shutil
+import subprocess
+import sys
+import textwrap
 from pathlib import Path
 
 import cv2
@@ -42,7 +46,7 @@ def expected(cam: int) -> dict[str, np.ndarray]:
     depth_mm = 500.0 + BX + 2 * cam  # raw: 0.5 m + x mm
     depth_mm[:, :10] = 1700.0  # beyond d_max = 1.5 m: must become 0
     gt_mm = 600.0 + BY  # gt: 0.6 m + y mm
-    gt_mm[:20, :] = 200.0  # below d_min = 0.3 m
+    gt_mm[:20, :] = 200.0  # below d_min = 0.3 m: kept (only raw depth is clipped)
     gt_mask = (BX >= 100) & (BX < 200)
     return {
         "rgb": np.stack([(BX * 7) % 256, (BY * 11) % 256, np.full_like(BX, 200 + cam)], -1),
@@ -118,9 +122,10 @@ def test_values_channels_units_and_intrinsics(transcg_root):
     np.testing.assert_allclose(s["rgb_src"][0], e2["rgb"] / 255.0, atol=1e-6)  # camera 2 (its own B value)
     raw = np.where(e1["depth_mm"] <= 1500, e1["depth_mm"] / 1000.0, 0.0)
     np.testing.assert_allclose(s["depth_raw"], raw, atol=1e-6)  # mm -> m; outside [0.3, 1.5] -> 0
-    gt = np.where(e1["gt_mm"] >= 300, e1["gt_mm"] / 1000.0, 0.0)
-    np.testing.assert_allclose(s["depth_gt"], gt, atol=1e-6)
-    np.testing.assert_array_equal(s["mask"], e1["gt_mask"] & (gt > 0))
+    # Ground truth is not clipped: its rows at 0.2 m (below d_min) stay, in the mask, and are scored.
+    np.testing.assert_allclose(s["depth_gt"], e1["gt_mm"] / 1000.0, atol=1e-6)
+    assert s["depth_gt"][0, 150] == pytest.approx(0.2) and s["mask"][0, 150]
+    np.testing.assert_array_equal(s["mask"], e1["gt_mask"])
     K = s["K_ref"]
     np.testing.assert_allclose(
         K,
@@ -220,11 +225,22 @@ def test_missing_extrinsic_and_fallbacks(fresh_root):
     ext = fresh_root / "T_camera2_camera1.npy"
     moved = fresh_root / "elsewhere.npy"
     ext.rename(moved)
-    with pytest.raises(FileNotFoundError, match="T_camera2_camera1.npy was not found"):
+    with pytest.raises(FileNotFoundError, match=r"T_camera2_camera1.npy was not found.*pass .* --extrinsic"):
         TransCG(fresh_root, "train")
     assert len(TransCG(fresh_root, "train", extrinsic_path=moved)) == 2  # explicit path
     shutil.copy(moved, fresh_root / "camera_intrinsics" / "T_camera2_camera1.npy")
     assert len(TransCG(fresh_root, "train")) == 2  # under camera_intrinsics/
+
+
+def test_extrinsic_under_calibration_folder(fresh_root):
+    """TransCG's tooling keeps the extrinsic under calibration/: found there, before camera_intrinsics/."""
+    from tdc_jax.data.transcg import find_extrinsic
+
+    (fresh_root / "calibration").mkdir()
+    (fresh_root / "T_camera2_camera1.npy").rename(fresh_root / "calibration" / "T_camera2_camera1.npy")
+    np.save(fresh_root / "camera_intrinsics" / "T_camera2_camera1.npy", np.eye(4))
+    assert find_extrinsic(fresh_root) == fresh_root / "calibration" / "T_camera2_camera1.npy"
+    np.testing.assert_allclose(TransCG(fresh_root, "train")[0]["T_src_ref"][0], _T21(), atol=1e-6)
 
 
 def test_split_mismatch(fresh_root):
@@ -271,3 +287,171 @@ def test_check_data_reports_every_problem(fresh_root, capsys):
     out = capsys.readouterr().out
     assert "rgb2.png" in out and "must be 16-bit" in out and "truncated PNG" in out
     assert "4 perspectives" in out and "3 problem(s)" in out
+
+
+def _set_json(path: Path, **fields) -> None:
+    path.write_text(json.dumps({**json.loads(path.read_text()), **fields}))
+
+
+def _check(root: Path, **kwargs):
+    return check_dataset(root, "transcg", progress=False, **kwargs)
+
+
+# Camera 1 of each of the 4 perspectives: mask columns 400-799 (400 px) of 720 rows; rows 0-59 hold 0.2 m.
+MASKED_PER_VIEW, OUT_OF_RANGE_PER_VIEW = 400 * 720, 400 * 60
+
+
+def test_check_data_notes_masked_ground_truth_outside_the_plane_range(transcg_root):
+    report = _check(transcg_root)
+    assert report.ok
+    assert (report.masked_pixels, report.masked_out_of_range) == (
+        4 * MASKED_PER_VIEW,
+        4 * OUT_OF_RANGE_PER_VIEW,
+    )
+    assert any(
+        n.startswith(
+            f"{4 * OUT_OF_RANGE_PER_VIEW} of {4 * MASKED_PER_VIEW} masked ground-truth pixels (8.33%)"
+        )
+        and "0.3-1.5 m" in n
+        for n in report.notes
+    ), report.notes
+    wide = _check(transcg_root, depth_range=(0.1, 2.0))
+    assert wide.masked_out_of_range == 0 and any("0 of" in n and "0.1-2 m" in n for n in wide.notes)
+
+
+def test_check_data_default_range_is_the_models():
+    from tdc_jax.data.check import DEFAULT_DEPTH_RANGE
+    from tdc_jax.model import ModelConfig
+
+    assert DEFAULT_DEPTH_RANGE == (ModelConfig().depth_min, ModelConfig().depth_max)
+
+
+def test_masked_gt_out_of_range():
+    gt = np.array([[0.0, 0.2, 0.3], [1.0, 1.5, 1.6]], np.float32)
+    mask = np.array([[True, True, True], [True, False, True]])
+    assert io.masked_gt_out_of_range(gt, mask, 0.3, 1.5) == (2, 4)  # 0.2 and 1.6; gt 0 is not counted
+    assert io.masked_gt_out_of_range(gt, ~mask, 0.3, 1.5) == (0, 1)
+
+
+@pytest.mark.parametrize("split", ["train", "test"])
+def test_check_data_reports_an_empty_split(fresh_root, split):
+    _set_json(fresh_root / "metadata.json", **{split: []})
+    report = _check(fresh_root)
+    assert report.problems == [f"{fresh_root / 'metadata.json'}: the '{split}' list of scene ids is empty"]
+
+
+def test_check_data_reports_a_split_without_samples(fresh_root):
+    _set_json(fresh_root / "scene2" / "metadata.json", L515_valid_perspective_list=[])
+    assert len(TransCG(fresh_root, "test")) == 0
+    report = _check(fresh_root)
+    assert len(report.problems) == 1 and "the 'test' split has no sample" in report.problems[0]
+
+
+def test_check_data_reports_no_transparent_pixel(fresh_root):
+    for d in fresh_root.glob("scene*/*/"):
+        cv2.imwrite(str(d / "depth1-gt-mask.png"), np.zeros((H, W), np.uint8))
+    report = _check(fresh_root)
+    assert (
+        len(report.problems) == 1
+        and "no transparent pixel in any of the 4 perspectives" in report.problems[0]
+    )
+
+
+def test_check_data_reports_zero_raw_depth(fresh_root):
+    zero = np.zeros((H, W), np.uint16)
+    cv2.imwrite(str(fresh_root / "scene1" / "2" / "depth1.png"), zero)
+    report = _check(fresh_root)
+    assert report.problems == [f"{fresh_root / 'scene1' / '2' / 'depth1.png'}: raw depth is 0 everywhere"]
+    for d in fresh_root.glob("scene*/*/"):
+        cv2.imwrite(str(d / "depth1.png"), zero)
+    report = _check(fresh_root)
+    assert (
+        len(report.problems) == 1
+        and "raw depth is 0 in every one of the 4 perspectives" in report.problems[0]
+    )
+
+
+@pytest.mark.parametrize(
+    "where, field, value, message",
+    [
+        ("metadata.json", "train", 5, "'train' must be a list of ids, got 5"),
+        ("metadata.json", "test", [2, "x"], "'test' holds 'x', which is not an id"),
+        ("scene1/metadata.json", "D435_valid_perspective_list", [0, 1.5], "holds 1.5, which is not an id"),
+        ("scene1/metadata.json", "L515_valid_perspective_list", {"0": 1}, "must be a list of ids"),
+        ("scene1/metadata.json", "type", "stacked", "'type' must be 'cluttered' or 'isolated'"),
+    ],
+)
+def test_malformed_metadata_named_by_reader_and_check_data(fresh_root, where, field, value, message):
+    _set_json(fresh_root / where, **{field: value})
+    split = "test" if field == "test" else "train"
+    with pytest.raises(io.DatasetError, match=rf"{where}: .*{message}"):
+        TransCG(fresh_root, split)
+    report = _check(fresh_root)  # listed, not a crash
+    assert any(str(fresh_root / where) in p and message in p for p in report.problems), report.problems
+
+
+def test_check_data_cli_lists_malformed_metadata(fresh_root, capsys):
+    from tdc_jax.cli import main
+
+    _set_json(fresh_root / "metadata.json", train=5)
+    assert main(["check-data", str(fresh_root), "--format", "transcg", "--no-progress"]) == 1
+    out = capsys.readouterr().out
+    assert "metadata.json: 'train' must be a list of ids, got 5" in out and "1 problem(s)" in out
+
+
+def test_string_valued_npy_names_the_file(fresh_root):
+    path = fresh_root / "camera_intrinsics" / "1-camIntrinsics-D435.npy"
+    np.save(path, np.array([["927", "0", "651"], ["0", "927", "349"], ["0", "0", "1"]]))
+    with pytest.raises(
+        io.DatasetError, match=r"1-camIntrinsics-D435.npy: camera intrinsics must hold numbers"
+    ):
+        TransCG(fresh_root, "train")
+    assert any("1-camIntrinsics-D435.npy" in p for p in _check(fresh_root).problems)
+
+
+def test_dataset_error_pickles_with_its_file():
+    e = io.DatasetError("/data/scene1/0/rgb1.png", "truncated PNG")
+    e2 = pickle.loads(pickle.dumps(e))
+    assert type(e2) is io.DatasetError and str(e2) == str(e) == "/data/scene1/0/rgb1.png: truncated PNG"
+    assert e2.path == e.path and e2.problem == e.problem
+
+
+def test_truncated_png_in_a_grain_worker_names_the_file(fresh_root):
+    from tdc_jax.data.pipeline import make_dataset
+
+    p = fresh_root / "scene1" / "2" / "rgb1.png"
+    p.write_bytes(p.read_bytes()[:5000])
+    ds = make_dataset(
+        TransCG(fresh_root, "train"),
+        batch_size=1,
+        seed=0,
+        shuffle=False,
+        num_epochs=1,
+        shard_by_process=False,
+        num_workers=2,
+    )
+    with pytest.raises(Exception, match=r"scene1/2/rgb1.png: truncated PNG") as caught:
+        list(ds)
+    assert isinstance(caught.value, io.DatasetError)
+
+
+def test_public_names_import_lazily():
+    code = textwrap.dedent(
+        """
+        import sys
+        import tdc_jax.data as d
+        assert not {"mitsuba", "grain", "jax", "scipy"} & set(sys.modules), "imported too much"
+        from tdc_jax.data import ClearPose, DatasetError, TransCG, check_dataset
+        assert TransCG.__module__ == "tdc_jax.data.transcg"
+        assert ClearPose.__module__ == "tdc_jax.data.clearpose"
+        assert "mitsuba" not in sys.modules and "grain" not in sys.modules
+        assert "TransCG" in dir(d)
+        try:
+            d.Nope
+        except AttributeError as e:
+            assert "Nope" in str(e)
+        else:
+            raise SystemExit("no AttributeError")
+        """
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)

@@ -2,7 +2,9 @@
 
 The readers stop at the first bad file (which is what training wants); before a long run one wants the
 full list: missing files, unreadable or truncated PNGs, 8-bit depth, calibration of the wrong shape,
-mismatched image sizes, metadata that disagrees with the folders.
+mismatched image sizes, malformed metadata or metadata that disagrees with the folders, an empty split,
+no transparent pixel anywhere, raw depth that is 0 everywhere. A note says how much of the masked ground
+truth lies outside the model's plane range.
 """
 
 from __future__ import annotations
@@ -17,10 +19,18 @@ from tdc_jax.data import io
 
 PathLike = str | os.PathLike
 
+# The model's default plane range (ModelConfig.depth_min, depth_max), for the out-of-range note; a constant
+# here because importing the model would pull JAX into a numpy-only scan.
+DEFAULT_DEPTH_RANGE = (0.3, 1.5)
+
 
 @dataclass
 class Report:
-    """Outcome of a scan: `problems` (one line each, naming the file) and counts of what was checked."""
+    """Outcome of a scan: `problems` (one line each, naming the file) and counts of what was checked.
+
+    The pixel counts cover the reference view of each sample (TransCG's camera 1, each ClearPose frame) at
+    the files' own resolution: what the readers turn into the network's mask and ground truth.
+    """
 
     root: Path
     format: str
@@ -28,6 +38,11 @@ class Report:
     notes: list[str] = field(default_factory=list)  # findings that are not errors
     files_checked: int = 0
     units_checked: int = 0  # perspectives (TransCG) or frames (ClearPose)
+    views_read: int = 0  # reference views whose files all read
+    masked_pixels: int = 0  # transparent mask & (gt > 0)
+    masked_out_of_range: int = 0  # of those, ground truth outside the plane range
+    raw_valid_pixels: int = 0  # raw depth > 0
+    zero_raw_files: list[str] = field(default_factory=list)  # raw depth PNGs that are 0 everywhere
 
     @property
     def ok(self) -> bool:
@@ -39,6 +54,23 @@ class Report:
         counts = f"{self.units_checked} {unit}, {self.files_checked} files"
         return f"{self.format} dataset {self.root}: {counts}: {state}"
 
+    def merge(self, other: Report) -> None:
+        """Add a per-unit report (problems and counts; notes stay the caller's)."""
+        self.problems += other.problems
+        self.zero_raw_files += other.zero_raw_files
+        for name in _COUNTS:
+            setattr(self, name, getattr(self, name) + getattr(other, name))
+
+
+_COUNTS = (
+    "files_checked",
+    "units_checked",
+    "views_read",
+    "masked_pixels",
+    "masked_out_of_range",
+    "raw_valid_pixels",
+)
+
 
 def _attempt(report: Report, fn: Callable[..., Any], *args: Any) -> Any:
     """Run one reader; a dataset error becomes a report line instead of stopping the scan."""
@@ -49,15 +81,59 @@ def _attempt(report: Report, fn: Callable[..., Any], *args: Any) -> Any:
         return None
 
 
-def _read_view(report: Report, files: dict[str, Path], readers: dict[str, Callable]) -> None:
-    shapes = {}
+def _read_view(report: Report, files: dict[str, Path], readers: dict[str, Callable]) -> dict[str, Any] | None:
+    """Read every file of one view; returns {key: array} when all read and share one size, else None."""
+    arrays, shapes = {}, {}
     for key, path in files.items():
         report.files_checked += 1
         arr = _attempt(report, readers[key], path)
         if arr is not None:
-            shapes[path] = arr.shape
-    if len(shapes) > 1:
-        _attempt(report, io.check_same_size, shapes)
+            arrays[key], shapes[path] = arr, arr.shape
+    if len(shapes) > 1 and _attempt(report, io.check_same_size, shapes) is None:
+        return None
+    return arrays if len(arrays) == len(files) else None
+
+
+def _count_pixels(
+    report: Report, raw_path: Path, raw, depth_gt, mask, depth_range: tuple[float, float]
+) -> None:
+    """Add one reference view's mask, ground-truth and raw-depth counts (depth_gt in metres)."""
+    out, masked = io.masked_gt_out_of_range(depth_gt, mask, *depth_range)
+    valid_raw = int((raw > 0).sum())
+    report.views_read += 1
+    report.masked_pixels += masked
+    report.masked_out_of_range += out
+    report.raw_valid_pixels += valid_raw
+    if valid_raw == 0:
+        report.zero_raw_files.append(str(raw_path))
+
+
+def _dataset_findings(report: Report, depth_range: tuple[float, float]) -> None:
+    """Problems and notes about the data as a whole, once every unit is scanned."""
+    if report.views_read == 0:
+        return  # nothing could be read: the file problems already say why
+    unit = "perspective" if report.format == "transcg" else "frame"
+    if report.masked_pixels == 0:
+        report.problems.append(
+            f"{report.root}: no transparent pixel in any of the {report.views_read} {unit}s read (every mask "
+            "is empty or has no valid ground truth): training would see loss 0 and evaluation score nothing"
+        )
+    if report.raw_valid_pixels == 0:
+        report.problems.append(
+            f"{report.root}: raw depth is 0 in every one of the {report.views_read} {unit}s read: "
+            "the network would get no depth input"
+        )
+    else:
+        report.problems += [f"{path}: raw depth is 0 everywhere" for path in report.zero_raw_files]
+    if report.masked_pixels:
+        d_min, d_max = depth_range
+        share = 100.0 * report.masked_out_of_range / report.masked_pixels
+        report.notes.append(
+            f"{report.masked_out_of_range} of {report.masked_pixels} masked ground-truth pixels "
+            f"({share:.2f}%) lie outside the plane range {d_min:g}-{d_max:g} m: they are scored, but no "
+            "plane reaches them"
+            + ("; if that share is large, widen the depth range" if report.masked_out_of_range else "")
+        )
 
 
 def _scan(
@@ -74,19 +150,24 @@ def _scan(
         for r in tqdm(
             results, total=len(units), desc="check-data", unit=unit, disable=not progress, dynamic_ncols=True
         ):
-            report.problems += r.problems
-            report.files_checked += r.files_checked
-            report.units_checked += r.units_checked
+            report.merge(r)
 
 
-def check_transcg(root: PathLike, progress: bool = True, threads: int | None = None) -> Report:
+def check_transcg(
+    root: PathLike,
+    progress: bool = True,
+    threads: int | None = None,
+    depth_range: tuple[float, float] = DEFAULT_DEPTH_RANGE,
+) -> Report:
     """Scan a TransCG-layout dataset (real or rendered): metadata, calibration, every perspective's PNGs."""
 
     from tdc_jax.data import transcg
 
     root = Path(root)
+    depth_range = io.validate_depth_range(depth_range)
     report = Report(root, "transcg")
-    meta = _attempt(report, io.read_json, root / "metadata.json", "TransCG root metadata.json")
+    meta_path = root / "metadata.json"
+    meta = _attempt(report, io.read_json, meta_path, "TransCG root metadata.json")
     Ks = {}
     for cam in transcg.CAMERAS:
         path = _attempt(report, transcg.find_intrinsics, root, cam)
@@ -103,21 +184,30 @@ def check_transcg(root: PathLike, progress: bool = True, threads: int | None = N
 
     work: list[tuple[int, int]] = []
     for split in ("train", "test"):
-        for sid in meta.get(split, []):
+        scene_ids = _attempt(report, transcg.split_scene_ids, meta, meta_path, split)
+        if scene_ids is None:
+            continue
+        if not scene_ids:
+            report.problems.append(f"{meta_path}: the '{split}' list of scene ids is empty")
+            continue
+        samples = 0
+        for sid in scene_ids:
             scene_dir = root / f"scene{sid}"
-            smeta = _attempt(report, io.read_json, scene_dir / "metadata.json", "TransCG scene metadata.json")
+            smeta = _attempt(report, transcg.read_scene_metadata, scene_dir / "metadata.json")
             if smeta is None:
                 continue
-            if smeta.get("split", split) != split:
+            if smeta["split"] not in (None, split):
                 report.problems.append(
-                    f"{scene_dir / 'metadata.json'}: split '{smeta.get('split')}' but the root "
+                    f"{scene_dir / 'metadata.json'}: split '{smeta['split']}' but the root "
                     f"metadata lists the scene under '{split}'"
                 )
-            persps = sorted(
-                {int(p) for p in smeta.get("D435_valid_perspective_list", [])}
-                | {int(p) for p in smeta.get("L515_valid_perspective_list", [])}
+            samples += len(transcg.sample_perspectives(smeta))
+            work += [(sid, p) for p in sorted(set().union(*smeta["perspectives"].values()))]
+        if samples == 0:
+            report.problems.append(
+                f"{meta_path}: the '{split}' split has no sample: none of its scenes lists a perspective "
+                "valid for both cameras"
             )
-            work += [(int(sid), p) for p in persps]
 
     readers = {"rgb": io.read_rgb, "depth": io.read_depth16, "gt": io.read_depth16, "mask": io.read_mask}
 
@@ -128,10 +218,15 @@ def check_transcg(root: PathLike, progress: bool = True, threads: int | None = N
             r.problems.append(f"perspective folder not found: {persp_dir}")
             return r
         for cam in transcg.CAMERAS:
-            _read_view(r, transcg.view_files(persp_dir, cam), readers)
+            files = transcg.view_files(persp_dir, cam)
+            view = _read_view(r, files, readers)
+            if view is not None and cam == 1:  # the reference view: what becomes mask and ground truth
+                depth_gt = view["gt"] / transcg.DEPTH_SCALE[cam]
+                _count_pixels(r, files["depth"], view["depth"], depth_gt, view["mask"], depth_range)
         return r
 
     _scan(report, work, check_perspective, progress, "persp", threads or os.cpu_count() or 1)
+    _dataset_findings(report, depth_range)
     if T is not None and len(Ks) == 2 and all(K is not None for K in Ks.values()) and work:
         _check_extrinsic(report, root, work, Ks, T)
     return report
@@ -166,11 +261,23 @@ def _check_extrinsic(report: Report, root: Path, work: list[tuple[int, int]], Ks
         )
 
 
-def check_clearpose(root: PathLike, progress: bool = True, threads: int | None = None) -> Report:
+def check_clearpose(
+    root: PathLike,
+    progress: bool = True,
+    threads: int | None = None,
+    depth_range: tuple[float, float] = DEFAULT_DEPTH_RANGE,
+) -> Report:
     """Scan every setK/sceneM of a ClearPose root: metadata.mat and each frame's four PNGs."""
-    from tdc_jax.data.clearpose import FRAME_SUFFIXES, pose_convention_residuals, read_scene_metadata
+    from tdc_jax.data.clearpose import (
+        FRAME_SUFFIXES,
+        pose_convention_residuals,
+        read_scene_metadata,
+        split_scenes,
+        transparent_mask,
+    )
 
     root = Path(root)
+    depth_range = io.validate_depth_range(depth_range)
     report = Report(root, "clearpose")
     if not root.is_dir():
         report.problems.append(f"ClearPose root directory not found: {root}")
@@ -178,13 +285,15 @@ def check_clearpose(root: PathLike, progress: bool = True, threads: int | None =
     scene_dirs = sorted(d for d in root.glob("set*/scene*") if d.is_dir())
     if not scene_dirs:
         report.problems.append(f"{root}: no setK/sceneM folders")
-    work: list[tuple[Path, str]] = []
+    work: list[tuple[Path, str, float]] = []
+    frames_of: dict[Path, int] = {}
     for d in scene_dirs:
         report.files_checked += 1
         frames = _attempt(report, read_scene_metadata, d / "metadata.mat")
         if frames is None:
             continue
-        work += [(d, f) for f in sorted(frames, key=int)]
+        frames_of[d] = len(frames)
+        work += [(d, f, frames[f]["factor_depth"]) for f in sorted(frames, key=int)]
         # The reader takes rotation_translation_matrix as camera-to-world; objects that stay still in the
         # world across frames under the opposite reading mean it is wrong for this scene.
         r = pose_convention_residuals(frames)
@@ -195,22 +304,50 @@ def check_clearpose(root: PathLike, progress: bool = True, threads: int | None =
                 f"(objects move {r['camera_to_world']:.3f} m between frames read as camera-to-world, "
                 f"{r['world_to_camera']:.3f} m read as world-to-camera): relative poses would be inverted"
             )
+    # A partial download is normal (e.g. only the test sets), so a split with no scene is a note.
+    for split in ("train", "test"):
+        dirs = [
+            d
+            for set_id, scenes in split_scenes(split)
+            for d in frames_of
+            if d.parent.name == f"set{set_id}" and (scenes is None or d.name in {f"scene{s}" for s in scenes})
+        ]
+        frames = sum(frames_of[d] for d in dirs)
+        report.notes.append(
+            f"the paper's {split} split: {frames} frames in {len(dirs)} scenes on disk"
+            + ("" if dirs else f" (training or evaluating on split='{split}' would find no sample)")
+        )
     readers = {"rgb": io.read_rgb, "depth": io.read_depth16, "gt": io.read_depth16, "label": io.read_gray}
 
-    def check_frame(unit: tuple[Path, str]) -> Report:
+    def check_frame(unit: tuple[Path, str, float]) -> Report:
         r = Report(root, "clearpose", units_checked=1)
-        d, f = unit
-        _read_view(r, {k: d / (f + sfx) for k, sfx in FRAME_SUFFIXES.items()}, readers)
+        d, f, factor_depth = unit
+        files = {k: d / (f + sfx) for k, sfx in FRAME_SUFFIXES.items()}
+        view = _read_view(r, files, readers)
+        if view is not None:
+            mask = transparent_mask(view["label"])
+            _count_pixels(r, files["depth"], view["depth"], view["gt"] / factor_depth, mask, depth_range)
         return r
 
     _scan(report, work, check_frame, progress, "frame", threads or os.cpu_count() or 1)
+    _dataset_findings(report, depth_range)
     return report
 
 
-def check_dataset(root: PathLike, format: str, progress: bool = True, threads: int | None = None) -> Report:
-    """Scan a dataset of `format` "transcg" or "clearpose" with `threads` readers (default: one per CPU)."""
+def check_dataset(
+    root: PathLike,
+    format: str,
+    progress: bool = True,
+    threads: int | None = None,
+    depth_range: tuple[float, float] = DEFAULT_DEPTH_RANGE,
+) -> Report:
+    """Scan a dataset of `format` "transcg" or "clearpose" with `threads` readers (default: one per CPU).
+
+    `depth_range` (d_min, d_max) metres is the model's plane range: the report notes how much of the masked
+    ground truth lies outside it.
+    """
     if format == "transcg":
-        return check_transcg(root, progress, threads)
+        return check_transcg(root, progress, threads, depth_range)
     if format == "clearpose":
-        return check_clearpose(root, progress, threads)
+        return check_clearpose(root, progress, threads, depth_range)
     raise ValueError(f"format must be 'transcg' or 'clearpose', got {format!r}")

@@ -1,15 +1,16 @@
 """ClearPose (Chen et al., ECCV 2022) as a grain random-access source of two-view samples.
 
-Layout (DESIGN.md section 4)::
+Layout::
 
     ROOT/setK/sceneM/metadata.mat        keyed by 6-digit frame id: camera_intrinsics (3, 3), factor_depth,
                                          rotation_translation_matrix (3, 4) camera-to-world, poses, ...
     ROOT/setK/sceneM/NNNNNN-color.png    RGB          NNNNNN-depth.png       raw depth (16-bit)
-                     NNNNNN-depth_true.png            NNNNNN-label.png       instance ids, 0 = background
+                     NNNNNN-depth_true.png            NNNNNN-label.png       object ids, 0 = background
 
 A sample pairs frame i (reference) with frame i + frame_gap (source) of the same scene when that frame
 exists. With camera-to-world poses C, X_src = inv(C_src) @ C_ref @ X_ref. Depth is divided by the frame's
-factor_depth (1000); values outside depth_range become 0; mask = (label > 0) & (depth_gt > 0).
+factor_depth (1000); raw depth outside depth_range becomes 0, ground truth is kept whole;
+mask = (1 <= label <= CLEARPOSE_MAX_TRANSPARENT_ID) & (depth_gt > 0): the transparent objects only.
 """
 
 from __future__ import annotations
@@ -26,7 +27,11 @@ from tdc_jax.data import io
 
 PathLike = str | os.PathLike
 
-# The paper's split (DESIGN.md section 4): (set, scenes); scenes None = every scene of that set on disk.
+# label.png ids 1-63 are ClearPose's transparent objects; the opaque YCB/HOPE distractors of some test scenes
+# have larger ids. ClearPose's own loaders drop those (`labels[labels > n_classes - 1] = 0`, n_classes = 64
+# in its FFB6D dataset code): they are not transparent, so they are neither network input nor scored.
+CLEARPOSE_MAX_TRANSPARENT_ID = 63
+# The paper's split: (set, scenes); scenes None = every scene of that set on disk.
 TRAIN_SCENES = [(1, [1, 2, 3, 4])] + [(s, [1, 2, 3, 4, 5]) for s in (4, 5, 6, 7)]
 TEST_CATEGORIES: dict[str, list[tuple[int, list[int] | None]]] = {
     "new_background": [(1, [5])] + [(s, [6]) for s in (4, 5, 6, 7)],
@@ -60,6 +65,11 @@ def split_scenes(split: str, category: str | None = None) -> list[tuple[int, lis
             f"ClearPose category must be one of {sorted(TEST_CATEGORIES)} or None, got {category!r}"
         )
     return TEST_CATEGORIES[category]
+
+
+def transparent_mask(label: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixels of a label map that show a transparent object (1 <= id <= 63)."""
+    return (label >= 1) & (label <= CLEARPOSE_MAX_TRANSPARENT_ID)
 
 
 def _pose4(rt: Any, source: Path, frame: str) -> np.ndarray:
@@ -142,7 +152,7 @@ def read_scene_metadata(path: PathLike) -> dict[str, dict[str, Any]]:
 
 
 class ClearPose:
-    """Grain random-access source of ClearPose frame pairs (DESIGN.md section 3 sample dicts).
+    """Grain random-access source of ClearPose frame pairs (the sample dicts of `tdc_jax.data.pipeline`).
 
     Args:
         root: folder holding set1 ... set9.
@@ -150,7 +160,7 @@ class ClearPose:
         category: with split="test", one of TEST_CATEGORIES (None = all six).
         frame_gap: the source is frame i + frame_gap (the paper: 40).
         image_size: output (W, H); ClearPose is 640x480.
-        depth_range: (d_min, d_max) metres; outside becomes 0.
+        depth_range: (d_min, d_max) metres: raw depth outside it becomes 0 (ground truth is not clipped).
         num_source_views: V source frames i + k * frame_gap, k = 1..V (the paper: 1); a reference frame
             is used only when all V exist.
 
@@ -247,13 +257,12 @@ class ClearPose:
         )
         size = self.image_size
 
-        def depth(a: np.ndarray, factor: float) -> np.ndarray:
-            return io.clip_depth_range(
-                io.resize_nearest(a, size).astype(np.float32) / factor, self.d_min, self.d_max
-            )
+        def metres(a: np.ndarray) -> np.ndarray:
+            return io.resize_nearest(a, size).astype(np.float32) / np.float32(mf["factor_depth"])
 
-        depth_raw, depth_gt = depth(raw, mf["factor_depth"]), depth(gt, mf["factor_depth"])
-        mask = (io.resize_nearest(label, size) > 0) & (depth_gt > 0)
+        depth_raw = io.clip_depth_range(metres(raw), self.d_min, self.d_max)
+        depth_gt = metres(gt)
+        mask = transparent_mask(io.resize_nearest(label, size)) & (depth_gt > 0)
         K_ref = io.scale_intrinsics(mf["K"], size[0] / w, size[1] / h)
 
         def rgb(a: np.ndarray) -> np.ndarray:

@@ -5,6 +5,7 @@ numpy + cv2 only (no JAX): grain worker processes receive the readers by picklin
 Every reader either returns an array of the documented dtype and shape or raises one error that names the
 file and says what is wrong: `FileNotFoundError` for a missing file, `DatasetError` (a `ValueError`) for a
 file that is there but unusable (not a PNG, truncated, wrong bit depth, wrong channel count, wrong shape).
+Both pickle with their message intact, so an error raised in a grain worker process still names the file.
 """
 
 from __future__ import annotations
@@ -31,6 +32,11 @@ class DatasetError(ValueError):
         self.path = Path(path)
         self.problem = problem
         super().__init__(f"{self.path}: {problem}")
+
+    def __reduce__(self):
+        # The default pickles `self.args` (the one message) and calls __init__ with it, which fails: an error
+        # raised in a grain worker would then reach the trainer as a TypeError without the file name.
+        return type(self), (self.path, self.problem)
 
 
 def require_file(path: PathLike, what: str = "file") -> Path:
@@ -102,9 +108,17 @@ def read_json(path: PathLike, what: str = "metadata file") -> dict[str, Any]:
     return obj
 
 
+def _numeric(a: Any, source: PathLike, what: str) -> np.ndarray:
+    """`a` as float64, or DatasetError naming `source` when it holds strings, objects or booleans."""
+    arr = np.asarray(a)
+    if arr.dtype.kind not in "iuf":
+        raise DatasetError(source, f"{what} must hold numbers, got values of type {arr.dtype}")
+    return arr.astype(np.float64)
+
+
 def validate_intrinsics(K: np.ndarray, source: PathLike) -> np.ndarray:
     """Check a pinhole matrix [[fx,0,cx],[0,fy,cy],[0,0,1]] (fx, fy > 0); returns float64 (3, 3)."""
-    K = np.asarray(K, dtype=np.float64)
+    K = _numeric(K, source, "camera intrinsics")
     if K.shape != (3, 3):
         raise DatasetError(source, f"camera intrinsics must be a 3x3 matrix, got shape {K.shape}")
     if not np.all(np.isfinite(K)) or not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[0, 0] <= 0 or K[1, 1] <= 0:
@@ -116,7 +130,7 @@ def validate_intrinsics(K: np.ndarray, source: PathLike) -> np.ndarray:
 
 def validate_rigid(T: np.ndarray, source: PathLike) -> np.ndarray:
     """Check a 4x4 rigid transform (orthonormal rotation, last row 0 0 0 1); returns float64 (4, 4)."""
-    T = np.asarray(T, dtype=np.float64)
+    T = _numeric(T, source, "extrinsic")
     if T.shape != (4, 4):
         raise DatasetError(source, f"extrinsic must be a 4x4 matrix, got shape {T.shape}")
     if not np.all(np.isfinite(T)) or not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0]):
@@ -206,5 +220,20 @@ def validate_depth_range(depth_range: Any) -> tuple[float, float]:
 
 
 def clip_depth_range(depth: np.ndarray, d_min: float, d_max: float) -> np.ndarray:
-    """Depth in metres with values outside [d_min, d_max] set to 0 (invalid), as TransCG's loader does."""
+    """Depth in metres with values outside [d_min, d_max] set to 0 (invalid), as TransCG's loader does.
+
+    Applied to the raw-depth input only: ground truth keeps every valid pixel, so all of mask & (gt > 0)
+    is scored even where it lies outside the plane range (see `masked_gt_out_of_range`).
+    """
     return np.where((depth >= d_min) & (depth <= d_max), depth, 0.0).astype(np.float32)
+
+
+def masked_gt_out_of_range(
+    depth_gt: np.ndarray, mask: np.ndarray, d_min: float, d_max: float
+) -> tuple[int, int]:
+    """(num_out, num_masked): of the pixels of mask & (depth_gt > 0) (any shape, metres), how many lie
+    outside [d_min, d_max]. The plane sweep cannot put depth there, so a large share means the depth range
+    does not fit the data."""
+    valid = np.asarray(mask, bool) & (depth_gt > 0)
+    out = valid & ((depth_gt < d_min) | (depth_gt > d_max))
+    return int(out.sum()), int(valid.sum())

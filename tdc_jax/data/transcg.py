@@ -1,19 +1,21 @@
 """TransCG (Fang et al., RA-L 2022) as a grain random-access source of two-view samples.
 
-Layout (DESIGN.md section 4)::
+Layout::
 
     ROOT/metadata.json                       {"train": [scene ids], "test": [...], "perspective_num", ...}
     ROOT/camera_intrinsics/1-camIntrinsics-D435.npy, 2-camIntrinsics-L515.npy   (3, 3) at the image size
-    ROOT/T_camera2_camera1.npy               (4, 4), X_L515 = T @ X_D435 (or under camera_intrinsics/)
+    ROOT/T_camera2_camera1.npy               (4, 4), X_L515 = T @ X_D435 (or under calibration/, where
+                                             TransCG's tooling keeps it, or camera_intrinsics/)
     ROOT/sceneN/metadata.json                {"D435_valid_perspective_list", "L515_valid_perspective_list",
                                               "type": "cluttered" | "isolated", "split"}
     ROOT/sceneN/P/rgb{c}.png depth{c}.png depth{c}-gt.png depth{c}-gt-mask.png   c = 1 (D435), 2 (L515)
 
 One sample per perspective valid for both cameras: reference = camera 1 (D435), source = camera 2 (L515).
-Conventions follow TransCG's own loader: depth / 1000 (D435) or / 4000 (L515); depth outside
-`depth_range` set to 0; nearest-neighbour resize of depth and masks. We resize RGB by area averaging
-(TransCG uses nearest), sample nearest pixels at their centres and scale the intrinsics to the output size
-(TransCG leaves them at 1280x720).
+Conventions follow TransCG's own loader: depth / 1000 (D435) or / 4000 (L515); raw depth outside
+`depth_range` set to 0; nearest-neighbour resize of depth and masks. Ground truth is not clipped (TransCG's
+320x240 configs use 0-10 m, which drops no valid pixel), so every pixel of mask & (gt > 0) is scored.
+We resize RGB by area averaging (TransCG uses nearest), sample nearest pixels at their centres and scale
+the intrinsics to the output size (TransCG leaves them at 1280x720).
 
 Isolated scenes: TransCG's loader keeps them (it reads every valid perspective of every scene in the
 split) and differs only in its training loss mask, which for isolated scenes is every pixel with valid
@@ -41,6 +43,7 @@ INTRINSICS_NAMES = {
     2: ("2-camIntrinsics-L515.npy", "camIntrinsics-L515.npy"),
 }
 EXTRINSIC_NAME = "T_camera2_camera1.npy"
+EXTRINSIC_FOLDERS = (".", "calibration", "camera_intrinsics")  # under ROOT, in the order looked at
 
 
 def view_files(persp_dir: Path, cam: int) -> dict[str, Path]:
@@ -51,6 +54,48 @@ def view_files(persp_dir: Path, cam: int) -> dict[str, Path]:
         "gt": persp_dir / f"depth{cam}-gt.png",
         "mask": persp_dir / f"depth{cam}-gt-mask.png",
     }
+
+
+def _id(value: Any, path: Path, field: str) -> int:
+    """A scene or perspective id: a non-negative int (or a string of digits, as folder names are)."""
+    if isinstance(value, str) and value.isdigit():
+        return int(value)
+    if isinstance(value, bool) or not isinstance(value, int) or value < 0:
+        raise io.DatasetError(path, f"'{field}' holds {value!r}, which is not an id (a non-negative int)")
+    return value
+
+
+def _id_list(obj: dict[str, Any], path: Path, field: str) -> list[int]:
+    if field not in obj:
+        raise io.DatasetError(path, f"has no '{field}' list")
+    if not isinstance(obj[field], list):
+        raise io.DatasetError(path, f"'{field}' must be a list of ids, got {obj[field]!r}")
+    return [_id(v, path, field) for v in obj[field]]
+
+
+def split_scene_ids(meta: dict[str, Any], meta_path: Path, split: str) -> list[int]:
+    """The scene ids the root metadata.json lists under `split` ("train" or "test"), validated."""
+    return _id_list(meta, meta_path, split)
+
+
+def read_scene_metadata(path: Path) -> dict[str, Any]:
+    """A scene's metadata.json -> {"split": str | None, "type": "cluttered" | "isolated",
+    "perspectives": {camera: [valid perspective ids]}}; DatasetError naming the file and the bad field."""
+    meta = io.read_json(path, "TransCG scene metadata.json")
+    split = meta.get("split")
+    if split is not None and split not in ("train", "test"):
+        raise io.DatasetError(path, f"'split' must be 'train' or 'test', got {split!r}")
+    scene_type = meta.get("type", "cluttered")
+    if scene_type not in ("cluttered", "isolated"):
+        raise io.DatasetError(path, f"'type' must be 'cluttered' or 'isolated', got {scene_type!r}")
+    perspectives = {c: _id_list(meta, path, f"{name}_valid_perspective_list") for c, name in CAMERAS.items()}
+    return {"split": split, "type": scene_type, "perspectives": perspectives}
+
+
+def sample_perspectives(scene: dict[str, Any]) -> list[int]:
+    """Perspectives valid for both cameras (one sample each), in camera 1's order."""
+    both = set(scene["perspectives"][2])
+    return [p for p in scene["perspectives"][1] if p in both]
 
 
 def find_intrinsics(root: Path, cam: int) -> Path:
@@ -66,17 +111,19 @@ def find_intrinsics(root: Path, cam: int) -> Path:
 
 
 def find_extrinsic(root: Path, extrinsic_path: PathLike | None = None) -> Path:
-    """Path of T_camera2_camera1.npy: the explicit path, else ROOT/, else ROOT/camera_intrinsics/."""
+    """Path of T_camera2_camera1.npy: the explicit path, else the first of ROOT/, ROOT/calibration/,
+    ROOT/camera_intrinsics/ that holds it."""
     if extrinsic_path is not None:
-        return io.require_file(extrinsic_path, "extrinsic T_camera2_camera1 (extrinsic_path)")
-    candidates = [root / EXTRINSIC_NAME, root / "camera_intrinsics" / EXTRINSIC_NAME]
+        return io.require_file(extrinsic_path, "extrinsic T_camera2_camera1 (--extrinsic)")
+    candidates = [(root / folder / EXTRINSIC_NAME) for folder in EXTRINSIC_FOLDERS]
     for p in candidates:
         if p.is_file():
             return p
     raise FileNotFoundError(
         "the D435->L515 extrinsic T_camera2_camera1.npy was not found (looked at "
         + ", ".join(str(p) for p in candidates)
-        + "); TransCG's download may keep it elsewhere: pass extrinsic_path="
+        + "); TransCG's download may keep it elsewhere: pass its path with --extrinsic "
+        "(extrinsic_path= in Python)"
     )
 
 
@@ -85,8 +132,9 @@ def load_view(
 ) -> dict[str, np.ndarray]:
     """Read, validate and resize one camera's view.
 
-    Returns rgb (H, W, 3) float32 in [0, 1] RGB order, depth_raw / depth_gt (H, W) float32 metres with 0 where
-    invalid or outside [d_min, d_max], mask (H, W) bool = gt-mask & (gt > 0), K (3, 3) float32 at (W, H).
+    Returns rgb (H, W, 3) float32 in [0, 1] RGB order, depth_raw (H, W) float32 metres with 0 where invalid
+    or outside [d_min, d_max], depth_gt (H, W) float32 metres with 0 only where invalid (not clipped),
+    mask (H, W) bool = gt-mask & (gt > 0), K (3, 3) float32 at (W, H).
     """
     files = view_files(persp_dir, cam)
     rgb8 = io.read_rgb(files["rgb"])
@@ -107,7 +155,7 @@ def load_view(
     depth_raw = io.clip_depth_range(
         io.resize_nearest(raw, image_size).astype(np.float32) / scale, d_min, d_max
     )
-    depth_gt = io.clip_depth_range(io.resize_nearest(gt, image_size).astype(np.float32) / scale, d_min, d_max)
+    depth_gt = io.resize_nearest(gt, image_size).astype(np.float32) / scale
     mask = io.resize_nearest(gt_mask, image_size) & (depth_gt > 0)
     K = io.scale_intrinsics(K_full, image_size[0] / w, image_size[1] / h)
     return {
@@ -153,13 +201,13 @@ def extrinsic_disagreement(
 
 
 class TransCG:
-    """Grain random-access source of TransCG two-view samples (DESIGN.md section 3 dicts).
+    """Grain random-access source of TransCG two-view samples (the sample dicts of `tdc_jax.data.pipeline`).
 
     Args:
         root: dataset root (the folder holding metadata.json).
         split: "train" or "test" (scene lists from the root metadata.json, checked against each scene's own).
         image_size: output (W, H); 320x240 is the paper's TransCG setting.
-        depth_range: (d_min, d_max) metres; depth outside it becomes 0 (invalid).
+        depth_range: (d_min, d_max) metres: raw depth outside it becomes 0 (ground truth is not clipped).
         extrinsic_path: explicit T_camera2_camera1.npy when it is not under root.
         scenes: optional subset of scene ids (must belong to the split).
         include_isolated: keep scenes whose metadata type is "isolated" (TransCG keeps them).
@@ -189,9 +237,7 @@ class TransCG:
 
         meta_path = self.root / "metadata.json"
         meta = io.read_json(meta_path, "TransCG root metadata.json")
-        if split not in meta or not isinstance(meta[split], list):
-            raise io.DatasetError(meta_path, f"has no '{split}' list of scene ids")
-        split_scenes = [int(s) for s in meta[split]]
+        split_scenes = split_scene_ids(meta, meta_path, split)
         if scenes is not None:
             unknown = sorted(set(int(s) for s in scenes) - set(split_scenes))
             if unknown:
@@ -210,26 +256,16 @@ class TransCG:
             if not scene_dir.is_dir():
                 raise FileNotFoundError(f"scene folder listed in {meta_path} not found: {scene_dir}")
             smeta_path = scene_dir / "metadata.json"
-            smeta = io.read_json(smeta_path, "TransCG scene metadata.json")
-            for key in ("D435_valid_perspective_list", "L515_valid_perspective_list"):
-                if not isinstance(smeta.get(key), list):
-                    raise io.DatasetError(smeta_path, f"has no '{key}' list")
-            if smeta.get("split", split) != split:
+            smeta = read_scene_metadata(smeta_path)
+            if smeta["split"] not in (None, split):
                 raise io.DatasetError(
                     smeta_path,
-                    f"scene is listed under '{split}' in {meta_path} but its own split is "
-                    f"'{smeta.get('split')}'",
+                    f"scene is listed under '{split}' in {meta_path} but its own split is '{smeta['split']}'",
                 )
-            scene_type = str(smeta.get("type", "cluttered"))
-            if scene_type not in ("cluttered", "isolated"):
-                raise io.DatasetError(
-                    smeta_path, f"type must be 'cluttered' or 'isolated', got {scene_type!r}"
-                )
-            self.scene_types[sid] = scene_type
-            if scene_type == "isolated" and not include_isolated:
+            self.scene_types[sid] = smeta["type"]
+            if smeta["type"] == "isolated" and not include_isolated:
                 continue
-            l515 = {int(p) for p in smeta["L515_valid_perspective_list"]}
-            persps = [int(p) for p in smeta["D435_valid_perspective_list"] if int(p) in l515]
+            persps = sample_perspectives(smeta)
             present = {e.name for e in os.scandir(scene_dir) if e.is_dir()}
             missing = [p for p in persps if str(p) not in present]
             if missing:
