@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import os
+import stat
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -158,3 +161,76 @@ def test_build_is_cached_by_source_flags_and_jaxlib(tmp_path, monkeypatch):
     stamp = first.stat().st_mtime_ns
     assert kernels.build(compiler) == first and first.stat().st_mtime_ns == stamp  # found, not rebuilt
     assert first.parent == tmp_path / "kernels" and first.suffix == ".so"
+
+
+def test_cache_key_covers_source_compiler_version_and_jaxlib(tmp_path, monkeypatch):
+    command = [kernels._compiler(), "-O3"]
+    key = kernels._cache_key(command)
+    assert kernels._cache_key(command) == key
+    assert kernels._cache_key([*command, "-g"]) != key  # flags / compiler path
+    monkeypatch.setattr(kernels.jaxlib, "__version__", "0.0.0")
+    assert kernels._cache_key(command) != key
+    monkeypatch.undo()
+    fake = tmp_path / "c++"  # the same path reporting another version
+    fake.write_text("#!/bin/sh\necho 'c++ 1.0'\n")
+    fake.chmod(0o755)
+    first = kernels._cache_key([str(fake)])
+    fake.write_text("#!/bin/sh\necho 'c++ 2.0'\n")
+    assert kernels._cache_key([str(fake)]) != first
+    other = tmp_path / "other.cc"
+    other.write_text("// another source\n")
+    monkeypatch.setattr(kernels, "SOURCE", other)
+    assert kernels._cache_key(command) != key
+
+
+def test_cache_directory_is_owner_only(tmp_path, monkeypatch):
+    monkeypatch.setenv("TDC_JAX_CACHE_DIR", str(tmp_path / "cache"))
+    library = kernels.build(kernels._compiler())
+    assert library.parent == tmp_path / "cache" / "kernels"
+    assert stat.S_IMODE(library.parent.stat().st_mode) == 0o700
+    library.parent.chmod(0o755)  # a cache made before it was private is tightened
+    assert kernels.build(kernels._compiler()) == library
+    assert stat.S_IMODE(library.parent.stat().st_mode) == 0o700
+
+
+def test_untrusted_reason(tmp_path, monkeypatch):
+    mine = tmp_path / "mine.so"
+    mine.write_bytes(b"x")
+    mine.chmod(0o600)
+    assert kernels.untrusted_reason(mine) is None
+    mine.chmod(0o666)
+    assert "writable by other users (mode 666)" in kernels.untrusted_reason(mine)
+    link = tmp_path / "link.so"
+    link.symlink_to(mine)
+    assert kernels.untrusted_reason(link) == "is a symbolic link"
+    mine.chmod(0o600)
+    me = os.getuid()
+    monkeypatch.setattr(kernels.os, "getuid", lambda: me + 1)  # as seen by another user
+    assert f"belongs to another user (uid {me}" in kernels.untrusted_reason(mine)
+
+
+def test_a_cache_entry_of_another_user_is_not_loaded(tmp_path, monkeypatch):
+    monkeypatch.setenv("TDC_JAX_CACHE_DIR", str(tmp_path))
+    compiler = kernels._compiler()
+    cached = kernels.build(compiler)
+    planted = cached.read_bytes()
+    me = os.getuid()
+    monkeypatch.setattr(kernels.os, "getuid", lambda: me + 1)  # the cache now belongs to someone else
+    with pytest.warns(
+        RuntimeWarning, match=r"not loading the CPU kernel from the cache: .*belongs to another user"
+    ):
+        private = kernels.build(compiler)
+    assert private != cached and private.name == cached.name and private.parent != cached.parent
+    assert private.parent.name.startswith("tdc-jax-kernels-") and private.is_file()
+    assert stat.S_IMODE(private.parent.stat().st_mode) == 0o700
+    assert cached.read_bytes() == planted  # the cache is left as it was
+
+
+def test_a_library_others_can_write_is_not_loaded(tmp_path, monkeypatch):
+    monkeypatch.setenv("TDC_JAX_CACHE_DIR", str(tmp_path))
+    compiler = kernels._compiler()
+    cached = kernels.build(compiler)
+    cached.chmod(0o666)
+    with pytest.warns(RuntimeWarning, match=rf"{cached.name} is writable by other users \(mode 666\)"):
+        private = kernels.build(compiler)
+    assert private.parent != cached.parent and private.is_file()

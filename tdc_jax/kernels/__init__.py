@@ -3,10 +3,15 @@
 `bilinear_sample_grad_cpu.cc` is the gradient of bilinear sampling in one pass (see its header comment for
 why XLA's own gradient is slow on the CPU). `cpu_kernels_available()` builds it with the system C++
 compiler (`$CXX`, else `c++`, `g++` or `clang++`) into a cache directory, loads it and registers it as an
-XLA FFI target; `use_cpu_kernels()` is what callers ask at trace time. The cache key covers the source,
-the compiler's path and flags, and the jaxlib version, so a new jaxlib or source rebuilds. A missing
-compiler or a failed build warns once (with the compiler's message) and returns False: callers then use
-XLA's own gradient, which computes the same values more slowly.
+XLA FFI target; `use_cpu_kernels()` is what callers ask at trace time. The cache key (a hash in the file
+name) covers the source, the compiler's path, version and flags, and the jaxlib version, so a new jaxlib,
+compiler or source rebuilds. A missing compiler or a failed build warns once (with the compiler's message)
+and returns False: callers then use XLA's own gradient, which computes the same values more slowly.
+
+Loading a shared library runs its code, so the cache is trusted only when it is this user's own: the
+directory is created owner-only (0o700), and a cache directory or library that is a symbolic link, belongs
+to another user or is writable by others is never loaded. Then the kernel is built, with a warning, into a
+private temporary directory for this process (removed at exit) and the cache is left untouched.
 
 Environment:
 - `TDC_JAX_CPU_KERNELS=0` turns the kernels off (callers fall back to XLA; read at trace time, so it
@@ -17,11 +22,13 @@ Environment:
 
 from __future__ import annotations
 
+import atexit
 import ctypes
 import functools
 import hashlib
 import os
 import shutil
+import stat
 import subprocess
 import tempfile
 import warnings
@@ -48,20 +55,63 @@ def _compiler() -> str | None:
     return next((path for path in found if path), None)
 
 
+def untrusted_reason(path: Path) -> str | None:
+    """Why `path` (a cache directory or library; links are not followed) is not safe to load code from,
+    or None when it belongs to this user and only this user can write it."""
+    st = os.lstat(path)
+    if stat.S_ISLNK(st.st_mode):
+        return "is a symbolic link"
+    if st.st_uid != os.getuid():
+        return f"belongs to another user (uid {st.st_uid}; this process runs as uid {os.getuid()})"
+    if st.st_mode & 0o022:
+        return f"is writable by other users (mode {stat.S_IMODE(st.st_mode):o})"
+    return None
+
+
+def _private_cache_dir() -> Path:
+    """user_cache_dir()/kernels, created (or tightened, when ours) to owner-only permissions."""
+    cache = user_cache_dir() / "kernels"
+    cache.mkdir(parents=True, exist_ok=True, mode=0o700)
+    st = os.lstat(cache)
+    if not stat.S_ISLNK(st.st_mode) and st.st_uid == os.getuid() and stat.S_IMODE(st.st_mode) != 0o700:
+        cache.chmod(0o700)  # one made before the cache was private
+    return cache
+
+
+def _cache_key(command: list[str]) -> str:
+    """Hash of the kernel source, the compile command, the compiler's version and the jaxlib version."""
+    version = subprocess.run([command[0], "--version"], capture_output=True, text=True, check=False).stdout
+    parts = [SOURCE.read_bytes(), " ".join(command).encode(), version.encode(), jaxlib.__version__.encode()]
+    return hashlib.sha256(b"\0".join(parts)).hexdigest()[:16]
+
+
 def build(compiler: str) -> Path:
     """Compiles the kernels (or finds them in the cache) and returns the shared library's path.
 
     Writes the library under a temporary name and renames it into place, so processes building at the same
-    time never load a half-written file. Raises RuntimeError with the compiler's output if the build fails.
+    time never load a half-written file. An untrusted cache (see `untrusted_reason`) is warned about and
+    bypassed: the library is built into a private temporary directory instead. Raises RuntimeError with the
+    compiler's output if the build fails.
     """
     command = [compiler, *_FLAGS, f"-I{jax.ffi.include_dir()}"]
-    key = hashlib.sha256(
-        b"\0".join([SOURCE.read_bytes(), " ".join(command).encode(), jaxlib.__version__.encode()])
-    ).hexdigest()[:16]
-    target = user_cache_dir() / "kernels" / f"{SOURCE.stem}-{key}.so"
-    if target.exists():
-        return target
-    target.parent.mkdir(parents=True, exist_ok=True)
+    name = f"{SOURCE.stem}-{_cache_key(command)}.so"
+    cache = _private_cache_dir()
+    target = cache / name
+    bad, reason = cache, untrusted_reason(cache)
+    if reason is None and os.path.lexists(target):
+        bad, reason = target, untrusted_reason(target)
+        if reason is None:
+            return target
+    if reason is not None:
+        private = Path(tempfile.mkdtemp(prefix="tdc-jax-kernels-"))  # 0o700, ours
+        atexit.register(shutil.rmtree, private, ignore_errors=True)
+        warnings.warn(
+            f"tdc_jax: not loading the CPU kernel from the cache: {bad} {reason}; building it into {private} "
+            "for this process instead (remove or fix the cache entry to use the cache again)",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+        target = private / name
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
         partial = Path(tmp) / target.name
         result = subprocess.run(
