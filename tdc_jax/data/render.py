@@ -42,7 +42,7 @@ PathLike = str | os.PathLike
 
 RENDER_VERSION = 3  # bump when the scene generator changes: a resumed render must not mix versions
 VIEW_FILES = ("rgb{c}.png", "depth{c}.png", "depth{c}-gt.png", "depth{c}-gt-mask.png", "depth{c}-gt-sn.png")
-# TransCG's published calibration at 1280x720 (DESIGN.md section 4), the template of our rig.
+# TransCG's published calibration at 1280x720, the template of our rig.
 _D435 = (927.17, 651.32, 349.62)
 _L515 = (902.403, 650.961, 365.441)
 _CV_TO_MI = np.diag([-1.0, -1.0, 1.0, 1.0])  # OpenCV camera (x right, y down) -> Mitsuba (x left, y up)
