@@ -18,7 +18,7 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
-from tdc_jax.experiments._timing import median_seconds
+from _timing import median_seconds  # experiments/_timing.py, beside this script
 
 from tdc_jax import geometry, kernels
 

@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import nnx
-from tdc_jax.experiments._timing import median_seconds
+from _timing import median_seconds  # experiments/_timing.py, beside this script
 
 from tdc_jax.losses import LossWeights
 from tdc_jax.model import ModelConfig, TDCNet, example_batch

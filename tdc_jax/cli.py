@@ -39,7 +39,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         "(raise --steps to continue it, or --overwrite to start afresh).",
     )
     p.add_argument("--workdir", required=True, help="run directory (checkpoints, metrics.jsonl, images)")
-    p.add_argument("--config", default="demo", help="name in experiments/ or a .py path (default: demo)")
+    p.add_argument("--config", default="demo",
+                   help="NAME[:VARIANT] of an installed config (demo, smoke, transcg, clearpose[:no_injection"
+                   "|:no_injection_unet|:no_refinement]) or a path to a .py file, which is executed "
+                   "(default: demo)")
     p.add_argument("--data", help="dataset root directory (default: the built-in synthetic set)")
     p.add_argument("--dataset", choices=("transcg", "clearpose", "synthetic"),
                    help="layout of --data (default: transcg when --data is given)")
@@ -59,12 +62,16 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 
 def _train(args: argparse.Namespace) -> int:
+    from tdc_jax.train import signals
+
+    signals.install()  # first: a Ctrl-C during the imports and start-up below still stops the run
     from tdc_jax.train import distributed
 
     # Before anything touches a device: jax.distributed must come first.
     distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     from tdc_jax.train.config import load_config
     from tdc_jax.train.loop import NonFiniteLossError, train
+    from tdc_jax.train.rundir import RunLockedError
 
     flags = {
         "steps": args.steps,
@@ -81,13 +88,16 @@ def _train(args: argparse.Namespace) -> int:
     elif args.dataset not in (None, "synthetic"):
         print(f"error: --dataset {args.dataset} needs --data ROOT (the dataset directory)", file=sys.stderr)
         return 2
+    intended = {item.split("=", 1)[0].strip() for item in args.overrides}
     try:
         config = load_config(args.config, overrides + args.overrides)
-        summary = train(config, args.workdir, overwrite=args.overwrite, progress=not args.no_progress)
+        summary = train(
+            config, args.workdir, overwrite=args.overwrite, progress=not args.no_progress, intended=intended
+        )
     except NonFiniteLossError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    except (ValueError, FileNotFoundError, FileExistsError) as e:
+    except (ValueError, OSError, RunLockedError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 130 if summary.get("interrupted") else 0
@@ -193,7 +203,8 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
                    help="layout of --data (default: transcg when --data is given, else the run's dataset)")
     p.add_argument("--split", default="test", help="split to score (default: test; ClearPose also "
                    "set1_test, ...)")
-    p.add_argument("--category", help="ClearPose test category (e.g. heavy_occlusion; default: all)")
+    p.add_argument("--category", help="ClearPose test category (e.g. heavy_occlusion), or 'all': each of the "
+                   "six and their mean (default: every test scene at once)")
     p.add_argument("--extrinsic", help="TransCG T_camera2_camera1.npy when not at its standard place")
     p.add_argument("--out", help="output directory (default: WORKDIR/eval/<dataset>-<split>-step<N>)")
     p.add_argument("--batch-size", type=int, help="batch size (default: the run's eval_batch_size)")
@@ -205,13 +216,20 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from tdc_jax.train.evaluate import evaluate_run, format_metrics_table, resolve_step
+    from tdc_jax.train.checkpoint import Checkpointer
+    from tdc_jax.train.evaluate import evaluate_run, format_metrics_table, format_result
 
     dataset = args.dataset or ("transcg" if args.data else None)
     try:
         if args.batch_size is not None and args.batch_size < 1:
             raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
-        step, config = resolve_step(args.workdir, args.step)
+        if args.max_batches is not None and args.max_batches < 1:
+            raise ValueError(f"--max-batches must be >= 1, got {args.max_batches}")
+        checkpointer = Checkpointer.of_run(args.workdir)
+        try:
+            step, config = checkpointer.step_and_config(args.step)
+        finally:
+            checkpointer.close()
         if args.out:
             out = Path(args.out)
         else:
@@ -223,44 +241,66 @@ def _evaluate(args: argparse.Namespace) -> int:
             category=args.category, extrinsic_path=args.extrinsic, batch_size=args.batch_size,
             max_batches=args.max_batches, max_images=args.max_images, progress=not args.no_progress,
         )
-    except (ValueError, FileNotFoundError, FileExistsError) as e:
+    except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"{report['config']} step {report['step']} on {report['dataset']} {report['split']}"
           f"{' ' + report['category'] if report['category'] else ''} ({report['num_samples']} samples, "
           f"{report['root']}):")
-    print(format_metrics_table(report["metrics"]))
-    print(f"wrote {out / 'metrics.json'} and {out / 'images'}")
+    if "categories" in report:
+        for name, result in report["categories"].items():
+            print(f"\n{name} ({result['num_samples']} samples):\n{format_result(result)}")
+        n = len(report["categories"])
+        print(f"\nmean of the {n} categories:\n{format_metrics_table(report['mean'])}")
+    else:
+        print(format_result(report))
+    images = f" and {out / 'images'}" if args.max_images else ""
+    print(f"wrote {out / 'metrics.json'}{images}")
     return 0
 
 
 def _add_predict(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "predict",
-        help="restore the depth of your own RGB-D frame (plus source views) with a trained run",
-        description="Read a reference RGB image, its raw depth (16-bit PNG, or .npy), the transparent-object "
-        "mask, one or more source RGB images with intrinsics and relative poses (T_src_ref: X_src = T @ "
-        "X_ref, metres), resize them to the model's image size (intrinsics scaled to match), run the "
-        "network and write OUT/depth.png (uint16, millimetres), .npy maps (metres), colour PNGs and "
-        "prediction.json (the intrinsics of the output size).",
+        help="complete the depth of your own RGB-D frames with a trained run (camera resolution, points)",
+        description="Complete the raw depth of a camera frame (--rgb, --depth, --intrinsics) at the camera's "
+        "resolution: the raw depth is kept outside the transparent mask, the network's depth fills the mask. "
+        "The mask is predicted unless --mask is given. With --source images the multi-view depth is "
+        "delivered, their poses T_src_ref (X_src = T @ X_ref, metres) given with --pose or estimated from "
+        "--source-depth; without, the single-view depth. --frames DIR --gap K does this for every "
+        "NNNNNN-color.png / NNNNNN-depth.png frame of a folder (ClearPose naming), paired with the frame K "
+        "later. Writes OUT/depth.png (uint16, the input's depth units), depth.npy (metres), points.ply, "
+        "colour PNGs, mask_pred.png (a predicted mask) and prediction.json (which case ran).",
     )
     p.add_argument("--workdir", required=True, help="training run directory (holds checkpoints/)")
     p.add_argument("--step", type=int, help="checkpoint step (default: the latest)")
-    p.add_argument("--rgb", required=True, help="reference colour image (PNG)")
-    p.add_argument("--depth", required=True, help="reference raw depth: 16-bit PNG (--depth-scale) or .npy")
-    p.add_argument("--mask", required=True, help="transparent-object mask PNG (non-zero = transparent)")
-    p.add_argument("--source", action="append", required=True, help="source colour image (PNG), repeatable")
+    p.add_argument("--rgb", help="reference colour image (PNG)")
+    p.add_argument("--depth", help="reference raw depth: 16-bit PNG (--depth-scale) or .npy")
     p.add_argument("--intrinsics", required=True,
-                   help="reference 3x3 intrinsics at --rgb's size: .npy, .json ([[..]] / fx,fy,cx,cy), .txt")
-    p.add_argument("--source-intrinsics", action="append",
-                   help="intrinsics of the source views: once (shared) or once per --source "
-                   "(default: --intrinsics)")
-    p.add_argument("--pose", action="append", required=True,
+                   help="3x3 intrinsics at the image's size: .npy, .txt, .json ([[..]], {fx,fy,cx,cy}, or a "
+                   "RealSense dump with fx fy ppx ppy)")
+    p.add_argument("--mask", help="transparent-object mask PNG (non-zero = transparent; default: predicted)")
+    p.add_argument("--source", action="append", default=[], help="source colour image (PNG), repeatable")
+    p.add_argument("--source-depth", action="append", default=[],
+                   help="raw depth of each --source, to estimate its pose (instead of --pose)")
+    p.add_argument("--source-intrinsics", action="append", default=[],
+                   help="intrinsics of the source views: once (shared) or once per --source (default: "
+                   "--intrinsics; required for a source of another size)")
+    p.add_argument("--pose", action="append", default=[],
                    help="T_src_ref 4x4 (or 3x4) per --source, in the order of --source (.npy/.json/.txt)")
+    p.add_argument("--frames", help="folder of NNNNNN-color.png / NNNNNN-depth.png frames (instead of --rgb)")
+    p.add_argument("--gap", type=int, default=1, help="with --frames: pair frame i with frame i+GAP")
     p.add_argument("--depth-scale", type=float, default=1000.0,
-                   help="depth PNG units per metre (default: 1000 = millimetres; TransCG L515: 4000)")
-    p.add_argument("--out", required=True, help="output directory")
+                   help="depth units per metre (default: 1000 = millimetres; TransCG L515: 4000)")
+    p.add_argument("--source-depth-scale", type=float, help="units per metre of --source-depth "
+                   "(default: --depth-scale)")
+    p.add_argument("--no-keep-raw", dest="keep_raw", action="store_false",
+                   help="deliver the network's full depth map, not the raw depth outside the mask")
+    p.add_argument("--ply-stride", type=int, default=1, help="points.ply: every N-th pixel in x and y")
+    p.add_argument("--min-inliers", type=int, default=30, help="fewest PnP inliers for an estimated pose")
+    p.add_argument("--out", required=True, help="output directory (with --frames: one folder per frame)")
     p.add_argument("--overwrite", action="store_true", help="write into an existing non-empty --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(handler=_predict)
 
 
@@ -268,33 +308,76 @@ def _predict(args: argparse.Namespace) -> int:
     from tdc_jax import predict as pred
 
     out = Path(args.out)
+    common = {"intrinsics": args.intrinsics, "depth_scale": args.depth_scale,
+              "source_depth_scale": args.source_depth_scale, "source_intrinsics": args.source_intrinsics}
     try:
+        if args.frames is not None:
+            if args.rgb or args.depth or args.mask or args.source or args.source_depth or args.pose:
+                raise ValueError("--frames replaces --rgb, --depth, --mask, --source, --source-depth, --pose")
+            jobs = [
+                (out / color.name.split("-")[0], {"rgb": color, "depth": depth, "sources": [src],
+                                                   "source_depths": [src_depth], **common})
+                for color, depth, src, src_depth in pred.frame_pairs(args.frames, args.gap)
+            ]
+        elif args.rgb is None or args.depth is None:
+            raise ValueError("give --rgb and --depth (or --frames DIR)")
+        else:
+            jobs = [(out, {"rgb": args.rgb, "depth": args.depth, "mask": args.mask, "sources": args.source,
+                           "source_depths": args.source_depth, "poses": args.pose, **common})]
+        inputs = [args.intrinsics, *args.source_intrinsics]
+        for _, job in jobs:
+            inputs += [job["rgb"], job["depth"], *job["sources"], *job["source_depths"]]
+            inputs += [*job.get("poses", []), *([job["mask"]] if job.get("mask") else [])]
+        pred.refuse_out_holding_inputs(out, inputs)
         _refuse_existing_out(out, args.overwrite)
-        # Every input file is validated before the (slower) model load.
-        frames = pred.load_frames(
-            args.rgb, args.depth, args.mask, args.source, args.intrinsics, args.pose,
-            source_intrinsics=args.source_intrinsics, depth_scale=args.depth_scale,
-        )
-        from tdc_jax.train.checkpoint import load_for_inference
-        from tdc_jax.train.evaluate import resolve_step
+        first = pred.read_inputs(**jobs[0][1])  # the inputs are validated before the (slower) model load
+        from tdc_jax.inference import load_run
+        from tdc_jax.train.checkpoint import Checkpointer
 
-        step, _ = resolve_step(args.workdir, args.step)
-        model, config = load_for_inference(args.workdir, step)
-        m = config.model
-        sample = pred.prepare_sample(frames, m.image_size, (m.depth_min, m.depth_max))
-        outputs = pred.predict(model, sample)
-        info = {"workdir": str(Path(args.workdir).absolute()), "step": step, "config": config.name,
-                "inputs": {"rgb": args.rgb, "depth": args.depth, "mask": args.mask, "source": args.source}}
-        pred.write_prediction(out, sample, outputs, (m.depth_min, m.depth_max), info)
+        checkpointer = Checkpointer.of_run(args.workdir)
+        try:
+            step, config = checkpointer.step_and_config(args.step)
+        finally:
+            checkpointer.close()
+        pred.check_inputs(**first, depth_range=(config.model.depth_min, config.model.depth_max))
+        model, config, step = load_run(args.workdir, step)
     except (ValueError, FileNotFoundError, FileExistsError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if not sample["mask"].any():
-        print("warning: the mask has no transparent pixel at the model's size; the depth is still written",
-              file=sys.stderr)
-    d = outputs["depth"]
-    print(f"restored depth {d.shape[1]}x{d.shape[0]} ({float(d.min()):.3f}-{float(d.max()):.3f} m) with "
-          f"{config.name} step {step}; wrote {out}/depth.png (mm), depth.npy (m) and colour PNGs")
+    from tqdm import tqdm
+
+    run = {"workdir": str(Path(args.workdir).absolute()), "step": step, "config": config.name}
+    failed = []
+    bar = tqdm(jobs, unit="frame", disable=args.no_progress or len(jobs) == 1)
+    for i, (folder, job) in enumerate(bar):
+        try:
+            kw = first if i == 0 else pred.read_inputs(**job)
+            result = pred.complete(model, **kw, keep_raw=args.keep_raw, ply_stride=args.ply_stride,
+                                   min_inliers=args.min_inliers, warn=False)
+            inputs = {k: [str(p) for p in v] if isinstance(v, list) else str(v)
+                      for k, v in job.items() if v is not None and (k not in common or k == "intrinsics")}
+            pred.write_outputs(folder, result, {**run, "inputs": inputs})
+        except (ValueError, FileNotFoundError, OSError) as e:
+            if len(jobs) == 1:
+                print(f"error: {e}", file=sys.stderr)
+                return 2
+            failed.append(folder.name)
+            tqdm.write(f"error: frame {folder.name}: {e}", file=sys.stderr)
+            continue
+        for line in result.info["warnings"]:
+            tqdm.write(f"warning: {line}", file=sys.stderr)
+    if len(jobs) > 1:
+        print(f"completed {len(jobs) - len(failed)} of {len(jobs)} frames with {config.name} step {step} "
+              f"into {out}/NNNNNN/" + (f"; failed: {', '.join(failed)}" if failed else ""))
+        return 1 if failed else 0
+    info = result.info
+    w, h = info["image_size"]
+    poses = "" if info["views"] == "single" else f", {info['pose_source']} pose"
+    inliers = [e["inliers"] for e in info["pose_estimates"] if e]
+    print(f"completed depth {w}x{h} ({info['views']}-view, {info['mask_source']} mask{poses}"
+          f"{f', PnP inliers {inliers}' if inliers else ''}) with {config.name} step {step}; wrote "
+          f"{out}/depth.png ({info['depth_units_per_metre']:g} units/m), depth.npy (m), points.ply "
+          f"({info['num_points']} points)")
     return 0
 
 

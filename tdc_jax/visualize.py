@@ -1,22 +1,24 @@
-"""Images for people: colour maps of depth / confidence / error, atomic PNG writing, contact sheets.
+"""Images for people: colour maps of depth / confidence / error, per-sample panels, contact sheets.
 
 numpy + cv2 only (matplotlib is imported lazily by `plot_loss_curve`), so the numpy-only data code
 (grain workers, the renderer's contact sheet) can import this module without pulling in JAX.
 
 Conventions: every colour image is uint8 RGB (H, W, 3); cv2's BGR order is handled inside
-`write_png_atomic` only.
+`tdc_jax.files.write_png` only.
 """
 
 from __future__ import annotations
 
 import io
 import os
-import tempfile
+import re
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from tdc_jax import files
 
 # Perceptually ordered maps: turbo spreads depth detail evenly, viridis reads well for [0, 1] scores,
 # plasma makes large errors bright; none of the three is black at 0, so black always means "no value".
@@ -100,54 +102,51 @@ def to_uint8_rgb(img: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
-def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> Path:
-    """Write `data` to `path` atomically: a temp file in the destination directory, fsync, os.replace, so
-    readers never see half a file (also used for .npy / .json outputs). Parent directories are created."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+def safe_name(text: str) -> str:
+    """`text` as a short file-name part (letters, digits, . _ -), e.g. a sample id "scene3/12"."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("_")[:80] or "sample"
 
 
-def write_png_atomic(path: str | os.PathLike, img: np.ndarray) -> Path:
-    """Write a PNG atomically and return its path.
+# Colour scale of the error maps: a fixed 10 cm makes maps of different runs comparable.
+ERROR_MAP_MAX_M = 0.1
+# The panels of one evaluated sample, in contact-sheet column order.
+PANEL_KINDS: tuple[str, ...] = (
+    "rgb",
+    "raw",
+    "gt",
+    "depth",
+    "depth_single",
+    "depth_multi",
+    "conf_multi",
+    "error",
+    "mask",
+)
 
-    img: uint8 gray (H, W) or RGB (H, W, 3), or uint16 (H, W) / (H, W, 3) (e.g. depth in millimetres).
-    Colour images are given in RGB order (converted to cv2's BGR here). Parent directories are created.
-    Raises ValueError for an unsupported array and OSError naming the path when the write fails.
+
+def sample_panels(
+    sample: Mapping[str, np.ndarray], preds: Mapping[str, np.ndarray], d_min: float, d_max: float
+) -> dict[str, np.ndarray]:
+    """uint8 RGB images of one evaluated sample, keyed by PANEL_KINDS.
+
+    sample: rgb_ref (H,W,3) in [0,1], depth_raw, depth_gt (H,W) metres, mask (H,W) bool;
+    preds: depth, depth_single, depth_multi, conf_multi (H,W). The error map is |depth - gt| over
+    mask & gt > 0 (the scored pixels), black elsewhere, full colour at ERROR_MAP_MAX_M.
     """
-    path = Path(path)
-    if path.suffix.lower() != ".png":
-        raise ValueError(f"write_png_atomic writes PNG files; {path} does not end in .png")
-    a = np.asarray(img)
-    if a.dtype not in (np.uint8, np.uint16):
-        raise ValueError(f"PNG image for {path} must be uint8 or uint16, got dtype {a.dtype}")
-    if a.ndim == 3 and a.shape[2] == 1:
-        a = a[..., 0]
-    if a.ndim == 3 and a.shape[2] == 3:
-        a = cv2.cvtColor(np.ascontiguousarray(a), cv2.COLOR_RGB2BGR)
-    elif a.ndim != 2:
-        raise ValueError(f"PNG image for {path} must be (H, W) or (H, W, 3), got shape {a.shape}")
-    if a.size == 0:
-        raise ValueError(f"PNG image for {path} is empty (shape {a.shape})")
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(a))
-    if not ok:
-        raise OSError(f"cv2 could not encode the PNG for {path} (shape {a.shape}, dtype {a.dtype})")
-    try:
-        write_bytes_atomic(path, buf.tobytes())
-    except OSError as e:
-        raise OSError(f"could not write PNG {path}: {e}") from e
-    return path
+    gt = np.asarray(sample["depth_gt"], np.float32)
+    mask = np.asarray(sample["mask"], bool)
+    scored = mask & (gt > 0)
+    err = np.abs(np.asarray(preds["depth"], np.float32) - gt)
+    return {
+        "rgb": to_uint8_rgb(np.asarray(sample["rgb_ref"], np.float32)),
+        "raw": colorize_depth(sample["depth_raw"], d_min, d_max),
+        "gt": colorize_depth(gt, d_min, d_max),
+        "depth": colorize_depth(preds["depth"], d_min, d_max),
+        "depth_single": colorize_depth(preds["depth_single"], d_min, d_max),
+        "depth_multi": colorize_depth(preds["depth_multi"], d_min, d_max),
+        "conf_multi": colorize_confidence(preds["conf_multi"]),
+        "error": colorize_error(err, ERROR_MAP_MAX_M, mask=scored),
+        "mask": to_uint8_rgb(mask),
+    }
 
 
 def _draw_label(width: int, text: str, height: int) -> np.ndarray:
@@ -241,20 +240,18 @@ def plot_loss_curve(
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
-    try:
-        write_bytes_atomic(path, buf.getvalue())
-    except OSError as e:
-        raise OSError(f"could not write loss-curve PNG {path}: {e}") from e
-    return path
+    return files.write_bytes(path, buf.getvalue())
 
 
 __all__ = [
+    "ERROR_MAP_MAX_M",
+    "PANEL_KINDS",
     "colorize_confidence",
     "colorize_depth",
     "colorize_error",
     "image_grid",
     "plot_loss_curve",
+    "safe_name",
+    "sample_panels",
     "to_uint8_rgb",
-    "write_bytes_atomic",
-    "write_png_atomic",
 ]

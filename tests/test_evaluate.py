@@ -2,15 +2,32 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
 from flax import nnx
 
+from tdc_jax.baselines import nearest_fill
 from tdc_jax.metrics import depth_metrics
-from tdc_jax.train.evaluate import IMAGE_KINDS, evaluate, format_metrics_table
+from tdc_jax.train.evaluate import (
+    NothingScoredError,
+    check_scored,
+    evaluate,
+    format_metrics_table,
+    format_result,
+)
+from tdc_jax.visualize import PANEL_KINDS
 
 H, W = 8, 12
+
+
+@dataclasses.dataclass(frozen=True)
+class OracleConfig:  # what evaluate reads of a ModelConfig (hashable: it is part of the static graph)
+    depth_min: float = 0.3
+    depth_max: float = 1.5
+    mask_head: bool = False
 
 
 class OracleNet(nnx.Module):
@@ -21,8 +38,9 @@ class OracleNet(nnx.Module):
 
     def __init__(self, rngs: nnx.Rngs):
         self.bn = nnx.BatchNorm(1, rngs=rngs)
+        self.config = OracleConfig()
 
-    def __call__(self, batch):
+    def __call__(self, batch, *, predicted_mask=False):
         gt = batch["depth_gt"]
         # BatchNorm in eval mode with fresh stats (mean 0, var 1) is ~identity; in train mode it would
         # normalise over the batch and change these values.
@@ -67,8 +85,10 @@ def _concat(batches, key):
 def test_evaluate_metrics_match_direct_computation(tmp_path):
     batches = _batches([3, 3, 2])  # short last batch exercises padding
     model = OracleNet(nnx.Rngs(0))
-    res = evaluate(model, batches, image_dir=tmp_path / "img", max_images=4, progress=False)
-    assert set(res) == {"depth", "depth_single", "depth_multi", "raw"}
+    result = evaluate(model, batches, image_dir=tmp_path / "img", max_images=4, progress=False)
+    res = result["rows"]
+    assert list(res) == ["depth", "depth_single", "depth_multi", "raw", "fill"]
+    assert result["mask_iou"] is None  # no mask head
     gt, mask = _concat(batches, "depth_gt"), _concat(batches, "mask")
     assert res["depth"]["num_images"] == 5 and res["depth"]["num_empty"] == 3
     assert res["depth"]["rmse"] == pytest.approx(0.0, abs=1e-3)
@@ -77,22 +97,40 @@ def test_evaluate_metrics_match_direct_computation(tmp_path):
     raw_ref = depth_metrics(_concat(batches, "depth_raw"), gt, mask)
     for k, v in raw_ref.items():
         assert res["raw"][k] == pytest.approx(v, rel=1e-5), k
+    fill_ref = depth_metrics(nearest_fill(_concat(batches, "depth_raw"), mask), gt, mask)
+    for k, v in fill_ref.items():
+        assert res["fill"][k] == pytest.approx(v, rel=1e-5), k
+    # The generator puts every ground truth inside the plane range: nothing is out of reach.
+    assert result["outside_planes"]["pixels"] == 0 and result["outside_planes"]["scored_pixels"] == mask.sum()
 
     # the caller's module stays in train mode; evaluate used a view
     assert model.bn.use_running_average is False
 
     files = sorted(p.name for p in (tmp_path / "img").iterdir())
     assert "contact_sheet.png" in files
-    assert len(files) == 4 * len(IMAGE_KINDS) + 1
-    assert f"000_scene1_0_{IMAGE_KINDS[0]}.png" in files and "003_scene1_3_error.png" in files
+    assert len(files) == 4 * len(PANEL_KINDS) + 1
+    assert f"000_scene1_0_{PANEL_KINDS[0]}.png" in files and "003_scene1_3_error.png" in files
 
 
 def test_evaluate_no_images_and_empty_input(tmp_path):
     res = evaluate(OracleNet(nnx.Rngs(0)), _batches([2]), progress=False)
-    assert res["depth"]["num_images"] == 1
+    assert res["rows"]["depth"]["num_images"] == 1
+    check_scored(res, "two images")  # one scored image: fine
     empty = evaluate(OracleNet(nnx.Rngs(0)), [], image_dir=tmp_path / "none", progress=False)
-    assert empty["depth"]["num_images"] == 0 and np.isnan(empty["depth"]["rmse"])
+    assert empty["rows"]["depth"]["num_images"] == 0 and np.isnan(empty["rows"]["depth"]["rmse"])
     assert not (tmp_path / "none").exists()
+    with pytest.raises(NothingScoredError, match="nothing was scored on the empty set"):
+        check_scored(empty, "the empty set")
+
+
+def test_outside_plane_range_is_counted_and_reported():
+    (b,) = _batches([1])
+    b["depth_gt"][0, 0, :] = 3.0  # beyond depth_max = 1.5
+    b["mask"][0, 0, :] = True
+    result = evaluate(OracleNet(nnx.Rngs(0)), [b], progress=False)
+    assert result["outside_planes"]["pixels"] == W
+    assert result["outside_planes"]["fraction"] == pytest.approx(W / b["mask"].sum())
+    assert "outside the model's plane range" in format_result(result)
 
 
 def test_evaluate_missing_key_is_clear():
@@ -104,7 +142,7 @@ def test_evaluate_missing_key_is_clear():
 
 def test_format_metrics_table():
     res = evaluate(OracleNet(nnx.Rngs(0)), _batches([2]), progress=False)
-    table = format_metrics_table(res)
+    table = format_metrics_table(res["rows"])
     lines = table.splitlines()
-    assert "RMSE (m)" in lines[0] and len(lines) == 2 + 4
-    assert lines[2].startswith("depth ") and lines[-1].startswith("raw")
+    assert "RMSE (m)" in lines[0] and len(lines) == 2 + 5
+    assert lines[2].startswith("depth ") and lines[-1].startswith("fill")

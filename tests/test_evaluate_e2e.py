@@ -18,7 +18,7 @@ from predict_inputs import predict_cli_args
 
 from tdc_jax.cli import main
 from tdc_jax.metrics import depth_metrics
-from tdc_jax.train.evaluate import IMAGE_KINDS
+from tdc_jax.visualize import PANEL_KINDS
 
 STEP = 3
 
@@ -79,7 +79,7 @@ def test_evaluate_cli_on_the_runs_own_test_split(run_dir, tmp_path, capsys):
         assert (got is None and np.isnan(v)) or got == pytest.approx(v, rel=1e-5), k
 
     images = sorted(p.name for p in (out / "images").iterdir())
-    assert len(images) == min(2, n) * len(IMAGE_KINDS) + 1 and "contact_sheet.png" in images
+    assert len(images) == min(2, n) * len(PANEL_KINDS) + 1 and "contact_sheet.png" in images
 
     # An existing result is not overwritten without --overwrite.
     assert main(args) == 2
@@ -125,7 +125,7 @@ def _write_user_frame(d, h=48, w=64):
 
 def test_predict_cli_and_library_agree(run_dir, tmp_path, capsys):
     from tdc_jax import predict as pred
-    from tdc_jax.train.checkpoint import load_for_inference
+    from tdc_jax.inference import load_run
 
     d = tmp_path / "frame"
     _write_user_frame(d)
@@ -147,7 +147,7 @@ def test_predict_cli_and_library_agree(run_dir, tmp_path, capsys):
         assert cv2.imread(str(out / name)).shape == (24, 32, 3), name
 
     # The library path gives the same maps, and they satisfy the network's fusion identity.
-    model, config = load_for_inference(run_dir)
+    model, config, _ = load_run(run_dir)
     frames = pred.load_frames(
         d / "rgb.png", d / "depth.png", d / "mask.png", [d / "src.png"], d / "K.json", [d / "T.npy"]
     )

@@ -1,28 +1,30 @@
-"""pyproject.toml lists its packages by hand (to install experiments/ as tdc_jax.experiments)."""
+"""What a non-editable install ships: every package under tdc_jax/, the configs, the kernel source."""
 
 from __future__ import annotations
 
 import tomllib
 from pathlib import Path
 
-import tdc_jax.experiments
+from setuptools import find_packages
 
-from tdc_jax.train.config import experiments_dirs, load_config
+from tdc_jax.train.config import config_names, load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def test_every_package_is_listed_in_pyproject():
-    setuptools = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
-    on_disk = {
-        ".".join(init.parent.relative_to(ROOT).parts) for init in (ROOT / "tdc_jax").rglob("__init__.py")
-    }
-    assert set(setuptools["packages"]) == on_disk | {"tdc_jax.experiments"}
-    assert setuptools["package-dir"] == {"tdc_jax.experiments": "experiments"}
+def test_every_package_under_tdc_jax_is_found_and_nothing_else():
+    find = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]
+    found = set(find_packages(ROOT, include=find["include"]))
+    on_disk = {".".join(i.parent.relative_to(ROOT).parts) for i in (ROOT / "tdc_jax").rglob("__init__.py")}
+    assert found == on_disk and "tdc_jax.configs" in found
 
 
-def test_configs_resolve_through_the_installed_package(tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)  # no ./experiments here: only the installed tdc_jax.experiments is left
-    (installed,) = experiments_dirs()
-    assert installed == Path(tdc_jax.experiments.__file__).parent.resolve()
+def test_config_names_come_from_the_package_not_the_current_directory(tmp_path, monkeypatch):
+    # A stray ./experiments/demo.py (or ./demo.py) in the working directory is never executed.
+    (tmp_path / "experiments").mkdir()
+    trap = "raise SystemExit('executed a config from the current directory')\n"
+    (tmp_path / "experiments" / "demo.py").write_text(trap)
+    monkeypatch.chdir(tmp_path)
     assert load_config("demo").name == "demo"
+    assert {"clearpose", "demo", "smoke", "transcg"} <= set(config_names())
+    assert "common" not in config_names()

@@ -136,26 +136,27 @@ def test_run_directory_holds_logs_curve_images_and_metrics(reference):
     assert Checkpointer(workdir / "checkpoints", create=False).all_steps() == [4, 8, 12]
 
 
-def test_load_for_inference_gives_the_trained_network(reference):
+def test_load_run_gives_the_trained_network(reference):
     import hashlib
 
     import jax
     from flax import nnx
 
-    from tdc_jax.train.checkpoint import load_for_inference
+    from tdc_jax.inference import load_run
     from tdc_jax.train.config import load_config
 
     workdir, summary = reference
-    model, config = load_for_inference(workdir)
+    model, config, step = load_run(workdir)
     assert config == load_config("smoke", SMOKE) and model.config == config.model
+    assert step == summary["step"]
     digest = hashlib.sha256()
     for leaf in jax.tree.leaves(nnx.state(model, nnx.Param)):
         digest.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
     assert digest.hexdigest() == summary["params_sha256"]
     with pytest.raises(FileNotFoundError, match="no checkpoint for step 5"):
-        load_for_inference(workdir, step=5)
+        load_run(workdir, step=5)
     with pytest.raises(FileNotFoundError, match="not a training run directory"):
-        load_for_inference(workdir / "images")
+        load_run(workdir / "images")
 
 
 def test_workdir_rules(reference, tmp_path, capsys):

@@ -7,17 +7,21 @@ from pathlib import Path
 
 import pytest
 
-from tdc_jax.train.config import DataConfig, TrainConfig, apply_overrides, experiments_dirs, load_config
+import tdc_jax.configs
+from tdc_jax.configs.clearpose import VARIANTS
+from tdc_jax.train.config import DataConfig, TrainConfig, apply_overrides, config_names, load_config
 
-EXPERIMENTS = Path(__file__).resolve().parents[1] / "experiments"
-CONFIG_FILES = sorted(p for p in EXPERIMENTS.glob("*.py") if not p.stem.startswith(("bench", "_")))
+CONFIGS = Path(tdc_jax.configs.__file__).parent
+NAMES = config_names() + [f"clearpose:{v}" for v in sorted(VARIANTS)]
 
 
-@pytest.mark.parametrize("path", CONFIG_FILES, ids=lambda p: p.stem)
-def test_every_experiment_config_loads_and_round_trips_json(path: Path):
-    config = load_config(path.stem)
+@pytest.mark.parametrize("name", NAMES)
+def test_every_config_loads_and_round_trips_json(name: str):
+    config = load_config(name)
     assert isinstance(config, TrainConfig)
-    assert config == load_config(str(path))
+    path = CONFIGS / f"{name.partition(':')[0]}.py"
+    if ":" not in name:
+        assert config == load_config(str(path))
     assert TrainConfig.from_dict(json.loads(json.dumps(config.to_dict()))) == config
     assert path.read_text().lstrip().startswith('"""') and "tdc-jax train" in path.read_text(), (
         "each config's docstring gives its command"
@@ -31,9 +35,16 @@ def test_paper_recipes_follow_the_paper():
         assert (c.loss.multi, c.loss.single, c.loss.normal) == (0.8, 0.5, 0.0005)
     assert (transcg.model.image_size, transcg.epochs, transcg.data.dataset) == ((320, 240), 20, "transcg")
     assert (clearpose.model.image_size, clearpose.epochs, clearpose.data.frame_gap) == ((640, 480), 4, 40)
-    assert load_config("clearpose_no_injection").model.injection is False
-    assert load_config("clearpose_no_refinement").model.refinement is False
-    assert load_config("clearpose_no_injection").model.replace(injection=True) == clearpose.model
+    plain, unet = (
+        load_config("clearpose:no_injection").model,
+        load_config("clearpose:no_injection_unet").model,
+    )
+    assert (plain.injection, plain.cost_regularizer) == (False, "plain")
+    assert (unet.injection, unet.cost_regularizer) == (False, "unet")
+    assert unet.replace(injection=True, cost_regularizer=clearpose.model.cost_regularizer) == clearpose.model
+    assert load_config("clearpose:no_refinement").model.refinement is False
+    with pytest.raises(ValueError, match="has variants"):
+        load_config("clearpose:no_such_variant")
 
 
 def test_overrides_are_typed_and_dotted():
@@ -67,6 +78,8 @@ def test_overrides_are_typed_and_dotted():
         ("steps=0", "steps=0: must be >= 1"),
         ("model.image_size=(30, 24)", "multiples of"),
         ("data.dataset=transcg", "needs data.root"),
+        ("model.num_planes=8.5", "expected an integer"),
+        ("model.image_size=32", "expected a tuple"),
         ("lr_schedule=linear", "lr_schedule"),
     ],
 )
@@ -88,7 +101,14 @@ def test_missing_and_malformed_config_files(tmp_path: Path):
     wrong.write_text("def get_config():\n    return {}\n")
     with pytest.raises(ValueError, match="returned dict, not TrainConfig"):
         load_config(str(wrong))
-    assert EXPERIMENTS.resolve() in experiments_dirs()
+    with pytest.raises(FileNotFoundError, match="is a directory"):
+        load_config(str(tmp_path))
+
+
+def test_overrides_apply_together_before_validation():
+    # data.dataset=transcg alone is invalid (no root); with data.root in the same list it is not.
+    c = apply_overrides(load_config("demo"), ["data.dataset=transcg", "data.root=/somewhere"])
+    assert (c.data.dataset, c.data.root) == ("transcg", "/somewhere")
 
 
 def test_from_dict_rejects_unknown_fields():

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-
 import cv2
 import numpy as np
 import pytest
@@ -49,40 +47,6 @@ def test_colorize_confidence_and_error():
         vis.colorize_error(err, 0.0)
     with pytest.raises(ValueError, match="mask shape"):
         vis.colorize_error(err, 0.1, mask=np.ones((3, 3), bool))
-
-
-def test_write_png_atomic_roundtrip_rgb_gray_uint16(tmp_path):
-    rgb = np.zeros((4, 5, 3), np.uint8)
-    rgb[..., 0] = 200  # pure red in RGB order
-    p = vis.write_png_atomic(tmp_path / "sub" / "rgb.png", rgb)
-    back = cv2.cvtColor(cv2.imread(str(p), cv2.IMREAD_UNCHANGED), cv2.COLOR_BGR2RGB)
-    np.testing.assert_array_equal(back, rgb)
-
-    gray = np.arange(20, dtype=np.uint8).reshape(4, 5)
-    vis.write_png_atomic(tmp_path / "gray.png", gray)
-    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "gray.png"), cv2.IMREAD_UNCHANGED), gray)
-
-    mm = np.array([[0, 1000], [65535, 1234]], np.uint16)
-    vis.write_png_atomic(tmp_path / "d.png", mm)
-    back16 = cv2.imread(str(tmp_path / "d.png"), cv2.IMREAD_UNCHANGED)
-    assert back16.dtype == np.uint16
-    np.testing.assert_array_equal(back16, mm)
-    # no temp files left behind
-    assert sorted(os.listdir(tmp_path)) == ["d.png", "gray.png", "sub"]
-    assert os.listdir(tmp_path / "sub") == ["rgb.png"]
-
-
-def test_write_png_atomic_errors(tmp_path):
-    with pytest.raises(ValueError, match="uint8 or uint16"):
-        vis.write_png_atomic(tmp_path / "x.png", np.zeros((2, 2), np.float32))
-    with pytest.raises(ValueError, match=r"\.png"):
-        vis.write_png_atomic(tmp_path / "x.jpg", np.zeros((2, 2), np.uint8))
-    with pytest.raises(ValueError, match="shape"):
-        vis.write_png_atomic(tmp_path / "x.png", np.zeros((2, 2, 2), np.uint8))
-    blocker = tmp_path / "file"
-    blocker.write_text("not a dir")
-    with pytest.raises(OSError, match="file"):
-        vis.write_png_atomic(blocker / "x.png", np.zeros((2, 2), np.uint8))
 
 
 def test_image_grid_layout_and_labels():

@@ -5,7 +5,8 @@
     batch = next(it)         # grain.checkpoint.CheckpointSave(it) / CheckpointRestore(it) under Orbax
     jax_batch = {k: batch[k] for k in ARRAY_KEYS}
 
-Batches are dicts of numpy arrays with a leading batch axis (sample_id becomes an array of str).
+Batches are dicts of numpy arrays with a leading batch axis in the layout of `tdc_jax.data.schema`
+(sample_id becomes an array of str).
 Everything here is numpy: worker processes (num_workers > 0) receive the pipeline by pickling.
 """
 
@@ -17,9 +18,6 @@ from typing import Any
 
 import grain
 import numpy as np
-
-# The numeric keys of a sample / batch: what goes into jit (everything but the string "sample_id").
-ARRAY_KEYS = ("rgb_ref", "rgb_src", "depth_raw", "depth_gt", "mask", "K_ref", "K_src", "T_src_ref")
 
 
 def process_shard(shard_by_process: bool) -> tuple[int, int]:

@@ -27,7 +27,6 @@ import io as io_bytes
 import json
 import math
 import os
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -37,6 +36,7 @@ import numpy as np
 
 from tdc_jax.data import io
 from tdc_jax.data.transcg import DEPTH_SCALE, EXTRINSIC_NAME, INTRINSICS_NAMES
+from tdc_jax.files import write_bytes
 
 PathLike = str | os.PathLike
 
@@ -450,11 +450,7 @@ def _write_bytes_if_changed(path: Path, data: bytes) -> None:
     a finished render then touches nothing, so readers of the set (other processes) are never disturbed."""
     if path.is_file() and path.read_bytes() == data:
         return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
+    write_bytes(path, data)
 
 
 def _write_text_atomic(path: Path, text: str) -> None:
@@ -492,7 +488,7 @@ def render_scene(
     on_view: Callable[[], None] | None = None,
 ) -> dict[str, Any]:
     """Render one scene's missing perspectives into scene_dir and return its scene metadata dict."""
-    from tdc_jax.visualize import write_png_atomic
+    from tdc_jax.files import write_png
 
     mi = _mitsuba()
     K1, K2, T21 = rig
@@ -524,12 +520,12 @@ def render_scene(
             mask = glass & (z_gt > 0)
             gt = np.where(mask, _to_units(z_gt, c), raw).astype(np.uint16)
             exposure = 0.85 / max(float(np.percentile(rgb, 99)), 1e-3)
-            write_png_atomic(persp_dir / f"rgb{c}.png", _srgb(rgb * exposure))
-            write_png_atomic(persp_dir / f"depth{c}.png", raw)
-            write_png_atomic(persp_dir / f"depth{c}-gt.png", gt)
-            write_png_atomic(persp_dir / f"depth{c}-gt-mask.png", mask.astype(np.uint8))
+            write_png(persp_dir / f"rgb{c}.png", _srgb(rgb * exposure))
+            write_png(persp_dir / f"depth{c}.png", raw)
+            write_png(persp_dir / f"depth{c}-gt.png", gt)
+            write_png(persp_dir / f"depth{c}-gt-mask.png", mask.astype(np.uint8))
             # The normals file is written last: its presence marks the view complete (see _perspective_done).
-            write_png_atomic(persp_dir / f"depth{c}-gt-sn.png", _normal_png(n_cam))
+            write_png(persp_dir / f"depth{c}-gt-sn.png", _normal_png(n_cam))
         if on_view is not None:
             on_view()
     n_glass = sum(o["glass"] for o in scene["objects"])
@@ -670,7 +666,8 @@ def write_contact_sheet(
 ) -> Path:
     """ROOT/contact_sheet.png: one row per view (first perspectives of the first scenes): RGB, raw depth,
     ground truth, mask, and the camera-2 RGB, read back from the written files."""
-    from tdc_jax.visualize import colorize_depth, image_grid, write_png_atomic
+    from tdc_jax.files import write_png
+    from tdc_jax.visualize import colorize_depth, image_grid
 
     root = Path(root)
     meta = io.read_json(root / "metadata.json", "dataset metadata.json")
@@ -692,4 +689,4 @@ def write_contact_sheet(
                 ]
             )
             labels.append([f"scene{s}/{p} rgb1", "raw depth1", "gt depth1", "mask1", "rgb2"])
-    return write_png_atomic(root / "contact_sheet.png", image_grid(rows, labels))
+    return write_png(root / "contact_sheet.png", image_grid(rows, labels))

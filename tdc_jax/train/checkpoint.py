@@ -2,7 +2,7 @@
 
 A checkpoint `<workdir>/checkpoints/<step>/` holds three items: `state` (the TrainState arrays),
 `data` (the grain iterator position, so a resumed run sees exactly the next batch) and `config`
-(TrainConfig as JSON, which makes a run directory self-describing for `load_for_inference`).
+(TrainConfig as JSON, which makes a run directory self-describing for `tdc_jax.inference.load_run`).
 Orbax writes each checkpoint into a temporary directory and renames it when complete, so a process killed
 mid-save leaves the previous checkpoints intact (the leftover temporary directory is ignored and cleaned
 up on the next start). Saves are asynchronous: `wait()` before the process exits.
@@ -14,12 +14,10 @@ from pathlib import Path
 from typing import Any
 
 import grain
-import jax
 import orbax.checkpoint as ocp
 
-from tdc_jax.model import TDCNet
 from tdc_jax.train.config import TrainConfig
-from tdc_jax.train.state import TrainState, abstract_train_state, make_optimizer, merge_model, train_graphdef
+from tdc_jax.train.state import TrainState
 
 CHECKPOINT_DIR = "checkpoints"
 
@@ -45,6 +43,15 @@ class Checkpointer:
             cleanup_tmp_directories=create,
         )
         self._manager = ocp.CheckpointManager(self.directory, options=options)
+
+    @classmethod
+    def of_run(cls, workdir: str | Path) -> Checkpointer:
+        """A reader (create=False, synchronous) of the checkpoints of run directory `workdir`;
+        FileNotFoundError naming what is missing when `workdir` is not a training run directory."""
+        ckpt_dir = Path(workdir) / CHECKPOINT_DIR
+        if not ckpt_dir.is_dir():
+            raise FileNotFoundError(f"{workdir} is not a training run directory: {ckpt_dir} does not exist")
+        return cls(ckpt_dir, create=False, async_save=False)
 
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
@@ -91,6 +98,11 @@ class Checkpointer:
             )
         return step
 
+    def step_and_config(self, step: int | None = None) -> tuple[int, TrainConfig]:
+        """(`resolve_step(step)`, the TrainConfig stored with it), without loading any array."""
+        step = self.resolve_step(step)
+        return step, self.read_config(step)
+
     def wait(self) -> None:
         """Block until pending asynchronous saves are on disk."""
         self._manager.wait_until_finished()
@@ -110,22 +122,3 @@ def check_same_model(saved: TrainConfig, current: TrainConfig, where: str | Path
             f"the checkpoints in {where} were trained with a different model config ({lines}); "
             "use the same config to resume, or another --workdir (or --overwrite) to start afresh"
         )
-
-
-def load_for_inference(workdir: str | Path, step: int | None = None) -> tuple[TDCNet, TrainConfig]:
-    """The trained network of run directory `workdir` (latest checkpoint, or `step`) in eval mode on this
-    process's first device, and the run's TrainConfig."""
-    workdir = Path(workdir)
-    ckpt_dir = workdir / CHECKPOINT_DIR
-    if not ckpt_dir.is_dir():
-        raise FileNotFoundError(f"{workdir} is not a training run directory: {ckpt_dir} does not exist")
-    checkpointer = Checkpointer(ckpt_dir, create=False)
-    try:
-        step = checkpointer.resolve_step(step)
-        config = checkpointer.read_config(step)
-        tx, _ = make_optimizer(config, config.steps)
-        sharding = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-        state = checkpointer.restore(step, abstract_train_state(config, tx, sharding))
-    finally:
-        checkpointer.close()
-    return merge_model(train_graphdef(config.model), state, train=False), config

@@ -1,8 +1,9 @@
 """Training configuration: one typed, frozen dataclass tree, loaded from small Python files.
 
-A config file `experiments/<name>.py` defines `get_config() -> TrainConfig`; its docstring gives the command
-and the expected result (big_vision's convention). `load_config` finds it by name or path and applies
-`key=value` overrides (dotted for nested fields: `model.num_planes=8`, `data.root=/data/transcg`).
+A config module `tdc_jax/configs/<name>.py` defines `get_config(variant=None) -> TrainConfig`; its
+docstring gives the command and the expected result (big_vision's convention). `load_config` finds it by
+`name[:variant]` or path and applies `key=value` overrides (dotted for nested fields:
+`model.num_planes=8`, `data.root=/data/transcg`).
 The config is data: it goes into every checkpoint as JSON (`to_dict` / `from_dict`).
 """
 
@@ -69,7 +70,7 @@ class DataConfig:
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """Everything a training run depends on (DESIGN.md §2 recipe: Adam, lr 1e-4, batch 4).
+    """Everything a training run depends on (the paper's recipe: Adam, lr 1e-4, batch 4).
 
     Attributes:
       name: label of the recipe (printed and stored; not used for anything else).
@@ -171,40 +172,42 @@ def _check_keys(cls: type, d: dict[str, Any], what: str) -> None:
         raise ValueError(f"{what}: unknown fields {sorted(unknown)}")
 
 
-def experiments_dirs() -> list[Path]:
-    """Where config names are looked up: ./experiments, then the installed configs.
+def config_names() -> list[str]:
+    """The names of the installed configs (modules of `tdc_jax.configs` other than `common`)."""
+    import pkgutil
 
-    The repository's experiments/ folder installs as the package `tdc_jax.experiments` (the folder itself
-    under `pip install -e .`, a copy otherwise).
+    import tdc_jax.configs
+
+    return sorted(m.name for m in pkgutil.iter_modules(tdc_jax.configs.__path__) if m.name != "common")
+
+
+def _config_module(name_or_path: str) -> tuple[Any, str | None]:
+    """(module defining get_config, variant) of `NAME[:VARIANT]` (an installed config) or of a .py path.
+
+    A name is looked up only among the installed configs, never in the current directory; a path is
+    executed as Python (only pass files you trust).
     """
-    dirs = [Path.cwd() / "experiments"]
-    spec = importlib.util.find_spec("tdc_jax.experiments")
-    if spec is not None and spec.submodule_search_locations:
-        dirs += [Path(p) for p in spec.submodule_search_locations]
-    return list(dict.fromkeys(d.resolve() for d in dirs if d.is_dir()))
-
-
-def _config_file(name_or_path: str) -> Path:
     path = Path(name_or_path).expanduser()
     if path.suffix == ".py" or path.parent != Path("."):
+        if path.is_dir():
+            raise FileNotFoundError(f"--config {path} is a directory; give a config name or a .py file")
         if not path.is_file():
             raise FileNotFoundError(f"config file {path} does not exist")
-        return path
-    for d in experiments_dirs():
-        candidate = d / f"{name_or_path}.py"
-        if candidate.is_file():
-            return candidate
-    known = sorted(
-        {p.stem for d in experiments_dirs() for p in d.glob("*.py") if not p.stem.startswith(("_", "bench"))}
-    )
-    raise FileNotFoundError(
-        f"no config named {name_or_path!r} in {[str(d) for d in experiments_dirs()]}; known configs: {known}"
-    )
+        spec = importlib.util.spec_from_file_location(f"tdc_jax_config_{path.stem}", path)
+        if spec is None or spec.loader is None:
+            raise ValueError(f"config file {path}: cannot be imported as a Python module")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module, None
+    name, _, variant = name_or_path.partition(":")
+    if name not in config_names():
+        raise FileNotFoundError(f"no config named {name!r}; known configs: {config_names()}")
+    return importlib.import_module(f"tdc_jax.configs.{name}"), variant or None
 
 
 def _parse_value(text: str, current: Any, key: str) -> Any:
-    """A literal (number, tuple, True/None, quoted string) or else the raw string, coerced to the field's
-    current type so `steps=10` stays an int and `learning_rate=1` becomes a float."""
+    """A literal (number, tuple, True/None, quoted string) or else the raw string, checked against the
+    field's current type so `steps=10` stays an int and `learning_rate=1` becomes a float."""
     lowered = text.strip().lower()
     if lowered in ("none", "null"):
         return None
@@ -215,65 +218,71 @@ def _parse_value(text: str, current: Any, key: str) -> Any:
             value = ast.literal_eval(text)
         except (ValueError, SyntaxError):
             value = text
-    if isinstance(current, bool) and not isinstance(value, bool):
-        raise ValueError(f"override {key}={text!r}: expected true or false")
-    if isinstance(current, tuple) and isinstance(value, list | tuple):
+    if isinstance(current, bool):
+        if not isinstance(value, bool):
+            raise ValueError(f"override {key}={text!r}: expected true or false")
+        return value
+    if isinstance(current, tuple):
+        if not isinstance(value, list | tuple):
+            raise ValueError(f"override {key}={text!r}: expected a tuple like {current}")
         return tuple(value)
-    if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
-        return float(value)
-    if isinstance(current, int | float) and not isinstance(current, bool) and isinstance(value, str):
-        raise ValueError(f"override {key}={text!r}: expected a number")
+    if isinstance(current, int | float):
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ValueError(f"override {key}={text!r}: expected a number")
+        if isinstance(current, int) and not float(value).is_integer():
+            raise ValueError(f"override {key}={text!r}: expected an integer")
+        return type(current)(value)
     return value
 
 
 def apply_overrides(config: TrainConfig, overrides: Sequence[str]) -> TrainConfig:
-    """Apply `key=value` overrides (dotted keys reach nested dataclasses); unknown keys are an error."""
+    """Apply `key=value` overrides (dotted keys reach nested groups); unknown keys are an error.
+
+    Every override is applied before anything is validated, so `data.dataset=transcg data.root=/x`
+    works in either order; the result is then validated as one config.
+    """
+    tree = config.to_dict()
     for item in overrides:
         if "=" not in item:
             raise ValueError(f"override {item!r}: expected key=value (e.g. model.num_planes=8)")
-        key, text = item.split("=", 1)
-        config = _set(config, key.strip().split("."), text, key.strip())
-    return config
-
-
-def _set(obj: Any, parts: list[str], text: str, key: str) -> Any:
-    names = {f.name for f in dataclasses.fields(obj)}
-    if parts[0] not in names:
-        raise ValueError(
-            f"override {key!r}: {type(obj).__name__} has no field {parts[0]!r}; fields: {sorted(names)}"
-        )
-    current = getattr(obj, parts[0])
-    if len(parts) == 1:
+        key, text = (part.strip() for part in item.split("=", 1))
+        *groups, field = key.split(".")
+        obj: Any = config
+        node = tree
+        for g in groups:
+            if not dataclasses.is_dataclass(obj) or g not in node:
+                raise ValueError(f"override {key!r}: {type(obj).__name__} has no group {g!r}")
+            obj, node = getattr(obj, g), node[g]
+            if not dataclasses.is_dataclass(obj):
+                raise ValueError(f"override {key!r}: {g} is not a group of fields")
+        names = {f.name for f in dataclasses.fields(obj)}
+        if field not in names:
+            raise ValueError(
+                f"override {key!r}: {type(obj).__name__} has no field {field!r}; fields: {sorted(names)}"
+            )
+        current = getattr(obj, field)
         if dataclasses.is_dataclass(current):
             raise ValueError(
-                f"override {key!r}: {parts[0]} is a group; set one of its fields ({key}.<field>=...)"
+                f"override {key!r}: {field} is a group; set one of its fields ({key}.<field>=...)"
             )
-        value = _parse_value(text, current, key)
-    else:
-        if not dataclasses.is_dataclass(current):
-            raise ValueError(f"override {key!r}: {parts[0]} is not a group of fields")
-        value = _set(current, parts[1:], text, key)
-    return dataclasses.replace(obj, **{parts[0]: value})
+        node[field] = _parse_value(text, current, key)
+    return TrainConfig.from_dict(tree)
 
 
 def load_config(name_or_path: str, overrides: Sequence[str] = ()) -> TrainConfig:
-    """Load `experiments/<name>.py` (or a path to any .py file) and apply `key=value` overrides.
+    """Load config `NAME[:VARIANT]` from `tdc_jax.configs` (or a .py file path) and apply `key=value`
+    overrides.
 
     Raises FileNotFoundError for a missing file/name, ValueError for a file without `get_config()`
-    returning a TrainConfig or for a bad override.
+    returning a TrainConfig, an unknown variant or a bad override.
     """
-    path = _config_file(name_or_path)
-    spec = importlib.util.spec_from_file_location(f"tdc_jax_config_{path.stem}", path)
-    if spec is None or spec.loader is None:
-        raise ValueError(f"config file {path}: cannot be imported as a Python module")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    module, variant = _config_module(name_or_path)
     get_config = getattr(module, "get_config", None)
     if not callable(get_config):
-        raise ValueError(f"config file {path}: defines no get_config() function")
-    config = get_config()
+        raise ValueError(f"config {name_or_path}: defines no get_config() function")
+    config = get_config(variant) if variant is not None else get_config()
     if not isinstance(config, TrainConfig):
         raise ValueError(
-            f"config file {path}: get_config() returned {type(config).__name__}, not TrainConfig"
+            f"config {name_or_path}: get_config() returned {type(config).__name__}, not TrainConfig"
         )
     return apply_overrides(config, overrides)

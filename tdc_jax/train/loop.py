@@ -1,52 +1,39 @@
 """The training loop: config -> data -> sharded state -> jitted step, with checkpoints, logs and validation.
 
-Run directory (`workdir`) contents::
+    train(config, workdir)  =  open_run (check everything, then lock and prepare the run directory)
+                             -> run_steps (the step loop: checkpoints, logs, validation, signals)
+                             -> finish (final validation, loss curve, summary.json)
 
-    checkpoints/<step>/   Orbax checkpoints (state, grain iterator position, config), the last few kept
-    config.json           the run's TrainConfig (human-readable copy; each checkpoint carries its own)
-    metrics.jsonl         one JSON object per logged step ("step", "loss", each loss term, "grad_norm",
-                          "lr", "steps_per_sec") and per validation ("step", "val/<output>/<metric>")
-    tb/                   TensorBoard event files (when tensorboardX is installed)
-    images/step_<N>/      validation depth / confidence / error PNGs (tdc_jax.train.evaluate)
-    loss_curve.png        training loss terms against the step, written at the end
-    summary.json          final step, last training metrics and validation metrics
+The run directory's contents and rules are in `tdc_jax.train.rundir`.
 
-Workdir rules:
-- a directory with checkpoints resumes from the latest one (the model config must match); if that run has
-  already reached its last step it is only reported (pass a larger --steps to train on, or --overwrite);
-- `overwrite=True` deletes the tdc-jax artefacts above first (nothing else in the directory);
-- a non-empty directory holding anything else and no checkpoints is refused (it is not a run directory);
-- a run directory with logs but no checkpoint (killed before its first checkpoint) starts from step 0.
-
-Robustness: metrics of step N are fetched after step N+1 is dispatched (the host never stalls the
-device); a non-finite loss or gradient stops the run naming the step, before any checkpoint of the bad
-state (pending metrics are checked before every save); SIGINT/SIGTERM finish the current step, save a
-checkpoint and exit (a second Ctrl-C aborts at once); with several processes, a signal to any one of them
-stops all of them at one common step (JAX's preemption service). Only process 0 logs and writes files
-other than checkpoints.
+Robustness: everything that can be checked (the run directory, the data, the batch size, a resumed run's
+config) is checked before anything is deleted or compiled; metrics of step N are fetched after step N+1
+is dispatched (the host never stalls the device); a non-finite loss or gradient stops the run naming the
+step, before any checkpoint of the bad state; SIGINT/SIGTERM finish the current step, save a checkpoint
+and exit (`tdc_jax.train.signals`); only process 0 logs and writes files other than checkpoints.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
-import os
-import shutil
-import signal
+import sys
 import time
-from collections.abc import Callable, Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Collection, Mapping
 from pathlib import Path
-from typing import Any
+from typing import IO, Any
 
 import jax
 import numpy as np
-from jax.experimental import multihost_utils
 from tqdm import tqdm
 
+from tdc_jax import files
 from tdc_jax.cache import user_cache_dir
-from tdc_jax.train import distributed, inputs
+from tdc_jax.data import sources
+from tdc_jax.data.schema import ARRAY_KEYS
+from tdc_jax.train import distributed, inputs, rundir, signals
 from tdc_jax.train.checkpoint import CHECKPOINT_DIR, Checkpointer, check_same_model
 from tdc_jax.train.config import TrainConfig
 from tdc_jax.train.state import (
@@ -59,7 +46,8 @@ from tdc_jax.train.state import (
 )
 from tdc_jax.train.step import jit_train_step, make_train_step
 
-ARTEFACTS = ("checkpoints", "config.json", "metrics.jsonl", "tb", "images", "loss_curve.png", "summary.json")
+# Training samples looked at before compiling: a set without a single transparent pixel cannot train.
+MASK_PROBE_SAMPLES = 16
 
 
 class NonFiniteLossError(RuntimeError):
@@ -75,6 +63,12 @@ class NonFiniteLossError(RuntimeError):
         )
 
 
+def itstime(step: int, every: int, total: int, *, last: bool = True) -> bool:
+    """Whether a periodic action is due after `step` (big_vision's `itstime`): every `every` steps
+    (0 = never periodically) and, with `last`, after the final step."""
+    return (every > 0 and step % every == 0) or (last and step == total)
+
+
 def enable_compilation_cache() -> str:
     """Turn on JAX's persistent compilation cache (kept if already configured, e.g. by
     $JAX_COMPILATION_CACHE_DIR); default `<user cache>/jax`. Returns the directory."""
@@ -85,32 +79,6 @@ def enable_compilation_cache() -> str:
     return current
 
 
-# ----------------------------------------------------------------------------------------------------------
-# Run directory
-
-
-def _prepare_workdir(workdir: Path, overwrite: bool) -> None:
-    """Apply the workdir rules of the module docstring (process 0 only)."""
-    if overwrite and workdir.exists():
-        for name in ARTEFACTS:
-            p = workdir / name
-            if p.is_dir():
-                shutil.rmtree(p)
-            elif p.exists():
-                p.unlink()
-    if (workdir / CHECKPOINT_DIR).is_dir() and any((workdir / CHECKPOINT_DIR).iterdir()):
-        return
-    if workdir.exists():
-        foreign = sorted(p.name for p in workdir.iterdir() if p.name not in ARTEFACTS)
-        if foreign:
-            raise FileExistsError(
-                f"--workdir {workdir} is not empty and is not a tdc-jax run directory "
-                f"(it holds {foreign[:5]}); "
-                "choose a new directory"
-            )
-    workdir.mkdir(parents=True, exist_ok=True)
-
-
 def _sync(name: str) -> None:
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
@@ -118,170 +86,336 @@ def _sync(name: str) -> None:
         multihost_utils.sync_global_devices(name)
 
 
-class MetricsLog:
-    """metrics.jsonl (+ TensorBoard when tensorboardX is importable), written by process 0 only.
+def _say(msg: str) -> None:
+    """Print on process 0 only, without tearing an active progress bar."""
+    if distributed.is_main_process():
+        tqdm.write(msg)
 
-    On resume the file is cut back to the records at or before the restored step, so it always describes
-    the one run that the checkpoints continue (a killed run may have logged past its last checkpoint).
-    """
 
-    def __init__(self, workdir: Path, resume_step: int, enabled: bool):
-        self.path = workdir / "metrics.jsonl"
-        self.enabled = enabled
-        self.records: list[dict[str, Any]] = []
-        self._tb = None
-        if not enabled:
-            return
-        if self.path.exists():
-            for line in self.path.read_text().splitlines():
-                try:
-                    rec = json.loads(line)
-                except json.JSONDecodeError:
-                    continue  # a line cut short by a kill
-                if rec.get("step", math.inf) <= resume_step:
-                    self.records.append(rec)
-        tmp = self.path.with_suffix(".jsonl.tmp")
-        tmp.write_text("".join(json.dumps(r) + "\n" for r in self.records))
-        os.replace(tmp, self.path)
-        self._file = self.path.open("a")
-        try:
-            from tensorboardX import SummaryWriter
-        except ImportError:
-            return
-        self._tb = SummaryWriter(str(workdir / "tb"), purge_step=resume_step + 1)
+def _warn(msg: str) -> None:
+    if distributed.is_main_process():
+        tqdm.write(f"warning: {msg}", file=sys.stderr)
 
-    def write(self, record: dict[str, Any]) -> None:
-        if not self.enabled:
-            return
-        self.records.append(record)
-        self._file.write(json.dumps(record) + "\n")
-        self._file.flush()
-        if self._tb is not None:
-            for k, v in record.items():
-                if k != "step" and isinstance(v, int | float):
-                    self._tb.add_scalar(k if "/" in k else f"train/{k}", v, record["step"])
+
+def _check_sources(config: TrainConfig, train_source: Any, val_source: Any) -> None:
+    """Refuse data that cannot train or validate, before anything is compiled."""
+    if len(train_source) == 0:
+        raise ValueError(f"the training split {config.data.train_split!r} has no samples ({train_source!r})")
+    if len(train_source) < config.batch_size:
+        raise ValueError(
+            f"the training set has {len(train_source)} samples, fewer than batch_size={config.batch_size}"
+        )
+    if config.eval_batches != 0 and len(val_source) == 0:
+        raise ValueError(
+            f"the validation split {config.data.val_split!r} has no samples ({val_source!r}); "
+            "set eval_batches=0 to train without validation"
+        )
+    probe = np.unique(np.linspace(0, len(train_source) - 1, MASK_PROBE_SAMPLES).astype(int))
+    if not any(np.asarray(train_source[int(i)]["mask"]).any() for i in probe):
+        raise ValueError(
+            f"none of {len(probe)} training samples spread over the set has a transparent pixel with valid "
+            "ground truth: the loss would be 0. Check the masks (tdc-jax check-data)."
+        )
+
+
+def _check_resume(saved: TrainConfig, config: TrainConfig, workdir: Path, intended: Collection[str]) -> None:
+    """A resumed run must be the same run: same network; a changed data root only when asked for."""
+    check_same_model(saved, config, workdir)
+    if saved.data.root != config.data.root and "data.root" not in intended:
+        raise ValueError(
+            f"the run in {workdir} trained on data.root={saved.data.root!r}, not {config.data.root!r}; "
+            "pass --set data.root=... to change it on purpose, or use another --workdir"
+        )
+    a, b = _flat(saved.to_dict()), _flat(config.to_dict())
+    changed = {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
+    if changed:
+        _warn(
+            "resuming with a config that differs from the checkpoint's: "
+            + ", ".join(f"{k} {old!r} -> {new!r}" for k, (old, new) in changed.items())
+        )
+
+
+def _flat(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in tree.items():
+        if isinstance(v, Mapping):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+@dataclasses.dataclass
+class Run:
+    """Everything `open_run` prepared for the step loop."""
+
+    config: TrainConfig
+    workdir: Path
+    main: bool
+    mesh: Any
+    train_source: Any
+    val_source: Any
+    steps: int
+    graphdef: Any
+    step_fn: Any
+    rng: jax.Array
+    ckpt: Checkpointer
+    iterator: Any
+    start: int
+    state: TrainState
+    log: rundir.MetricsLog
+    lock: IO[str] | None
 
     def close(self) -> None:
-        if not self.enabled:
-            return
-        self._file.close()
-        if self._tb is not None:
-            self._tb.close()
-
-    def train_records(self) -> list[dict[str, Any]]:
-        return [r for r in self.records if "loss" in r]
+        self.ckpt.wait()
+        self.ckpt.close()
+        self.log.close()
+        if self.lock is not None:
+            self.lock.close()
 
 
-def _write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Signals
-
-
-@contextmanager
-def _stop_on_signals() -> Iterator[Callable[[int], str | None]]:
-    """While active, SIGINT/SIGTERM ask the loop to save and exit; yields `should_stop(step)`, asked at every
-    step boundary, which returns the signal's name once the loop should stop (else None). A second SIGINT
-    raises KeyboardInterrupt at once.
-
-    With several processes every one must stop at the same step, or the others would wait forever in the
-    next collective. So there the signal goes to JAX's preemption service instead (SIGINT is passed on as
-    SIGTERM, which the service watches): it tells every process, they agree on the next common step, and
-    `should_stop` returns True on all of them at that step."""
-    seen: dict[str, str | None] = {"signal": None}
-    several = jax.process_count() > 1 and jax.config.jax_enable_preemption_service
-    watched = (signal.SIGINT,) if several else (signal.SIGINT, signal.SIGTERM)
-
-    def handler(signum: int, frame: Any) -> None:
-        if seen["signal"] is not None and signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        seen["signal"] = signal.Signals(signum).name
-        if several:
-            signal.raise_signal(signal.SIGTERM)  # to the preemption service's own handler
-
-    def should_stop(step: int) -> str | None:
-        if not several:
-            return seen["signal"]
-        reached = multihost_utils.reached_preemption_sync_point(step)
-        return (seen["signal"] or "a signal to another process") if reached else None
-
-    try:
-        previous = {s: signal.signal(s, handler) for s in watched}
-    except ValueError:  # not the main thread: signals stay as they are
-        yield should_stop
-        return
-    try:
-        yield should_stop
-    finally:
-        for s, h in previous.items():
-            signal.signal(s, h)
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Validation
-
-
-def _validate(
+def open_run(
     config: TrainConfig,
-    graphdef: Any,
-    state: TrainState,
-    val_source: Any,
-    step: int,
     workdir: Path,
     *,
-    images: bool,
-    progress: bool,
-) -> dict[str, Any]:
-    """Score the current network on the validation set (process 0, on its first device)."""
-    from tdc_jax.train.evaluate import eval_batches, evaluate
+    overwrite: bool,
+    train_source: Any | None,
+    val_source: Any | None,
+    intended: Collection[str],
+) -> Run | dict[str, Any]:
+    """Check the run directory, the data and a resumed run's config; only then lock the directory, clear
+    it (overwrite) and build the state. Returns the Run, or the summary of a run that is already finished."""
+    main = distributed.is_main_process()
+    if main:
+        rundir.check_workdir(workdir, overwrite)
+    train_source = (
+        train_source
+        if train_source is not None
+        else sources.build(config.data, config.model, config.data.train_split)
+    )
+    val_source = (
+        val_source
+        if val_source is not None
+        else sources.build(config.data, config.model, config.data.val_split)
+    )
+    _check_sources(config, train_source, val_source)
+    mesh = distributed.make_mesh()
+    local_bs = distributed.local_batch_size(config.batch_size, mesh)
+    lock = rundir.lock(workdir) if main else None
+    try:
+        if main and overwrite:
+            rundir.clear_artefacts(workdir)
+        _sync("tdc-jax workdir ready")
+        steps = inputs.total_steps(config, len(train_source))
+        ckpt = Checkpointer(workdir / CHECKPOINT_DIR, keep=config.keep_checkpoints)
+    except BaseException:
+        if lock is not None:
+            lock.close()
+        raise
+    try:
+        start = ckpt.latest_step() or 0
+        summary_path = workdir / "summary.json"
+        if start:
+            _check_resume(ckpt.read_config(start), config, workdir, intended)
+        if start >= steps and summary_path.exists():  # finished: report it, nothing to restore
+            summary = json.loads(summary_path.read_text())
+            _say(
+                f"{workdir} already holds a finished run ({start} steps; config asks for {steps}). Pass a "
+                "larger --steps to train on, or --overwrite to start afresh.\n"
+                + _format_val(summary.get("val"))
+            )
+            ckpt.close()
+            if lock is not None:
+                lock.close()
+            return summary
+        tx, schedule = make_optimizer(config, steps)
+        repl = distributed.replicated(mesh)
+        graphdef = train_graphdef(config.model)
+        iterator = inputs.train_iterator(train_source, config, local_bs)
+        if start:
+            state = ckpt.restore(start, abstract_train_state(config, tx, repl), iterator)
+            _say(f"resuming {workdir} from step {start} of {steps}")
+        else:
+            state = create_train_state(config, tx, repl)
+        if main:
+            files.write_json(workdir / "config.json", config.to_dict())
+        step_fn = jit_train_step(
+            make_train_step(graphdef, tx, schedule, config.loss), repl, distributed.batch_sharding(mesh)
+        )
+        # Made by a jitted function so that it is a global array even when the mesh spans several processes.
+        rng = jax.jit(lambda: jax.random.key(config.seed), out_shardings=repl)()
+        log = rundir.MetricsLog(workdir, start, enabled=main)
+    except BaseException:
+        ckpt.close()
+        if lock is not None:
+            lock.close()
+        raise
+    _say(
+        f"training {config.name}: {steps} steps, batch {config.batch_size} on {mesh.devices.size} device(s) "
+        f"({jax.process_count()} process(es)), {len(train_source)} train / {len(val_source)} val samples"
+    )
+    return Run(
+        config,
+        workdir,
+        main,
+        mesh,
+        train_source,
+        val_source,
+        steps,
+        graphdef,
+        step_fn,
+        rng,
+        ckpt,
+        iterator,
+        start,
+        state,
+        log,
+        lock,
+    )
 
-    model = merge_model(graphdef, distributed.local_copy(state), train=False)
-    image_dir = workdir / "images" / f"step_{step}" if images and config.eval_images else None
+
+def _validate(run: Run, step: int, *, images: bool, progress: bool) -> dict[str, Any]:
+    """Score the current network on the validation set (process 0, on its first device)."""
+    from tdc_jax.train.evaluate import evaluate
+
+    config = run.config
+    model = merge_model(run.graphdef, distributed.local_copy(run.state), train=False)
+    image_dir = run.workdir / "images" / f"step_{step}" if images and config.eval_images else None
     return evaluate(
         model,
-        eval_batches(val_source, config.eval_batch_size, config.eval_batches),
+        inputs.eval_batches(run.val_source, config.eval_batch_size, config.eval_batches),
         image_dir=image_dir,
         max_images=config.eval_images,
         progress=progress,
     )
 
 
-def _flatten_val(results: Mapping[str, Mapping[str, Any]]) -> dict[str, float]:
-    return {
-        f"val/{out}/{k}": float(v)
-        for out, metrics in results.items()
+def _flatten_val(result: Mapping[str, Any]) -> dict[str, float]:
+    flat = {
+        f"val/{row}/{k}": float(v)
+        for row, metrics in result["rows"].items()
         for k, v in metrics.items()
         if isinstance(v, int | float | np.floating | np.integer)
     }
+    if result.get("mask_iou") is not None:
+        flat["val/mask_iou"] = float(result["mask_iou"])
+    return flat
 
 
-def format_val(results: Mapping[str, Mapping[str, Any]]) -> str:
-    """A small table: one row per output (depth, depth_single, depth_multi, raw), one column per metric."""
-    keys = ("rmse", "rel", "mae", "delta_1.05", "delta_1.10", "delta_1.25")
-    lines = [f"{'':14s}" + "".join(f"{k:>12s}" for k in keys)]
-    for out, m in results.items():
-        lines.append(
-            f"{out:14s}" + "".join(f"{float(m[k]):12.4f}" if k in m else f"{'-':>12s}" for k in keys)
-        )
-    return "\n".join(lines)
+def _format_val(result: Mapping[str, Any] | None) -> str:
+    from tdc_jax.train.evaluate import format_result
 
-
-# ----------------------------------------------------------------------------------------------------------
-# The loop
+    return format_result(result) if result else "(no validation)"
 
 
 def _host_metrics(metrics: Mapping[str, jax.Array]) -> dict[str, float]:
     return {k: float(v) for k, v in jax.device_get(dict(metrics)).items()}
 
 
-def _say(msg: str) -> None:
-    """Print on process 0 only, without tearing an active progress bar."""
-    if distributed.is_main_process():
-        tqdm.write(msg)
+class _StepLog:
+    """Host side of the dispatched steps: fetch metrics one step late, stop on non-finite values, log the
+    mean every `log_every` steps, drive the progress bar."""
+
+    def __init__(self, run: Run, bar: tqdm):
+        self.run, self.bar = run, bar
+        self.window: list[dict[str, float]] = []
+        self.pending: tuple[int, Any] | None = None
+        self.last_ckpt = run.start or None
+        self.t0 = self.t_window = time.perf_counter()
+
+    def push(self, step: int, metrics: Any) -> None:
+        """Queue step `step`'s metrics and settle the previous step's (now that `step` is dispatched)."""
+        self.settle()
+        self.pending = (step, metrics)
+
+    def settle(self) -> None:
+        if self.pending is None:
+            return
+        (n, device_metrics), self.pending = self.pending, None
+        run = self.run
+        m = _host_metrics(device_metrics)
+        if not all(math.isfinite(v) for v in m.values()):
+            raise NonFiniteLossError(n, m, self.last_ckpt, run.workdir / CHECKPOINT_DIR)
+        if n == run.start + 1:
+            _say(f"first step (compile + run) took {time.perf_counter() - self.t0:.1f} s")
+        self.window.append(m)
+        self.bar.update(1)
+        self.bar.set_postfix(loss=f"{m['loss']:.4f}")
+        if itstime(n, run.config.log_every, run.steps):
+            now = time.perf_counter()
+            rec = {"step": n, **{k: float(np.mean([w[k] for w in self.window])) for k in self.window[0]}}
+            rec["steps_per_sec"] = len(self.window) / max(now - self.t_window, 1e-9)
+            run.log.write(rec)
+            self.window.clear()
+            self.t_window = now
+
+
+def run_steps(run: Run, *, progress: bool) -> tuple[int, str | None]:
+    """The step loop from `run.start` to `run.steps`; returns (last step, the stopping signal or None)."""
+    config, step = run.config, run.start
+    bar = tqdm(
+        total=run.steps, initial=step, disable=not (progress and run.main), unit="step", dynamic_ncols=True
+    )
+    steps_log = _StepLog(run, bar)
+    try:
+        with signals.stop_on_signals() as should_stop:
+            while step < run.steps:
+                interrupted = should_stop(step)
+                if interrupted:
+                    if step > 0 and steps_log.last_ckpt != step:
+                        steps_log.settle()
+                        run.ckpt.save(step, run.state, run.iterator, config)
+                    return step, interrupted
+                batch = next(run.iterator)
+                batch = distributed.to_global({k: batch[k] for k in ARRAY_KEYS}, run.mesh)
+                run.state, metrics = run.step_fn(run.state, batch, run.rng)
+                step += 1
+                steps_log.push(step, metrics)
+                if itstime(step, config.checkpoint_every, run.steps):
+                    steps_log.settle()  # never checkpoint a state whose metrics are not known finite
+                    run.ckpt.save(step, run.state, run.iterator, config)
+                    steps_log.last_ckpt = step
+                if config.eval_batches != 0 and itstime(step, config.eval_every, run.steps, last=False):
+                    steps_log.settle()
+                    if run.main:
+                        result = _validate(run, step, images=False, progress=False)
+                        run.log.write({"step": step, **_flatten_val(result)})
+                        _say(f"validation at step {step}:\n{_format_val(result)}")
+                    _sync(f"tdc-jax validated {step}")
+            steps_log.settle()
+    finally:
+        bar.close()
+    return step, None
+
+
+def finish(run: Run, step: int, *, progress: bool) -> dict[str, Any]:
+    """Final validation (with images), the loss curve and summary.json (process 0)."""
+    config = run.config
+    summary: dict[str, Any] = {
+        "step": step,
+        "name": config.name,
+        "params_sha256": params_fingerprint(run.state),
+    }
+    train_recs = run.log.train_records()
+    if train_recs:
+        summary["train"] = train_recs[-1]
+    if run.main:
+        if train_recs:
+            _write_loss_curve(train_recs, run.workdir / "loss_curve.png", config.name)
+        message = f"finished {config.name} at step {step}."
+        if config.eval_batches != 0:
+            result = _validate(run, step, images=True, progress=progress)
+            run.log.write({"step": step, **_flatten_val(result)})
+            summary["val"] = result
+            summary["images"] = str(run.workdir / "images" / f"step_{step}")
+            message += f" Validation ({len(run.val_source)} samples):\n{_format_val(result)}"
+            message += f"\nrun directory: {run.workdir} (metrics.jsonl, loss_curve.png, images/step_{step}/)"
+        else:
+            message += f"\nrun directory: {run.workdir} (metrics.jsonl, loss_curve.png; no validation)"
+        files.write_json(run.workdir / "summary.json", summary)
+        _say(message)
+    _sync("tdc-jax finished")
+    return summary
 
 
 def train(
@@ -292,171 +426,35 @@ def train(
     train_source: Any | None = None,
     val_source: Any | None = None,
     progress: bool = True,
+    intended: Collection[str] = (),
 ) -> dict[str, Any]:
     """Train (or resume) `config` in `workdir`; returns the run summary (also written to summary.json).
 
     train_source / val_source: grain random-access sources overriding `config.data` (notebooks, tests).
-    Raises NonFiniteLossError on NaN/inf, ValueError for a checkpoint of a different model config,
-    FileExistsError for a non-run directory. After SIGINT/SIGTERM the summary has "interrupted": True.
+    intended: dotted config keys the user changed on purpose (`--set`); a resumed run refuses a changed
+    data.root otherwise. Raises NonFiniteLossError on NaN/inf, ValueError for bad data or a checkpoint of
+    a different model config, FileExistsError for a non-run directory, rundir.RunLockedError when another
+    trainer holds the directory. After SIGINT/SIGTERM the summary has "interrupted": True.
     """
-    from tdc_jax.data.pipeline import ARRAY_KEYS
-
-    workdir = Path(workdir).absolute()
-    main = distributed.is_main_process()
     enable_compilation_cache()
-    if main:
-        _prepare_workdir(workdir, overwrite)
-    _sync("tdc-jax workdir ready")
-
-    mesh = distributed.make_mesh()
-    local_bs = distributed.local_batch_size(config.batch_size, mesh)
-    if train_source is None or val_source is None:
-        default_train, default_val = inputs.make_sources(config)
-        train_source = train_source if train_source is not None else default_train
-        val_source = val_source if val_source is not None else default_val
-    steps = inputs.total_steps(config, len(train_source))
-    tx, schedule = make_optimizer(config, steps)
-    repl = distributed.replicated(mesh)
-    graphdef = train_graphdef(config.model)
-
-    ckpt = Checkpointer(workdir / CHECKPOINT_DIR, keep=config.keep_checkpoints)
-    iterator = inputs.train_iterator(train_source, config, local_bs)
-    start = ckpt.latest_step() or 0
-    summary_path = workdir / "summary.json"
-    if start:
-        check_same_model(ckpt.read_config(start), config, workdir)
-    if start >= steps and summary_path.exists():  # finished: report it, nothing to restore
-        summary = json.loads(summary_path.read_text())
-        _say(
-            f"{workdir} already holds a finished run ({start} steps; config asks for {steps}). Pass a larger "
-            "--steps to train on, or --overwrite to start afresh.\n" + format_val(summary.get("val", {}))
-        )
-        ckpt.close()
-        return summary
-    if start:
-        state = ckpt.restore(start, abstract_train_state(config, tx, repl), iterator)
-        _say(f"resuming {workdir} from step {start} of {steps}")
-    else:
-        state = create_train_state(config, tx, repl)
-
-    if main:
-        _write_json_atomic(workdir / "config.json", config.to_dict())
-        _say(
-            f"training {config.name}: {steps} steps, batch {config.batch_size} "
-            f"on {mesh.devices.size} device(s) "
-            f"({jax.process_count()} process(es)), {len(train_source)} train / {len(val_source)} val samples"
-        )
-    log = MetricsLog(workdir, start, enabled=main)
-    step_fn = jit_train_step(
-        make_train_step(graphdef, tx, schedule, config.loss), repl, distributed.batch_sharding(mesh)
+    opened = open_run(
+        config,
+        Path(workdir).absolute(),
+        overwrite=overwrite,
+        train_source=train_source,
+        val_source=val_source,
+        intended=intended,
     )
-    # Made by a jitted function so that it is a global array even when the mesh spans several processes.
-    rng = jax.jit(lambda: jax.random.key(config.seed), out_shardings=repl)()
-
-    bar = tqdm(total=steps, initial=start, disable=not (progress and main), unit="step", dynamic_ncols=True)
-    window: list[dict[str, float]] = []
-    pending: tuple[int, Any] | None = None
-    last_ckpt = start or None
-    t_window = time.perf_counter()
-    t0 = time.perf_counter()
-    step = start
-    interrupted: str | None = None
-
-    def settle(item: tuple[int, Any] | None) -> None:
-        """Fetch a dispatched step's metrics, stop on non-finite values, log every `log_every` steps."""
-        nonlocal t_window
-        if item is None:
-            return
-        n, device_metrics = item
-        m = _host_metrics(device_metrics)
-        if not all(math.isfinite(v) for v in m.values()):
-            raise NonFiniteLossError(n, m, last_ckpt, workdir / CHECKPOINT_DIR)
-        if n == start + 1:
-            _say(f"first step (compile + run) took {time.perf_counter() - t0:.1f} s")
-        window.append(m)
-        bar.update(1)
-        bar.set_postfix(loss=f"{m['loss']:.4f}")
-        if n % config.log_every == 0 or n == steps:
-            now = time.perf_counter()
-            rec = {"step": n, **{k: float(np.mean([w[k] for w in window])) for k in window[0]}}
-            rec["steps_per_sec"] = len(window) / max(now - t_window, 1e-9)
-            log.write(rec)
-            window.clear()
-            t_window = now
-
-    ok = False
+    if not isinstance(opened, Run):
+        return opened
     try:
-        with _stop_on_signals() as should_stop:
-            while step < steps:
-                interrupted = should_stop(step)
-                if interrupted:
-                    break
-                batch = next(iterator)
-                batch = distributed.to_global({k: batch[k] for k in ARRAY_KEYS}, mesh)
-                state, metrics = step_fn(state, batch, rng)
-                step += 1
-                settle(pending)  # step - 1's metrics, now that `step` is queued
-                pending = (step, metrics)
-                if step % config.checkpoint_every == 0 or step == steps:
-                    settle(pending)
-                    pending = None
-                    ckpt.save(step, state, iterator, config)
-                    last_ckpt = step
-                if (
-                    config.eval_batches != 0
-                    and config.eval_every
-                    and step % config.eval_every == 0
-                    and step != steps
-                ):
-                    settle(pending)
-                    pending = None
-                    if main:
-                        results = _validate(
-                            config, graphdef, state, val_source, step, workdir, images=False, progress=False
-                        )
-                        log.write({"step": step, **_flatten_val(results)})
-                        _say(f"validation at step {step}:\n{format_val(results)}")
-                    _sync(f"tdc-jax validated {step}")
-            settle(pending)
-            pending = None
-            ok = True
-            if interrupted and step > 0 and last_ckpt != step:
-                ckpt.save(step, state, iterator, config)
-                last_ckpt = step
+        step, interrupted = run_steps(opened, progress=progress)
+        if interrupted:
+            _say(f"stopped by {interrupted} at step {step}; checkpoint saved. Rerun the command to resume.")
+            return {"step": step, "interrupted": True}
+        return finish(opened, step, progress=progress)
     finally:
-        bar.close()
-        ckpt.wait()
-        ckpt.close()
-        if not ok:
-            log.close()
-
-    if interrupted:
-        log.close()
-        _say(f"stopped by {interrupted} at step {step}; checkpoint saved. Rerun the same command to resume.")
-        return {"step": step, "interrupted": True}
-
-    summary: dict[str, Any] = {"step": step, "name": config.name, "params_sha256": params_fingerprint(state)}
-    train_recs = log.train_records()
-    if train_recs:
-        summary["train"] = train_recs[-1]
-    if main:
-        if train_recs:
-            _write_loss_curve(train_recs, workdir / "loss_curve.png", config.name)
-        message = f"finished {config.name} at step {step}."
-        if config.eval_batches != 0:
-            results = _validate(
-                config, graphdef, state, val_source, step, workdir, images=True, progress=progress
-            )
-            log.write({"step": step, **_flatten_val(results)})
-            summary["val"] = results
-            summary["images"] = str(workdir / "images" / f"step_{step}")
-            message += f" Validation ({len(val_source)} samples):\n{format_val(results)}"
-        _write_json_atomic(summary_path, summary)
-        _say(message)
-        _say(f"run directory: {workdir} (metrics.jsonl, loss_curve.png, images/step_{step}/)")
-    log.close()
-    _sync("tdc-jax finished")
-    return summary
+        opened.close()
 
 
 def params_fingerprint(state: TrainState) -> str:
@@ -470,7 +468,7 @@ def params_fingerprint(state: TrainState) -> str:
 def _write_loss_curve(records: list[dict[str, Any]], path: Path, title: str) -> None:
     from tdc_jax.visualize import plot_loss_curve
 
-    keys = [k for k in ("loss", "restored", "multi", "single", "normal") if k in records[0]]
+    keys = [k for k in ("loss", "restored", "multi", "single", "normal", "mask") if k in records[0]]
     plot_loss_curve(
         [r["step"] for r in records], {k: [r[k] for r in records] for k in keys}, path, title=title
     )

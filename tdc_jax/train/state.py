@@ -38,30 +38,14 @@ class TrainState:
     opt_state: optax.OptState
 
 
-def learning_rate_schedule(config: TrainConfig, total_steps: int) -> optax.Schedule:
-    """Linear warm-up to `learning_rate`, then constant or cosine decay to 0 at `total_steps`."""
-    return make_optimizer(config, total_steps)[1]
-
-
 def make_optimizer(
     config: TrainConfig, total_steps: int
 ) -> tuple[optax.GradientTransformation, optax.Schedule]:
-    """Adam (the paper's optimizer) with the config's schedule and optional global-norm clipping.
-
-    Equal hyper-parameters give the very same objects, so a step built from them is traced only once
-    per process (a second `train()` in a notebook or test reuses the compiled step).
-    """
+    """Adam (the paper's optimizer) with the config's schedule and optional global-norm clipping: linear
+    warm-up to `learning_rate` over `warmup_steps`, then constant or cosine decay to 0 at `total_steps`."""
+    peak, clip = config.learning_rate, config.grad_clip_norm
     warmup = min(config.warmup_steps, max(total_steps - 1, 0))
-    # A constant schedule does not depend on the run length: leave it out of the cache key.
-    length = total_steps if (config.lr_schedule == "cosine" or warmup) else 0
-    return _optimizer(config.learning_rate, config.lr_schedule, warmup, config.grad_clip_norm, length)
-
-
-@functools.lru_cache(maxsize=16)
-def _optimizer(
-    peak: float, kind: str, warmup: int, clip: float | None, total_steps: int
-) -> tuple[optax.GradientTransformation, optax.Schedule]:
-    if kind == "cosine":
+    if config.lr_schedule == "cosine":
         schedule = optax.warmup_cosine_decay_schedule(0.0, peak, warmup, max(total_steps, warmup + 1), 0.0)
     elif warmup == 0:
         schedule = optax.constant_schedule(peak)

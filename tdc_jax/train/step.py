@@ -7,7 +7,6 @@ result (the loss is a mean over the global batch).
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable, Mapping
 
 import jax
@@ -31,7 +30,6 @@ def _reseed_streams(model: nnx.Module, key: jax.Array) -> None:
         nnx.reseed(model, **{tag: jax.random.fold_in(key, i) for i, tag in enumerate(tags)})
 
 
-@functools.lru_cache(maxsize=16)
 def make_train_step(
     graphdef: nnx.GraphDef,
     tx: optax.GradientTransformation,
@@ -40,10 +38,9 @@ def make_train_step(
 ) -> StepFn:
     """The pure step for the network described by `graphdef` (train mode) and optimizer `tx`.
 
-    Cached: equal arguments give the same function, hence one trace per process (see `jit_train_step`).
-
     batch: dict of (B, ...) arrays with the sample keys the model and loss read.
-    metrics: scalars "loss", "restored", "multi", "single", "normal", "grad_norm", "lr" (of this step).
+    metrics: scalars "loss", "restored", "multi", "single", "normal" (and "mask" with a mask head),
+    "grad_norm", "lr" (of this step).
     """
 
     def train_step(state: TrainState, batch: Batch, rng: jax.Array) -> tuple[TrainState, Metrics]:
@@ -73,7 +70,6 @@ def make_train_step(
     return train_step
 
 
-@functools.lru_cache(maxsize=16)
 def jit_train_step(
     step_fn: StepFn, state_sharding: jax.sharding.Sharding, batch_sharding: jax.sharding.Sharding
 ) -> StepFn:

@@ -5,16 +5,21 @@ Needs the TransCG dataset (not downloadable on the project machines) and an acce
 
     tdc-jax train --config transcg --data /path/to/transcg --workdir runs/transcg
 
-20 epochs over TransCG's training split (~34k D435 frames) are ~170k steps at batch 4. Expected test
-result (the paper): RMSE 0.010, REL 0.014, MAE 0.006, delta_1.05 94.64, delta_1.10 98.83,
-delta_1.25 99.97. Validation here runs on the test split every 10k steps (first 100 batches).
+A training sample is one D435 reference view with its L515 source view, so the steps count the D435
+frames of the training split (each perspective is one sample): 20 epochs are about 20 x 34k / 4 = 170k
+steps at batch 4. Expected test result (the paper): RMSE 0.010, REL 0.014, MAE 0.006, delta_1.05 94.64,
+delta_1.10 98.83, delta_1.25 99.97. Validation here runs on the test split every 10k steps (first 100
+batches).
 """
 
+from tdc_jax.configs.common import paper_cadence
 from tdc_jax.model import ModelConfig
 from tdc_jax.train.config import DataConfig, TrainConfig
 
 
-def get_config() -> TrainConfig:
+def get_config(variant: str | None = None) -> TrainConfig:
+    if variant is not None:
+        raise ValueError(f"config transcg has no variants, got {variant!r}")
     return TrainConfig(
         name="transcg",
         model=ModelConfig.preset("paper", image_size=(320, 240)),
@@ -22,10 +27,5 @@ def get_config() -> TrainConfig:
         batch_size=4,
         epochs=20,
         learning_rate=1e-4,
-        log_every=100,
-        checkpoint_every=5000,
-        keep_checkpoints=3,
-        eval_every=10000,
-        eval_batches=100,
-        eval_batch_size=4,
+        **paper_cadence(),
     )

@@ -17,22 +17,19 @@ all (render 20 s, first step 48 s, 3-4 steps/s), final validation (transparent-m
     raw          0.516   0.704   0.480         3.1         6.8        21.0
 """
 
+from tdc_jax.configs.common import cpu_cadence
 from tdc_jax.model import ModelConfig
 from tdc_jax.train.config import DataConfig, TrainConfig
 
 
-def get_config() -> TrainConfig:
+def get_config(variant: str | None = None) -> TrainConfig:
+    if variant is not None:
+        raise ValueError(f"config demo has no variants, got {variant!r}")
     return TrainConfig(
         name="demo",
         model=ModelConfig.preset("small"),
         data=DataConfig(synthetic_scenes=12, synthetic_perspectives=6, synthetic_spp=16),
         batch_size=4,
-        steps=500,
         learning_rate=1e-3,
-        log_every=10,
-        checkpoint_every=100,
-        keep_checkpoints=2,
-        eval_every=0,
-        eval_batch_size=4,
-        eval_images=8,
+        **cpu_cadence(500),
     )

@@ -13,25 +13,13 @@ from tdc_jax.model import ModelConfig
 from tdc_jax.train.config import DataConfig, TrainConfig
 
 
-def get_config() -> TrainConfig:
+def get_config(variant: str | None = None) -> TrainConfig:
+    if variant is not None:
+        raise ValueError(f"config smoke has no variants, got {variant!r}")
     return TrainConfig(
         name="smoke",
-        # Every module of the network, at the narrowest widths: the tests compile this step several times.
-        model=ModelConfig.preset(
-            "small",
-            image_size=(32, 24),
-            num_planes=8,
-            sv_width=8,
-            sv_levels=2,
-            sv_dense_layers=1,
-            sv_growth=4,
-            feat_widths=(8, 8, 8, 8),
-            feat_blocks=(1, 1, 1, 1),
-            feat_channels=8,
-            spp_pools=(4, 2),
-            cost_widths=(4, 8),
-            fusion_width=8,
-        ),
+        # Every module of the network at the narrowest widths: the tests compile this step several times.
+        model=ModelConfig.preset("tiny"),
         data=DataConfig(synthetic_scenes=3, synthetic_perspectives=2, synthetic_spp=4),
         batch_size=4,
         steps=8,

@@ -1,0 +1,13 @@
+"""The experiments as configs: each module defines `get_config(variant=None) -> TrainConfig`.
+
+Its docstring gives the command that runs it and the result to expect (big_vision's convention).
+`tdc-jax train --config NAME[:VARIANT]` loads one; the variants of a config are small changes of it
+(the paper's ablations are variants of `clearpose`):
+
+    smoke        the smallest real run (tests, installation check)
+    demo         the README's main job on the built-in synthetic set
+    transcg      the paper's TransCG recipe
+    clearpose    the paper's ClearPose recipe; variants no_injection, no_injection_unet, no_refinement
+
+Shared cadence fields (logging, checkpoints, validation) live in `common`.
+"""
