@@ -163,6 +163,9 @@ def _add_check_data(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("root", help="dataset root directory")
     p.add_argument("--format", choices=("transcg", "clearpose"), default="transcg", help="dataset layout")
+    p.add_argument("--depth-range", type=float, nargs=2, metavar=("MIN", "MAX"), default=(0.3, 1.5),
+                   help="the model's plane range in metres, to report ground truth it cannot reach "
+                   "(default: 0.3 1.5)")
     p.add_argument("--threads", type=int, help="parallel readers (default: one per CPU core)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(handler=_check_data)
@@ -171,7 +174,8 @@ def _add_check_data(sub: argparse._SubParsersAction) -> None:
 def _check_data(args: argparse.Namespace) -> int:
     from tdc_jax.data.check import check_dataset
 
-    report = check_dataset(args.root, args.format, progress=not args.no_progress, threads=args.threads)
+    report = check_dataset(args.root, args.format, progress=not args.no_progress, threads=args.threads,
+                           depth_range=tuple(args.depth_range))
     for line in report.problems + report.notes:
         print(line)
     print(report.summary())

@@ -1,4 +1,4 @@
-"""Depth-completion metrics with TransCG's definitions (DESIGN.md §5), which the paper reports.
+"""Depth-completion metrics with TransCG's definitions (docs/design.md), which the paper reports.
 
 Per image, over m = mask & (gt > 0):
     rmse = sqrt(Σ m (pred - gt)² / Σ m)          metres
@@ -107,7 +107,7 @@ class MetricAccumulator:
 
 
 def depth_metrics(pred: jnp.ndarray, gt: jnp.ndarray, mask: jnp.ndarray) -> dict[str, float | int]:
-    """DESIGN.md §5 metrics of one batch: per image, then averaged over the images with a non-empty mask.
+    """TransCG's metrics of one batch: per image, then averaged over the images with a non-empty mask.
 
     pred, gt, mask: (B, H, W) or (H, W). Returns {rmse, rel, mae, delta_1.05, delta_1.10, delta_1.25}
     as Python floats (NaN when every image is empty), plus "num_images" (images averaged) and

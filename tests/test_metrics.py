@@ -1,4 +1,4 @@
-"""TransCG metrics (DESIGN.md §5) against values worked out by hand."""
+"""TransCG metrics (docs/design.md) against values worked out by hand."""
 
 from __future__ import annotations
 

@@ -5,11 +5,12 @@ Needs the TransCG dataset (not downloadable on the project machines) and an acce
 
     tdc-jax train --config transcg --data /path/to/transcg --workdir runs/transcg
 
-A training sample is one D435 reference view with its L515 source view, so the steps count the D435
-frames of the training split (each perspective is one sample): 20 epochs are about 20 x 34k / 4 = 170k
-steps at batch 4. Expected test result (the paper): RMSE 0.010, REL 0.014, MAE 0.006, delta_1.05 94.64,
-delta_1.10 98.83, delta_1.25 99.97. Validation here runs on the test split every 10k steps (first 100
-batches).
+A training sample is one perspective (the D435 reference view with its L515 source view), so an epoch
+counts perspectives, not images: TransCG's 57,715 images are about 28.9k perspectives, and if its 34k
+training images count both cameras, the training split is about 17k perspectives and 20 epochs at
+batch 4 are about 85k steps. Expected test result (the paper): RMSE 0.010, REL 0.014, MAE 0.006,
+delta_1.05 94.64, delta_1.10 98.83, delta_1.25 99.97. Validation here runs on the test split every 10k
+steps (first 100 batches).
 """
 
 from tdc_jax.configs.common import paper_cadence

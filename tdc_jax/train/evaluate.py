@@ -29,6 +29,7 @@ from tqdm.auto import tqdm
 from tdc_jax import files, inference
 from tdc_jax import visualize as vis
 from tdc_jax.baselines import nearest_fill
+from tdc_jax.data.io import masked_gt_out_of_range
 from tdc_jax.data.schema import SCORING_KEYS
 from tdc_jax.metrics import METRIC_KEYS, MetricAccumulator, per_image_metrics
 
@@ -157,10 +158,10 @@ def evaluate(
         scores = jax.device_get(scores)
         for name in row_names:
             accs[name].update({k: np.asarray(v)[:n] for k, v in scores[name].items()})
-        gt, mask = arrays["depth_gt"][:n], arrays["mask"][:n].astype(bool)
-        scored = mask & (gt > 0)
-        counts["scored"] += int(scored.sum())
-        counts["outside"] += int((scored & ((gt < d_min) | (gt > d_max))).sum())
+        mask = arrays["mask"][:n].astype(bool)
+        outside, scored = masked_gt_out_of_range(arrays["depth_gt"][:n], mask, d_min, d_max)
+        counts["outside"] += outside
+        counts["scored"] += scored
         if masked is not None:
             pred_mask = np.asarray(jax.device_get(masked["mask_prob"]))[:n] > 0.5
             counts["intersection"] += int((pred_mask & mask).sum())

@@ -54,13 +54,17 @@ class NonFiniteLossError(RuntimeError):
     """Training produced a NaN/inf loss or gradient; `step` is the 1-based step that produced it."""
 
     def __init__(self, step: int, metrics: Mapping[str, float], last_checkpoint: int | None, where: Path):
-        self.step = step
+        self.step, self.metrics = step, dict(metrics)
+        self.last_checkpoint, self.where = last_checkpoint, where
         bad = ", ".join(f"{k}={v}" for k, v in metrics.items() if not math.isfinite(v))
         kept = f"the last good checkpoint is step {last_checkpoint}" if last_checkpoint else "no checkpoint"
         super().__init__(
             f"non-finite training metrics at step {step} ({bad}); stopped. {kept} in {where}. Check the "
             "data (NaN/inf in inputs), lower the learning rate or set grad_clip_norm, then rerun to resume."
         )
+
+    def __reduce__(self) -> tuple:  # picklable, like every error of ours
+        return type(self), (self.step, self.metrics, self.last_checkpoint, self.where)
 
 
 def itstime(step: int, every: int, total: int, *, last: bool = True) -> bool:
