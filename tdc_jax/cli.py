@@ -68,7 +68,11 @@ def _train(args: argparse.Namespace) -> int:
     from tdc_jax.train import distributed
 
     # Before anything touches a device: jax.distributed must come first.
-    distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    try:
+        distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    except ValueError as e:
+        print(f"error: {e} (flags: --coordinator, --num-processes, --process-id)", file=sys.stderr)
+        return 2
     from tdc_jax.train.config import load_config
     from tdc_jax.train.loop import NonFiniteLossError, train
     from tdc_jax.train.rundir import RunLockedError

@@ -37,11 +37,11 @@ def initialize(
         return
     if coordinator_address is None or process_id is None:
         raise ValueError(
-            f"--num-processes {num_processes} also needs --coordinator host:port and --process-id "
+            f"num_processes={num_processes} also needs coordinator_address ('host:port') and process_id "
             f"(or ${ENV_COORDINATOR} and ${ENV_PROCESS_ID})"
         )
     if not 0 <= process_id < num_processes:
-        raise ValueError(f"--process-id {process_id}: must be in [0, {num_processes})")
+        raise ValueError(f"process_id={process_id}: must be in [0, {num_processes})")
     # Only read by the CPU client: without it CPU processes cannot all-reduce across each other.
     jax.config.update("jax_cpu_collectives_implementation", "gloo")
     jax.distributed.initialize(
