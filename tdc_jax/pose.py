@@ -1,0 +1,183 @@
+"""Relative pose of two RGB-D frames with OpenCV: T_src_ref (X_src = T @ X_ref, metres).
+
+SIFT features matched with Lowe's ratio test; each reference keypoint gets a 3D point from the reference
+raw depth (bilinear where its four neighbours agree, so points lie on the surface at sub-pixel keypoint
+positions), away from the transparent mask (raw depth is wrong there: that is what the network completes);
+PnP with RANSAC against the source keypoints, then rounds of Levenberg-Marquardt refinement, each
+re-selecting the inliers: reprojection error under 2 px and, where the source frame has raw depth, the
+point's depth predicted in the source camera within 5% of it.
+numpy + cv2 only.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import cv2
+import numpy as np
+
+MIN_INLIERS = 30
+RATIO = 0.75  # Lowe's ratio test
+REPROJECTION_PX = 2.0  # RANSAC inlier threshold in source pixels
+MASK_MARGIN_PX = 3  # keypoints this close to the transparent mask are not used (mixed-depth edges)
+DEPTH_AGREEMENT = 0.05  # relative: an inlier's depth predicted in the source camera vs the source's raw depth
+REFINE_ROUNDS = 3
+
+
+class PoseEstimationError(ValueError):
+    """Too few matches or inliers to trust a relative pose; the message names the frames and the count."""
+
+
+@dataclasses.dataclass(frozen=True)
+class PoseEstimate:
+    """T_src_ref (4, 4) float64; matches: ratio-test matches with a reference 3D point; inliers: RANSAC
+    inliers; reprojection_px: RMS reprojection error of the inliers after refinement; depth_residual_m:
+    median |z predicted - source raw depth| over the inliers with source depth (None without source depth)."""
+
+    T_src_ref: np.ndarray
+    matches: int
+    inliers: int
+    reprojection_px: float
+    depth_residual_m: float | None
+
+    def summary(self) -> dict:
+        return {
+            "matches": self.matches,
+            "inliers": self.inliers,
+            "reprojection_px": self.reprojection_px,
+            "depth_residual_m": self.depth_residual_m,
+        }
+
+
+def _gray(rgb: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(np.ascontiguousarray(rgb, np.uint8), cv2.COLOR_RGB2GRAY)
+
+
+def sample_depth(depth: np.ndarray, uv: np.ndarray, max_rel_step: float = 0.05) -> np.ndarray:
+    """Depth (H, W) at sub-pixel points uv (N, 2) (pixel centres at integers): bilinear where the four
+    neighbours are valid and within `max_rel_step` of each other, else 0 (a hole or a depth edge)."""
+    h, w = depth.shape
+    x0 = np.floor(uv[:, 0]).astype(int)
+    y0 = np.floor(uv[:, 1]).astype(int)
+    inside = (x0 >= 0) & (y0 >= 0) & (x0 + 1 < w) & (y0 + 1 < h)
+    x0, y0 = np.clip(x0, 0, w - 2), np.clip(y0, 0, h - 2)
+    fx, fy = uv[:, 0] - x0, uv[:, 1] - y0
+    d = np.stack([depth[y0, x0], depth[y0, x0 + 1], depth[y0 + 1, x0], depth[y0 + 1, x0 + 1]], axis=1)
+    wts = np.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], axis=1)
+    ok = inside & (d.min(axis=1) > 0) & (d.max(axis=1) <= d.min(axis=1) * (1 + max_rel_step))
+    return np.where(ok, (d * wts).sum(axis=1), 0.0)
+
+
+def backproject(uv: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels uv (N, 2) at depths z (N,) -> camera points (N, 3): X = z * K^-1 [u, v, 1]."""
+    rays = np.linalg.solve(K, np.column_stack([uv, np.ones(len(uv))]).T).T
+    return rays * z[:, None]
+
+
+def estimate_pose(
+    rgb_ref: np.ndarray,
+    depth_ref: np.ndarray,
+    K_ref: np.ndarray,
+    rgb_src: np.ndarray,
+    K_src: np.ndarray,
+    *,
+    exclude: np.ndarray | None = None,
+    depth_src: np.ndarray | None = None,
+    min_inliers: int = MIN_INLIERS,
+    name: str = "source view",
+) -> PoseEstimate:
+    """T_src_ref of two RGB-D frames.
+
+    rgb_ref, rgb_src: uint8 (H, W, 3) RGB (sizes may differ); depth_ref, depth_src: float (H, W) metres
+    (0 = no measurement); K_ref, K_src (3, 3) at each image's size; exclude: bool (H, W) of the reference,
+    pixels whose raw depth must not be used (the transparent mask). Raises PoseEstimationError naming
+    `name` and the count when fewer than `min_inliers` survive.
+    """
+    K_ref = np.asarray(K_ref, np.float64)
+    K_src = np.asarray(K_src, np.float64)
+    min_inliers = max(min_inliers, 6)  # the least PnP with RANSAC and its refinement work with
+    sift = cv2.SIFT_create()
+    kp_r, des_r = sift.detectAndCompute(_gray(rgb_ref), None)
+    kp_s, des_s = sift.detectAndCompute(_gray(rgb_src), None)
+    if des_r is None or des_s is None or len(kp_r) < 2 or len(kp_s) < 2:
+        raise PoseEstimationError(
+            f"{name}: too few features to estimate the pose ({len(kp_r)} in the reference, {len(kp_s)} in "
+            f"the source image; at least {min_inliers} matches are needed): give the pose with --pose"
+        )
+    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(des_r, des_s, k=2)
+    good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < RATIO * m[1].distance]
+    uv_r = np.array([kp_r[m.queryIdx].pt for m in good], np.float64).reshape(-1, 2)
+    uv_s = np.array([kp_s[m.trainIdx].pt for m in good], np.float64).reshape(-1, 2)
+    z = sample_depth(np.asarray(depth_ref, np.float64), uv_r)
+    if exclude is not None and exclude.any():
+        near = cv2.dilate(exclude.astype(np.uint8), np.ones((2 * MASK_MARGIN_PX + 1,) * 2, np.uint8)) > 0
+        px = np.clip(np.round(uv_r).astype(int), 0, [exclude.shape[1] - 1, exclude.shape[0] - 1])
+        z = np.where(near[px[:, 1], px[:, 0]], 0.0, z)
+    keep = z > 0
+    obj, img = backproject(uv_r[keep], z[keep], K_ref), uv_s[keep]
+    n = len(obj)
+    if n < min_inliers:
+        raise PoseEstimationError(
+            f"{name}: only {n} feature matches have reference raw depth outside the mask (need at least "
+            f"{min_inliers}); the frames overlap too little or lack texture: give the pose with --pose"
+        )
+    ok, rvec, tvec, inl = cv2.solvePnPRansac(
+        obj,
+        img,
+        K_src,
+        None,
+        iterationsCount=2000,
+        reprojectionError=REPROJECTION_PX,
+        confidence=0.999,
+        flags=cv2.SOLVEPNP_EPNP,
+    )
+    count = 0 if inl is None else len(inl)
+    z_src = sample_depth(np.asarray(depth_src, np.float64), img) if depth_src is not None else None
+    if ok and count >= 6:  # refine whenever RANSAC found a pose; the count is checked after
+        keep = np.zeros(n, bool)
+        keep[inl[:, 0]] = True
+        # RANSAC can settle on a compromise pose that takes in part of a wrongly measured region; the
+        # source depth exposes those points (their depth in the source camera disagrees), and the refined
+        # pose then re-selects the inliers by reprojection.
+        for _ in range(REFINE_ROUNDS):
+            rvec, tvec = cv2.solvePnPRefineLM(obj[keep], img[keep], K_src, None, rvec, tvec)
+            R, _ = cv2.Rodrigues(rvec)
+            proj = (obj @ R.T + tvec[:, 0]) @ K_src.T
+            err = np.linalg.norm(proj[:, :2] / proj[:, 2:] - img, axis=1)
+            keep = err < REPROJECTION_PX
+            if z_src is not None:
+                keep &= (z_src == 0) | (np.abs(proj[:, 2] - z_src) < DEPTH_AGREEMENT * z_src)
+        count = int(keep.sum())
+    if not ok or count < min_inliers:
+        raise PoseEstimationError(
+            f"{name}: only {count} PnP inliers of {n} matches (need at least {min_inliers}); the pose cannot "
+            "be trusted: give it with --pose, or use frames closer together"
+        )
+    rvec, tvec = cv2.solvePnPRefineLM(obj[keep], img[keep], K_src, None, rvec, tvec)
+    R, _ = cv2.Rodrigues(rvec)
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, tvec[:, 0]
+    cam = obj[keep] @ R.T + tvec[:, 0]
+    proj = cam @ K_src.T
+    rms = float(np.sqrt(np.mean(np.sum((proj[:, :2] / proj[:, 2:] - img[keep]) ** 2, axis=1))))
+    residual = None
+    if z_src is not None and (z_src[keep] > 0).any():
+        has = z_src[keep] > 0
+        residual = float(np.median(np.abs(cam[has, 2] - z_src[keep][has])))
+    return PoseEstimate(T, n, count, rms, residual)
+
+
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """Angle (degrees) of a rotation matrix (3, 3)."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+__all__ = [
+    "MIN_INLIERS",
+    "PoseEstimate",
+    "PoseEstimationError",
+    "backproject",
+    "estimate_pose",
+    "rotation_angle_deg",
+    "sample_depth",
+]
