@@ -136,18 +136,20 @@ def test_cli_render_then_check(tmp_path, capsys):
         "--out",
         str(out),
         "--scenes",
-        "1",
+        "2",
         "--perspectives",
         "1",
         "--size",
         "32x24",
         "--spp",
         "2",
+        "--test-fraction",
+        "0.5",
     ]
     assert main(args + ["--no-progress"]) == 0
-    assert "rendered 1 scenes x 1 perspectives" in capsys.readouterr().out
+    assert "rendered 2 scenes x 1 perspectives" in capsys.readouterr().out
     assert main(["check-data", str(out), "--no-progress"]) == 0
-    assert "1 perspectives, 11 files: OK" in capsys.readouterr().out
+    assert "2 perspectives, 19 files: OK" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         main(["render", "--out", str(out), "--size", "32by24"])
 
@@ -161,3 +163,18 @@ def test_check_data_verifies_the_extrinsic(rendered, tmp_path):
     np.save(copy / "T_camera2_camera1.npy", np.linalg.inv(np.load(copy / "T_camera2_camera1.npy")))
     report = check_dataset(copy, "transcg", progress=False)
     assert len(report.problems) == 1 and "looks inverted" in report.problems[0]
+
+
+def test_never_writes_into_a_directory_it_did_not_create(tmp_path):
+    # A real dataset (or any folder) without render_config.json keeps its files untouched.
+    data = tmp_path / "transcg"
+    (data / "camera_intrinsics").mkdir(parents=True)
+    (data / "metadata.json").write_text('{"train": [1], "test": [2]}')
+    with pytest.raises(FileExistsError, match="not a synthetic set made by tdc-jax render"):
+        render.render_dataset(data, 1, image_size=(32, 24), spp=1)
+    assert (data / "metadata.json").read_text() == '{"train": [1], "test": [2]}'
+    assert list((data / "camera_intrinsics").iterdir()) == []
+    afile = tmp_path / "file"
+    afile.write_text("x")
+    with pytest.raises(FileExistsError, match="is not a directory"):
+        render.render_dataset(afile, 1, image_size=(32, 24), spp=1)

@@ -582,6 +582,17 @@ def render_dataset(
     if not 0.0 <= test_fraction < 1.0:
         raise ValueError(f"test_fraction must be in [0, 1), got {test_fraction}")
     root = Path(out_dir)
+    if (
+        not (root / "render_config.json").is_file()
+        and root.exists()
+        and (not root.is_dir() or any(root.iterdir()))
+    ):
+        # Only a directory the renderer made (it holds render_config.json) is ever written into: a real
+        # dataset given by mistake must not get new intrinsics and metadata.
+        what = "is not a directory" if not root.is_dir() else "is not empty and holds no render_config.json"
+        raise FileExistsError(
+            f"{root} {what}: it is not a synthetic set made by tdc-jax render; choose a new or empty folder"
+        )
     root.mkdir(parents=True, exist_ok=True)
     config = {
         "version": RENDER_VERSION,
