@@ -1,22 +1,33 @@
-"""Inference on the user's own camera frames: read and validate files, resize to the model, run, write.
+"""Depth completion of the user's own camera frames, at the camera's resolution.
 
-Pipeline (each step a function, usable on its own from a notebook):
-    load_frames(paths...)          -> Frames at the camera's resolution (validated, depth in metres)
-    prepare_sample(frames, model)  -> unbatched sample dict at the model's image size (intrinsics scaled)
-    predict(model, sample)         -> depth, depth_single, depth_multi, conf_multi, conf_single (H, W) numpy
-    write_prediction(out, ...)     -> depth.png (uint16 mm), .npy files (metres), colour PNGs, prediction.json
+What a camera gives is enough: RGB, raw depth and intrinsics, optionally a second frame. The library
+entry point works on arrays (for notebooks); the command line reads files into it and writes its result:
 
-Resizing follows the training data (tdc_jax.data.transcg): RGB by area averaging, depth and mask by
-nearest neighbour at pixel centres, intrinsics scaled with the pixel-centre convention, raw depth outside
-the model's plane range set to 0 (invalid). Outputs are at the model's resolution; prediction.json holds
-the intrinsics of that resolution so the depth can be back-projected.
+    result = complete(model, rgb, depth, K)                               # single view, predicted mask
+    result = complete(model, rgb, depth, K, source_rgb=[src], source_depth=[src_depth])   # pose estimated
+    result = complete(model, rgb, depth, K, mask=mask, source_rgb=[src], T_src_ref=[T])   # all given
+    write_outputs(out_dir, result)
+
+The cases:
+- views: with source images the fused multi-view depth is delivered ("multi"). Without one ("single"),
+  the single-view branch's depth is: the network still takes a source tensor, so the reference is fed as
+  its own source with the identity pose (its cost volume is then flat, and the fused depth, which mixes
+  that uninformed branch in, is not delivered); prediction.json's T_src_ref is then an empty list.
+- mask_source: a given mask, or ("predicted") the network's own mask head (probability > 0.5), which the
+  network is then also fed.
+- pose_source: given T_src_ref, or ("estimated") estimated per source view from the two RGB-D frames
+  (tdc_jax.pose); without a given mask the predicted one is excluded from the pose's 3D points, from a
+  first single-view pass.
+- The network runs at its trained size (inputs resized as the training data is: RGB by area, depth and
+  mask by nearest at pixel centres, intrinsics scaled); its depth comes back to the camera's size through
+  tdc_jax.composite (raw depth kept outside the mask unless keep_raw=False).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import io as _io
-import json
+import re
+import warnings
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -25,271 +36,491 @@ import jax
 import numpy as np
 from flax import nnx
 
+from tdc_jax import camera, composite, files, pointcloud
+from tdc_jax import pose as pose_mod
 from tdc_jax import visualize as vis
 from tdc_jax.data import io
-from tdc_jax.train.evaluate import forward_maps
+from tdc_jax.inference import forward_maps
 
-DEPTH_PNG_SCALE = 1000.0  # depth.png holds millimetres
+DEFAULT_DEPTH_SCALE = 1000.0  # depth units per metre (millimetres)
 
 
 @dataclasses.dataclass(frozen=True)
-class Frames:
-    """One reference RGB-D frame and its source views, at the camera's own resolution.
+class Completion:
+    """The result of `complete`, all at the camera's resolution (H, W).
 
-    rgb_ref (H, W, 3) uint8 RGB; depth_raw (H, W) float32 metres (0 = no measurement); mask (H, W) bool;
-    K_ref (3, 3); rgb_src: V images (Hv, Wv, 3) uint8 (sizes may differ from the reference); K_src (V, 3, 3)
-    at each source's own size; T_src_ref (V, 4, 4) with X_src = T @ X_ref.
+    depth: float32 metres, the delivered depth (0 nowhere: every pixel gets a value); mask: bool, the
+    transparent mask used (given or predicted); rgb: uint8 RGB reference image; raw_depth: float32
+    metres as given; K: (3, 3); maps: float32 network maps upsampled plainly (depth_single, and for
+    multi-view depth_multi and conf_multi; mask_prob with a mask head); points (N, 3) float32 and colors
+    (N, 3) uint8: the point cloud of `depth`; info: what ran (see `complete`).
     """
 
-    rgb_ref: np.ndarray
-    depth_raw: np.ndarray
+    depth: np.ndarray
     mask: np.ndarray
-    K_ref: np.ndarray
-    rgb_src: tuple[np.ndarray, ...]
-    K_src: np.ndarray
-    T_src_ref: np.ndarray
+    rgb: np.ndarray
+    raw_depth: np.ndarray
+    K: np.ndarray
+    maps: dict[str, np.ndarray]
+    points: np.ndarray
+    colors: np.ndarray
+    info: dict[str, Any]
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Reading and validating the user's files
+# Model-resolution sample
 
 
-def _read_json_value(path: Path, what: str) -> Any:
-    p = io.require_file(path, what)
-    try:
-        return json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise io.DatasetError(p, f"invalid JSON ({e})") from e
+def _rgb01(img: np.ndarray, wh: tuple[int, int]) -> np.ndarray:
+    return np.clip(io.resize_area(img.astype(np.float32) / 255.0, wh), 0.0, 1.0).astype(np.float32)
 
 
-def _load_matrix(path: str | Path, what: str) -> np.ndarray:
-    """A matrix from .npy, .json (a nested list, or an object with one matrix field) or text (.txt/.csv)."""
-    p = io.require_file(path, what)
-    suffix = p.suffix.lower()
-    try:
-        if suffix == ".npy":
-            return np.load(p, allow_pickle=False)
-        if suffix == ".json":
-            obj = _read_json_value(p, what)
-            if isinstance(obj, dict):
-                if {"fx", "fy", "cx", "cy"} <= set(obj):
-                    return np.array(
-                        [[obj["fx"], 0, obj["cx"]], [0, obj["fy"], obj["cy"]], [0, 0, 1]], np.float64
-                    )
-                keys = [k for k in ("K", "intrinsics", "T", "pose", "matrix") if k in obj]
-                if len(keys) != 1:
-                    raise io.DatasetError(
-                        p,
-                        "JSON must be a matrix (nested list), {fx, fy, cx, cy}, or an object with one of "
-                        f"K / intrinsics / T / pose / matrix; got keys {sorted(obj)}",
-                    )
-                obj = obj[keys[0]]
-            return np.asarray(obj, dtype=np.float64)
-        if suffix in (".txt", ".csv"):
-            return np.loadtxt(p, delimiter="," if suffix == ".csv" else None, dtype=np.float64, ndmin=2)
-    except io.DatasetError:
-        raise
-    except (ValueError, OSError, EOFError, TypeError) as e:
-        raise io.DatasetError(p, f"could not read a {what} matrix ({e})") from e
-    raise io.DatasetError(p, f"unsupported {what} file type {suffix!r} (use .npy, .json, .txt or .csv)")
+def model_sample(
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    mask: np.ndarray | None,
+    K: np.ndarray,
+    sources: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray]],
+    image_size: tuple[int, int],
+    depth_range: tuple[float, float],
+) -> dict[str, np.ndarray]:
+    """The network's unbatched input at image_size = (W, H), resized the way the training data is.
 
-
-def read_intrinsics(path: str | Path) -> np.ndarray:
-    """Camera intrinsics (3, 3) float64 from .npy / .json / .txt, validated as a pinhole matrix."""
-    K = _load_matrix(path, "intrinsics")
-    return io.validate_intrinsics(K, path)
-
-
-def read_pose(path: str | Path) -> np.ndarray:
-    """Relative pose T_src_ref (4, 4) float64 (X_src = T @ X_ref); a 3x4 [R|t] gets the 0 0 0 1 row."""
-    T = _load_matrix(path, "pose T_src_ref")
-    if T.shape == (3, 4):
-        T = np.vstack([T, [0.0, 0.0, 0.0, 1.0]])
-    return io.validate_rigid(T, path)
-
-
-def read_depth(path: str | Path, depth_scale: float) -> np.ndarray:
-    """Raw depth -> float32 (H, W) metres: a 16-bit PNG divided by `depth_scale` (units per metre), or a
-    .npy array (integer arrays divided by `depth_scale`, float arrays taken as metres).
-    NaN, inf and negative values become 0 (no measurement)."""
-    if not depth_scale > 0:
-        raise ValueError(f"--depth-scale must be > 0 (integer depth units per metre), got {depth_scale}")
-    p = io.require_file(path, "raw depth file")
-    if p.suffix.lower() == ".npy":
-        try:
-            arr = np.load(p, allow_pickle=False)
-        except (ValueError, OSError, EOFError) as e:
-            raise io.DatasetError(p, f"not a readable .npy array ({e})") from e
-        if arr.ndim != 2 or arr.dtype.kind not in "iuf":
-            raise io.DatasetError(p, f"depth array must be numeric (H, W), got {arr.dtype} {arr.shape}")
-        depth = arr.astype(np.float32) if arr.dtype.kind == "f" else arr.astype(np.float32) / depth_scale
-    else:
-        depth = io.read_depth16(p).astype(np.float32) / np.float32(depth_scale)
-    return np.where(np.isfinite(depth) & (depth > 0), depth, 0.0).astype(np.float32)
-
-
-def _per_source(
-    paths: Sequence[str | Path] | None, n: int, default: str | Path, flag: str
-) -> list[str | Path]:
-    """One entry per source view: none given -> `default` for all, one -> shared by all, n -> one each."""
-    paths = list(paths or [])
-    if not paths:
-        return [default] * n
-    if len(paths) == 1:
-        return paths * n
-    if len(paths) != n:
-        raise ValueError(
-            f"{flag} was given {len(paths)} times but there are {n} --source images (give 1 or {n})"
-        )
-    return paths
-
-
-def load_frames(
-    rgb: str | Path,
-    depth: str | Path,
-    mask: str | Path,
-    sources: Sequence[str | Path],
-    intrinsics: str | Path,
-    poses: Sequence[str | Path],
-    source_intrinsics: Sequence[str | Path] | None = None,
-    depth_scale: float = 1000.0,
-) -> Frames:
-    """Read and validate every file (errors name the file). Source intrinsics: none given -> the reference
-    intrinsics for every source; one -> shared by all sources; else one per source. One pose per source."""
-    if not sources:
-        raise ValueError("at least one --source image is needed (the multi-view branch needs a second view)")
-    n = len(sources)
-    if len(poses) != n:
-        raise ValueError(
-            f"--pose was given {len(poses)} times but there are {n} --source images: one pose each"
-        )
-    rgb_ref = io.read_rgb(rgb)
-    depth_raw = read_depth(depth, depth_scale)
-    mask_arr = io.read_mask(mask)
-    io.check_same_size({Path(rgb): rgb_ref.shape, Path(depth): depth_raw.shape, Path(mask): mask_arr.shape})
-    K_ref = read_intrinsics(intrinsics)
-    rgb_src = tuple(io.read_rgb(s) for s in sources)
-    K_src = np.stack(
-        [read_intrinsics(p) for p in _per_source(source_intrinsics, n, intrinsics, "--source-intrinsics")]
-    )
-    T = np.stack([read_pose(p) for p in poses])
-    return Frames(rgb_ref, depth_raw, mask_arr, K_ref, rgb_src, K_src, T)
-
-
-# ----------------------------------------------------------------------------------------------------------
-# Model-resolution sample and inference
-
-
-def prepare_sample(frames: Frames, image_size: tuple[int, int], depth_range: tuple[float, float]) -> dict:
-    """Resize `frames` to image_size = (W, H) the way the training data is, returning an unbatched sample
-    dict (DESIGN.md §3 keys: rgb_ref (H,W,3), rgb_src (V,H,W,3) float32 [0,1], depth_raw (H,W), mask (H,W),
-    K_ref (3,3), K_src (V,3,3), T_src_ref (V,4,4)), raw depth outside depth_range set to 0."""
+    rgb uint8 (H0, W0, 3), depth metres, mask bool or None (then no "mask" key: the network predicts it),
+    K (3, 3); sources: V tuples (rgb_src uint8, K_src at its own size, T_src_ref (4, 4)). Raw depth outside
+    depth_range becomes 0, as in training. Keys: rgb_ref, rgb_src (V, H, W, 3), depth_raw, [mask], K_ref,
+    K_src (V, 3, 3), T_src_ref (V, 4, 4), float32 (mask bool).
+    """
     w, h = io.validate_image_size(image_size)
 
-    def rgb01(img: np.ndarray) -> np.ndarray:
-        return np.clip(io.resize_area(img.astype(np.float32) / 255.0, (w, h)), 0.0, 1.0).astype(np.float32)
+    def scaled(K_: np.ndarray, img: np.ndarray) -> np.ndarray:
+        return io.scale_intrinsics(K_, w / img.shape[1], h / img.shape[0]).astype(np.float32)
 
-    def scaled(K: np.ndarray, img: np.ndarray) -> np.ndarray:
-        return io.scale_intrinsics(K, w / img.shape[1], h / img.shape[0]).astype(np.float32)
-
-    d_min, d_max = depth_range
-    return {
-        "rgb_ref": rgb01(frames.rgb_ref),
-        "rgb_src": np.stack([rgb01(s) for s in frames.rgb_src]),
-        "depth_raw": io.clip_depth_range(io.resize_nearest(frames.depth_raw, (w, h)), d_min, d_max),
-        "mask": io.resize_nearest(frames.mask, (w, h)),
-        "K_ref": scaled(frames.K_ref, frames.rgb_ref),
-        "K_src": np.stack([scaled(K, s) for K, s in zip(frames.K_src, frames.rgb_src, strict=True)]),
-        "T_src_ref": frames.T_src_ref.astype(np.float32),
+    sample = {
+        "rgb_ref": _rgb01(rgb, (w, h)),
+        "rgb_src": np.stack([_rgb01(s, (w, h)) for s, _, _ in sources]),
+        "depth_raw": io.clip_depth_range(io.resize_nearest(depth, (w, h)), *depth_range),
+        "K_ref": scaled(K, rgb),
+        "K_src": np.stack([scaled(Ks, s) for s, Ks, _ in sources]),
+        "T_src_ref": np.stack([T for _, _, T in sources]).astype(np.float32),
     }
+    if mask is not None:
+        sample["mask"] = io.resize_nearest(mask, (w, h))
+    return sample
 
 
-def predict(model: nnx.Module, sample: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Run `model` (a TDCNet, in eval mode through a view) on one unbatched sample at its image size.
-
-    Returns float32 numpy (H, W) maps: depth, depth_single, depth_multi (metres), conf_multi, conf_single.
-    """
-    # Any number of source views works (the cost volume is a variance over views); the image size must
-    # be the trained one (the SPP pooling windows and receptive fields were learnt at that scale).
-    cfg = getattr(model, "config", None)
-    h, w = sample["depth_raw"].shape
-    if cfg is not None and (w, h) != tuple(cfg.image_size):
-        raise ValueError(f"sample is {w}x{h} but the model expects image_size {tuple(cfg.image_size)}")
+def run_network(model: nnx.Module, sample: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Eval-mode forward of one unbatched sample -> (h, w) numpy maps (inference.forward_maps' keys)."""
     batch = {k: np.asarray(v)[None] for k, v in sample.items()}
-    out = jax.device_get(forward_maps(model, batch))
-    return {k: np.asarray(v[0], np.float32) for k, v in out.items()}
+    return {k: np.asarray(v[0]) for k, v in jax.device_get(forward_maps(model, batch)).items()}
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Arrays in, completed depth out
+
+
+def _as_list(x: Any, n: int | None = None) -> list:
+    """None -> [], a single array of `n`-or-fewer dims -> [x], a sequence/stacked array -> list."""
+    if x is None:
+        return []
+    if isinstance(x, np.ndarray) and n is not None and x.ndim == n:
+        return [x]
+    return list(x)
+
+
+def _check_size(arr: np.ndarray, hw: tuple[int, ...], name: str, of: str) -> None:
+    if arr.shape[:2] != hw[:2]:
+        raise io.DatasetError(
+            name, f"size {arr.shape[1]}x{arr.shape[0]} differs from {hw[1]}x{hw[0]} of {of}"
+        )
+
+
+def _rgb(img: np.ndarray, name: str) -> np.ndarray:
+    a = np.asarray(img)
+    if a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8:
+        raise io.DatasetError(name, f"colour image must be uint8 (H, W, 3) RGB, got {a.dtype} {a.shape}")
+    return a
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraInputs:
+    """Validated inputs of `complete` (see `check_inputs`): rgb uint8 (H, W, 3), raw float32 metres, mask bool
+    or None, K (3, 3); per source view: srcs uint8, src_depths metres (empty, or one each), Ks (3, 3);
+    Ts (4, 4) each, or None (to be estimated); notes: warning lines; names: how messages call the inputs."""
+
+    rgb: np.ndarray
+    raw: np.ndarray
+    mask: np.ndarray | None
+    K: np.ndarray
+    srcs: list[np.ndarray]
+    src_depths: list[np.ndarray]
+    Ks: list[np.ndarray]
+    Ts: list[np.ndarray] | None
+    depth_scale: float
+    notes: list[str]
+    names: dict[str, str]
+
+    def name(self, key: str) -> str:
+        return self.names.get(key, key)
+
+
+def check_inputs(
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    *,
+    depth_range: tuple[float, float],
+    mask: np.ndarray | None = None,
+    source_rgb: Sequence[np.ndarray] | np.ndarray | None = None,
+    source_depth: Sequence[np.ndarray] | np.ndarray | None = None,
+    source_K: Sequence[np.ndarray] | np.ndarray | None = None,
+    T_src_ref: Sequence[np.ndarray] | np.ndarray | None = None,
+    depth_scale: float = DEFAULT_DEPTH_SCALE,
+    source_depth_scale: float | None = None,
+    names: Mapping[str, str] | None = None,
+) -> CameraInputs:
+    """Validate `complete`'s inputs (arguments as there; depth_range: the model's plane range in metres)
+    without a network: sizes, intrinsics, poses, depth units. Raises DatasetError / ValueError naming the
+    input; implausible but usable inputs give warning lines in `notes`."""
+    names = dict(names or {})
+
+    def nm(key: str) -> str:
+        return names.get(key, key)
+
+    camera.check_depth_scale(depth_scale)
+    src_scale = camera.check_depth_scale(
+        depth_scale if source_depth_scale is None else source_depth_scale, "--source-depth-scale"
+    )
+    notes: list[str] = []
+    rgb = _rgb(rgb, nm("rgb"))
+    hw = rgb.shape[:2]
+    raw = camera.depth_to_metres(depth, depth_scale, nm("depth"))
+    _check_size(raw, hw, nm("depth"), nm("rgb"))
+    if mask is not None:
+        mask = np.asarray(mask).astype(bool)
+        _check_size(mask, hw, nm("mask"), nm("rgb"))
+    K = io.validate_intrinsics(K, nm("K"))
+    notes += camera.check_intrinsics_fit(K, hw, nm("K"))
+    notes += camera.check_depth_range(raw, *depth_range, depth_scale, nm("depth"))
+
+    srcs = [_rgb(s, nm(f"source[{i}]")) for i, s in enumerate(_as_list(source_rgb, 3))]
+    v = len(srcs)
+    src_depths = _as_list(source_depth, 2)
+    if src_depths and len(src_depths) != v:
+        raise ValueError(f"{len(src_depths)} source depth maps for {v} source images: give one per source")
+    src_depths = [
+        camera.depth_to_metres(d, src_scale, nm(f"source_depth[{i}]")) for i, d in enumerate(src_depths)
+    ]
+    for i, d in enumerate(src_depths):
+        _check_size(d, srcs[i].shape, nm(f"source_depth[{i}]"), nm(f"source[{i}]"))
+    Ks = _as_list(source_K, 2)
+    if not Ks:
+        for i, s in enumerate(srcs):
+            if s.shape[:2] != hw:
+                raise io.DatasetError(
+                    nm(f"source[{i}]"),
+                    f"is {s.shape[1]}x{s.shape[0]}, the reference {hw[1]}x{hw[0]}: the reference intrinsics "
+                    "do not hold for it; give the intrinsics of a differently sized source "
+                    "(--source-intrinsics)",
+                )
+        Ks = [K] * v
+    elif len(Ks) == 1:
+        Ks = Ks * v
+    if len(Ks) != v:
+        raise ValueError(f"{len(Ks)} source intrinsics for {v} source images: give 1 or {v}")
+    Ks = [io.validate_intrinsics(k, nm(f"source_K[{i}]")) for i, k in enumerate(Ks)]
+    for i, (k, s) in enumerate(zip(Ks, srcs, strict=True)):
+        notes += camera.check_intrinsics_fit(k, s.shape[:2], nm(f"source_K[{i}]"))
+
+    Ts = _as_list(T_src_ref, 2)
+    if v and not Ts:
+        if len(src_depths) != v:
+            raise ValueError(
+                "without --pose the relative pose is estimated from the two RGB-D frames: give "
+                "the source's raw depth (--source-depth) for every --source"
+            )
+        Ts = None
+    elif len(Ts) != v:
+        raise ValueError(f"{len(Ts)} poses for {v} source images: give one T_src_ref per source")
+    else:
+        Ts = [io.validate_rigid(np.asarray(T, np.float64), nm(f"pose[{i}]")) for i, T in enumerate(Ts)]
+        for i, T in enumerate(Ts):
+            notes += camera.check_pose_plausible(T, nm(f"pose[{i}]"))
+    return CameraInputs(rgb, raw, mask, K, srcs, src_depths, Ks, Ts, float(depth_scale), notes, names)
+
+
+def complete(
+    model: nnx.Module,
+    rgb: np.ndarray,
+    depth: np.ndarray,
+    K: np.ndarray,
+    *,
+    mask: np.ndarray | None = None,
+    source_rgb: Sequence[np.ndarray] | np.ndarray | None = None,
+    source_depth: Sequence[np.ndarray] | np.ndarray | None = None,
+    source_K: Sequence[np.ndarray] | np.ndarray | None = None,
+    T_src_ref: Sequence[np.ndarray] | np.ndarray | None = None,
+    depth_scale: float = DEFAULT_DEPTH_SCALE,
+    source_depth_scale: float | None = None,
+    keep_raw: bool = True,
+    ply_stride: int = 1,
+    min_inliers: int = pose_mod.MIN_INLIERS,
+    names: Mapping[str, str] | None = None,
+    warn: bool = True,
+) -> Completion:
+    """Complete the depth of one RGB-D frame with a trained TDCNet `model`.
+
+    rgb: uint8 (H, W, 3) RGB; depth: (H, W) raw depth, integer units (`depth_scale` per metre, e.g. a
+    16-bit PNG) or float metres; K (3, 3) at (H, W); mask: bool (H, W), or None for the predicted mask
+    (the network needs a mask head); source_rgb: V uint8 images (or one); source_depth: their raw depth
+    (`source_depth_scale`, default `depth_scale`), needed to estimate poses; source_K: V matrices, one
+    shared, or None for K (only when the sources have the reference's size); T_src_ref: V 4x4 (X_src =
+    T @ X_ref, metres), or None to estimate them. keep_raw: the raw depth outside the mask is delivered as
+    is. names: how messages call the inputs ("rgb", "depth", "mask", "K", "source[i]", "source_depth[i]",
+    "source_K[i]", "pose[i]"), e.g. file paths. Warnings (implausible pose or intrinsics, little depth in
+    the plane range) go to info["warnings"] and, with warn=True, through `warnings.warn`.
+
+    info: views, delivered (the network map delivered), mask_source, pose_source (None for single view),
+    T_src_ref (V lists 4x4), pose_estimates (per view: matches, inliers, reprojection_px,
+    depth_residual_m; None for a given pose), image_size [W, H], K, K_src, depth_units_per_metre,
+    keep_raw, model_image_size, depth_range, num_points, ply_stride, warnings.
+    Raises DatasetError / ValueError naming the input, PoseEstimationError naming the count.
+    """
+    cfg = model.config
+    d_range = (float(cfg.depth_min), float(cfg.depth_max))
+    x = check_inputs(
+        rgb, depth, K, depth_range=d_range, mask=mask, source_rgb=source_rgb, source_depth=source_depth,
+        source_K=source_K, T_src_ref=T_src_ref, depth_scale=depth_scale,
+        source_depth_scale=source_depth_scale, names=names,
+    )  # fmt: skip
+    if x.mask is None and not getattr(cfg, "mask_head", False):
+        raise ValueError(
+            "this run's network has no mask head (model.mask_head=False): give the transparent "
+            "mask with --mask"
+        )
+    rgb, raw, mask, K, hw, v = x.rgb, x.raw, x.mask, x.K, x.rgb.shape[:2], len(x.srcs)
+    notes = list(x.notes)
+    estimates: list[pose_mod.PoseEstimate | None] = [None] * v
+    Ts = x.Ts
+    if Ts is None:
+        exclude = mask
+        if exclude is None:  # the network's mask, from a single-view pass (same shapes: no extra compile)
+            first = run_network(
+                model, model_sample(rgb, raw, None, K, [(rgb, K, np.eye(4))], cfg.image_size, d_range)
+            )
+            exclude = composite.upsample_mask(first["mask_prob"], hw)
+        estimates = [
+            pose_mod.estimate_pose(
+                rgb, raw, K, s, k, exclude=exclude, depth_src=d, min_inliers=min_inliers,
+                name=x.name(f"source[{i}]"),
+            )
+            for i, (s, k, d) in enumerate(zip(x.srcs, x.Ks, x.src_depths, strict=True))
+        ]  # fmt: skip
+        Ts = [e.T_src_ref for e in estimates]
+        for i, T in enumerate(Ts):
+            notes += camera.check_pose_plausible(T, f"estimated pose of {x.name(f'source[{i}]')}")
+    srcs, Ks = x.srcs, x.Ks
+    depth_scale = x.depth_scale
+
+    views = list(zip(srcs, Ks, Ts, strict=True)) if v else [(rgb, K, np.eye(4))]
+    sample = model_sample(rgb, raw, mask, K, views, cfg.image_size, d_range)
+    out = run_network(model, sample)
+    delivered_key = "depth" if v else "depth_single"
+    net_mask = out["mask_input"] if "mask_input" in out else sample["mask"]
+    used_mask = mask if mask is not None else composite.upsample_mask(out["mask_prob"], hw)
+    depth_full = composite.composite_depth(out[delivered_key], net_mask, raw, used_mask, keep_raw)
+    map_keys = (
+        ["depth_single"]
+        + (["depth_multi", "conf_multi"] if v else [])
+        + (["mask_prob"] if "mask_prob" in out else [])
+    )
+    maps = {k: composite.upsample_bilinear(out[k], hw) for k in map_keys}
+    points, colors = pointcloud.depth_to_points(depth_full, K, rgb, ply_stride)
+
+    if warn:
+        for line in notes:
+            warnings.warn(line, stacklevel=2)
+    info = {
+        "views": "multi" if v else "single",
+        "delivered": delivered_key,
+        "mask_source": "given" if mask is not None else "predicted",
+        "pose_source": None if not v else ("estimated" if estimates[0] is not None else "given"),
+        "T_src_ref": [np.asarray(T, np.float64).tolist() for T in Ts],
+        "pose_estimates": [e.summary() if e is not None else None for e in estimates],
+        "image_size": [hw[1], hw[0]],
+        "K": K.tolist(),
+        "K_src": [k.tolist() for k in Ks],
+        "depth_units_per_metre": float(depth_scale),
+        "keep_raw": bool(keep_raw),
+        "model_image_size": list(cfg.image_size),
+        "depth_range": list(d_range),
+        "num_points": len(points),
+        "ply_stride": ply_stride,
+        "warnings": notes,
+    }
+    return Completion(depth_full, used_mask, rgb, raw, K, maps, points, colors, info)
 
 
 # ----------------------------------------------------------------------------------------------------------
 # Writing
 
 
-def _save_npy(path: Path, arr: np.ndarray) -> Path:
-    buf = _io.BytesIO()
-    np.save(buf, arr, allow_pickle=False)
-    return vis.write_bytes_atomic(path, buf.getvalue())
-
-
-def depth_to_png16(depth: np.ndarray, scale: float = DEPTH_PNG_SCALE) -> np.ndarray:
+def depth_to_png16(depth: np.ndarray, scale: float = DEFAULT_DEPTH_SCALE) -> np.ndarray:
     """Depth (H, W) metres -> uint16 in 1/scale metres (mm by default), rounded, clipped to [0, 65535]."""
     d = np.nan_to_num(np.asarray(depth, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
     return np.clip(np.round(d * scale), 0, np.iinfo(np.uint16).max).astype(np.uint16)
 
 
-def write_prediction(
-    out_dir: str | Path,
-    sample: Mapping[str, np.ndarray],
-    outputs: Mapping[str, np.ndarray],
-    depth_range: tuple[float, float],
-    info: Mapping[str, Any] | None = None,
+def write_outputs(
+    out_dir: str | Path, result: Completion, extra_info: Mapping[str, Any] | None = None
 ) -> list[Path]:
-    """Write the prediction into out_dir (created); every file is written atomically. Returns the paths.
+    """Write `result` into out_dir (created; every file atomically). Returns the paths.
 
-    depth.png (uint16, millimetres), depth.npy / depth_single.npy / depth_multi.npy (float32 metres),
-    conf_multi.npy; colour PNGs depth_color, depth_single_color, depth_multi_color, raw_depth_color,
-    confidence_color (conf_multi), rgb, mask; prediction.json (image size, intrinsics K of these images,
-    depth PNG scale, depth range, plus `info`).
+    depth.png (uint16 in the input's depth units), depth.npy (float32 metres), points.ply, colour PNGs
+    (depth_color, raw_depth_color, depth_single_color, and for multi-view depth_multi_color and
+    confidence_color), the maps as .npy, mask_pred.png (0/255) when the mask was predicted, and
+    prediction.json (result.info plus `extra_info`).
     """
     out = Path(out_dir)
-    d_min, d_max = depth_range
-    paths = [vis.write_png_atomic(out / "depth.png", depth_to_png16(outputs["depth"]))]
-    for k in ("depth", "depth_single", "depth_multi", "conf_multi"):
-        paths.append(_save_npy(out / f"{k}.npy", np.asarray(outputs[k], np.float32)))
-    for k in ("depth", "depth_single", "depth_multi"):
-        paths.append(
-            vis.write_png_atomic(out / f"{k}_color.png", vis.colorize_depth(outputs[k], d_min, d_max))
-        )
-    paths += [
-        vis.write_png_atomic(
-            out / "raw_depth_color.png", vis.colorize_depth(sample["depth_raw"], d_min, d_max)
-        ),
-        vis.write_png_atomic(out / "confidence_color.png", vis.colorize_confidence(outputs["conf_multi"])),
-        vis.write_png_atomic(out / "rgb.png", vis.to_uint8_rgb(sample["rgb_ref"])),
-        vis.write_png_atomic(out / "mask.png", vis.to_uint8_rgb(sample["mask"])),
+    info = result.info
+    d_min, d_max = info["depth_range"]
+    paths = [
+        files.write_png(out / "depth.png", depth_to_png16(result.depth, info["depth_units_per_metre"])),
+        files.write_npy(out / "depth.npy", result.depth),
+        files.write_png(out / "depth_color.png", vis.colorize_depth(result.depth, d_min, d_max)),
+        files.write_png(out / "raw_depth_color.png", vis.colorize_depth(result.raw_depth, d_min, d_max)),
+        pointcloud.write_ply(out / "points.ply", result.points, result.colors),
     ]
-    h, w = np.asarray(outputs["depth"]).shape
-    meta = {
-        "image_size": [w, h],
-        "K": np.asarray(sample["K_ref"], np.float64).tolist(),
-        "depth_png_units_per_metre": DEPTH_PNG_SCALE,
-        "depth_range": [d_min, d_max],
-        **(dict(info) if info else {}),
-    }
-    paths.append(
-        vis.write_bytes_atomic(out / "prediction.json", (json.dumps(meta, indent=2) + "\n").encode())
-    )
+    for k, m in result.maps.items():
+        paths.append(files.write_npy(out / f"{k}.npy", m))
+        if k.startswith("depth"):
+            paths.append(files.write_png(out / f"{k}_color.png", vis.colorize_depth(m, d_min, d_max)))
+    if "conf_multi" in result.maps:
+        paths.append(
+            files.write_png(out / "confidence_color.png", vis.colorize_confidence(result.maps["conf_multi"]))
+        )
+    if info["mask_source"] == "predicted":
+        paths.append(files.write_png(out / "mask_pred.png", result.mask.astype(np.uint8) * 255))
+    paths.append(files.write_json(out / "prediction.json", {**info, **dict(extra_info or {})}))
     return paths
 
 
+# ----------------------------------------------------------------------------------------------------------
+# Files in
+
+
+def read_inputs(
+    rgb: str | Path,
+    depth: str | Path,
+    intrinsics: str | Path,
+    *,
+    mask: str | Path | None = None,
+    sources: Sequence[str | Path] = (),
+    source_depths: Sequence[str | Path] = (),
+    source_intrinsics: Sequence[str | Path] = (),
+    poses: Sequence[str | Path] = (),
+    depth_scale: float = DEFAULT_DEPTH_SCALE,
+    source_depth_scale: float | None = None,
+) -> dict[str, Any]:
+    """Read every file (errors name the file) into `complete`'s keyword arguments, with `names` set to
+    the file paths so its checks name them too. Depths are read in metres (`camera.read_depth`)."""
+    camera.check_depth_scale(depth_scale)
+    src_scale = camera.check_depth_scale(
+        depth_scale if source_depth_scale is None else source_depth_scale, "--source-depth-scale"
+    )
+    n = len(sources)
+    for flag, given in (("--pose", poses), ("--source-depth", source_depths)):
+        if given and len(given) != n:
+            raise ValueError(
+                f"{flag} was given {len(given)} times for {n} --source images: give one per --source"
+            )
+    if len(source_intrinsics) not in (0, 1, n):
+        raise ValueError(
+            f"--source-intrinsics was given {len(source_intrinsics)} times for {n} --source "
+            f"images (give 1 or {n})"
+        )
+    if poses and source_depths:
+        raise ValueError("give either --pose (known poses) or --source-depth (poses estimated), not both")
+    names = {"rgb": str(rgb), "depth": str(depth), "K": str(intrinsics)}
+    kw: dict[str, Any] = {
+        "rgb": io.read_rgb(rgb),
+        "depth": camera.read_depth(depth, depth_scale),
+        "K": camera.read_intrinsics(intrinsics),
+        "depth_scale": depth_scale,
+        "source_depth_scale": src_scale,
+    }
+    if mask is not None:
+        names["mask"] = str(mask)
+        kw["mask"] = io.read_mask(mask)
+    if n:
+        kw["source_rgb"] = [io.read_rgb(s) for s in sources]
+        names.update({f"source[{i}]": str(s) for i, s in enumerate(sources)})
+    if source_depths:
+        kw["source_depth"] = [camera.read_depth(p, src_scale) for p in source_depths]
+        names.update({f"source_depth[{i}]": str(p) for i, p in enumerate(source_depths)})
+    if source_intrinsics:
+        kw["source_K"] = [camera.read_intrinsics(p) for p in source_intrinsics]
+        paths = list(source_intrinsics) * (n if len(source_intrinsics) == 1 else 1)
+        names.update({f"source_K[{i}]": str(p) for i, p in enumerate(paths)})
+    if poses:
+        kw["T_src_ref"] = [camera.read_pose(p) for p in poses]
+        names.update({f"pose[{i}]": str(p) for i, p in enumerate(poses)})
+    kw["names"] = names
+    return kw
+
+
+def refuse_out_holding_inputs(out: str | Path, inputs: Sequence[str | Path]) -> None:
+    """An output directory that holds (or is) one of the inputs would overwrite it: refuse."""
+    out_abs = Path(out).resolve()
+    for p in inputs:
+        p_abs = Path(p).resolve()
+        if p_abs == out_abs or out_abs in p_abs.parents:
+            raise FileExistsError(
+                f"--out {out} holds the input {p}: its outputs could overwrite the inputs; choose another "
+                "--out"
+            )
+
+
+_FRAME = re.compile(r"^(\d+)-color\.png$")
+
+
+def frame_pairs(frames_dir: str | Path, gap: int) -> list[tuple[Path, Path, Path, Path]]:
+    """ClearPose-style frames (NNNNNN-color.png with NNNNNN-depth.png) of `frames_dir`, in index order,
+    each paired with the frame `gap` indices later (the last ones, which have none, with the one `gap`
+    earlier). Returns (color, depth, source color, source depth) per frame."""
+    if gap < 1:
+        raise ValueError(f"--gap must be >= 1, got {gap}")
+    d = Path(frames_dir)
+    if not d.is_dir():
+        raise FileNotFoundError(f"--frames directory not found: {d}")
+    ids = sorted((int(m.group(1)), m.group(1)) for f in d.iterdir() if (m := _FRAME.match(f.name)))
+    if len(ids) <= gap:
+        raise ValueError(f"{d}: {len(ids)} NNNNNN-color.png frames, need more than --gap {gap} to pair them")
+    by_index = {i: s for i, s in ids}
+    pairs = []
+    for i, s in ids:
+        j = i + gap if i + gap in by_index else i - gap
+        if j not in by_index:
+            raise ValueError(f"{d}: frame {s} has no frame {gap} indices before or after it (--gap {gap})")
+        t = by_index[j]
+        color, depth = d / f"{s}-color.png", d / f"{s}-depth.png"
+        pairs.append(
+            (color, io.require_file(depth, "depth frame"), d / f"{t}-color.png", d / f"{t}-depth.png")
+        )
+    return pairs
+
+
 __all__ = [
-    "DEPTH_PNG_SCALE",
-    "Frames",
+    "DEFAULT_DEPTH_SCALE",
+    "CameraInputs",
+    "Completion",
+    "check_inputs",
+    "complete",
     "depth_to_png16",
-    "load_frames",
-    "predict",
-    "prepare_sample",
-    "read_depth",
-    "read_intrinsics",
-    "read_pose",
-    "write_prediction",
+    "frame_pairs",
+    "model_sample",
+    "read_inputs",
+    "refuse_out_holding_inputs",
+    "run_network",
+    "write_outputs",
 ]
