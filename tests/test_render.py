@@ -158,7 +158,7 @@ def test_check_data_verifies_the_extrinsic(rendered, tmp_path):
     import shutil
 
     report = check_dataset(rendered, "transcg", progress=False)
-    assert report.ok and "extrinsic check" in report.notes[0]
+    assert report.ok and any("extrinsic check" in note for note in report.notes)
     copy = Path(shutil.copytree(rendered, tmp_path / "inverted"))
     np.save(copy / "T_camera2_camera1.npy", np.linalg.inv(np.load(copy / "T_camera2_camera1.npy")))
     report = check_dataset(copy, "transcg", progress=False)
