@@ -48,9 +48,8 @@ def run_dir(tmp_path_factory):
 
 
 def test_evaluate_cli_on_the_runs_own_test_split(run_dir, tmp_path, capsys):
-    from tdc_jax.data.transcg import TransCG
+    from tdc_jax.data import sources
     from tdc_jax.train.config import load_config
-    from tdc_jax.train.inputs import synthetic_root
 
     # Batch 1: the same compiled forward as predict below (one compile for the whole file).
     args = ["evaluate", "--workdir", str(run_dir), "--no-progress", "--max-images", "2", "--batch-size", "1"]
@@ -60,22 +59,26 @@ def test_evaluate_cli_on_the_runs_own_test_split(run_dir, tmp_path, capsys):
     out = run_dir / "eval" / f"synthetic-test-step{STEP}"
     report = json.loads((out / "metrics.json").read_text())
     assert report["step"] == STEP and report["dataset"] == "synthetic" and report["split"] == "test"
-    assert set(report["metrics"]) == {"depth", "depth_single", "depth_multi", "raw"}
+    config = load_config("smoke")
+    rows = {"depth", "depth_single", "depth_multi", "raw", "fill"}
+    if getattr(config.model, "mask_head", False):  # the same rows again, fed the predicted mask
+        rows |= {f"{r}@pred_mask" for r in rows - {"raw"}}
+        assert 0 <= report["mask_iou"] <= 1
+    assert set(report["rows"]) == rows
     n = report["num_samples"]
     assert n >= 1
-    for m in report["metrics"].values():
+    for m in report["rows"].values():
         assert m["num_images"] + m["num_empty"] == n
-    d = report["metrics"]["depth"]
+    d = report["rows"]["depth"]
     if d["num_images"]:
         assert 0 < d["rmse"] < 1.5 and 0 <= d["delta_1.25"] <= 100
 
     # "raw" is the test split's own raw depth scored with the same metric: recompute it from the reader.
-    config = load_config("smoke")
-    source = TransCG(synthetic_root(config), split="test", image_size=config.model.image_size)
+    source = sources.build(config.data, config.model, "test")
     samples = [source[i] for i in range(len(source))]
     ref = depth_metrics(*(np.stack([s[k] for s in samples]) for k in ("depth_raw", "depth_gt", "mask")))
     for k, v in ref.items():
-        got = report["metrics"]["raw"][k]
+        got = report["rows"]["raw"][k]
         assert (got is None and np.isnan(v)) or got == pytest.approx(v, rel=1e-5), k
 
     images = sorted(p.name for p in (out / "images").iterdir())
@@ -88,11 +91,11 @@ def test_evaluate_cli_on_the_runs_own_test_split(run_dir, tmp_path, capsys):
 
     # The same files named explicitly as a TransCG-layout --data root give the same scores.
     explicit = tmp_path / "explicit"
-    root = str(synthetic_root(config))
+    root = str(sources.synthetic_root(config.data, config.model))
     args = ["evaluate", "--workdir", str(run_dir), "--data", root, "--no-progress", "--batch-size", "1"]
     assert main([*args, "--max-images", "0", "--out", str(explicit)]) == 0
     again = json.loads((explicit / "metrics.json").read_text())
-    assert again["dataset"] == "transcg" and again["metrics"] == report["metrics"]
+    assert again["dataset"] == "transcg" and again["rows"] == report["rows"]
 
 
 def test_evaluate_cli_errors(run_dir, tmp_path, capsys):
