@@ -5,6 +5,14 @@
 Every L1 term is a mean over the pixels of `mask & (depth_gt > 0)` of the whole batch; `L_normal` is the
 mean L1 distance (summed over x, y, z) between the surface normals of `depth_single` and of the ground
 truth, over the masked pixels where the ground-truth normal is defined. An empty mask gives 0, not NaN.
+
+With a mask head (outputs hold "mask_logits"; not in the paper) one more term, weight `LossWeights.mask`:
+
+    L_mask = BCE(mask_logits, mask) + soft Dice(sigmoid(mask_logits), mask)
+
+both over the pixels with valid ground truth (`depth_gt > 0`: the data's mask is also cut to those, so a
+transparent pixel without ground truth would be a false negative). Dice keeps small objects from being
+outweighed by the background. Without mask logits the loss and its terms are exactly the paper's.
 """
 
 from __future__ import annotations
@@ -20,12 +28,14 @@ from tdc_jax import geometry
 
 @dataclasses.dataclass(frozen=True)
 class LossWeights:
-    """Weights of the four terms (the paper's lambda_1..3 with 1 for the restored depth)."""
+    """Weights of the paper's four terms (its lambda_1..3 with 1 for the restored depth), and of the mask
+    head's term (ours: used only when the network has a mask head)."""
 
     restored: float = 1.0
     multi: float = 0.8
     single: float = 0.5
     normal: float = 0.0005
+    mask: float = 0.1
 
 
 def masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
@@ -34,17 +44,34 @@ def masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.sum(values * m) / jnp.maximum(jnp.sum(m), 1.0)
 
 
+def mask_loss(logits: jax.Array, target: jax.Array, valid: jax.Array) -> jax.Array:
+    """Binary cross-entropy + soft Dice of mask logits against a boolean target, over `valid` pixels.
+
+    All (B, H, W); one scalar for the whole batch. No valid pixel gives 0.
+    """
+    logits = logits.astype(jnp.float32)
+    t = target.astype(jnp.float32)
+    v = valid.astype(jnp.float32)
+    # log(1 + exp(x)) - t x: the numerically stable form of -t log(p) - (1 - t) log(1 - p).
+    bce = masked_mean(jax.nn.softplus(logits) - t * logits, valid)
+    p = jax.nn.sigmoid(logits)
+    dice = 1.0 - (2.0 * jnp.sum(p * t * v) + 1.0) / (jnp.sum((p + t) * v) + 1.0)
+    return bce + dice
+
+
 def depth_completion_loss(
     outputs: Mapping[str, jax.Array], batch: Mapping[str, jax.Array], weights: LossWeights = LossWeights()
 ) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Total loss and its terms.
 
     Args:
-      outputs: TDCNet outputs with depth, depth_multi, depth_single (B, H, W).
+      outputs: TDCNet outputs with depth, depth_multi, depth_single (B, H, W), and mask_logits (B, H, W)
+        when the network has a mask head.
       batch: depth_gt (B, H, W) metres (0 = invalid), mask (B, H, W) bool, K_ref (B, 3, 3).
       weights: the term weights.
     Returns:
-      (total scalar float32, {"restored", "multi", "single", "normal"} unweighted scalar terms).
+      (total scalar float32, {"restored", "multi", "single", "normal"} unweighted scalar terms, and
+      "mask" when outputs hold mask_logits).
     """
     gt = jnp.asarray(batch["depth_gt"], jnp.float32)
     m = jnp.asarray(batch["mask"], bool) & (gt > 0)
@@ -65,4 +92,7 @@ def depth_completion_loss(
         + weights.single * terms["single"]
         + weights.normal * terms["normal"]
     )
+    if "mask_logits" in outputs:
+        terms["mask"] = mask_loss(outputs["mask_logits"], jnp.asarray(batch["mask"], bool), gt > 0)
+        total = total + weights.mask * terms["mask"]
     return total, terms

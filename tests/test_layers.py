@@ -121,3 +121,33 @@ def test_feature_grid_strided_paths_agree_and_sit_on_input_pixel_4j_plus_1():
     # Main path and 1x1 projection pick the same half-resolution pixel 2j: the sum is twice it.
     np.testing.assert_allclose(block(half), 2 * half[:, ::2, ::2], rtol=1e-4)
     np.testing.assert_allclose(block(half), 2 * x[:, 1::4, 1::4], rtol=1e-4)  # input pixel 4j + 1
+
+
+def test_dfnet_dense_block_is_a_bottleneck_returning_its_last_layer():
+    from tdc_jax.model.single_view import BOTTLENECK, DenseBlock
+
+    block = DenseBlock(5, 3, 4, dtype=jnp.float32, rngs=nnx.Rngs(0))
+    for i, layer in enumerate(block.layers):
+        squeeze, grow = layer.layers
+        assert squeeze.conv.kernel[...].shape == (1, 1, 5 + 4 * i, BOTTLENECK * 4)  # sees input + earlier
+        assert grow.conv.kernel[...].shape == (3, 3, BOTTLENECK * 4, 4)
+    x = jax.random.normal(jax.random.key(0), (2, 8, 6, 5))
+    y = block(x)
+    assert y.shape == (2, 8, 6, 4)
+    # The output is the last layer's: zeroing that layer's final BatchNorm shift and scale zeroes it.
+    last = block.layers[-1].layers[1].bn
+    last.scale[...] = jnp.zeros_like(last.scale[...])
+    last.bias[...] = jnp.zeros_like(last.bias[...])
+    np.testing.assert_array_equal(block(x), 0.0)
+
+
+def test_single_view_strided_convs_sit_on_the_depth_pyramid_pixels():
+    from tdc_jax.model.layers import ConvBN
+
+    # The single-view branch's stride-2 convs pad symmetrically: output i is centred on input 2i, the
+    # pixel the nearest-neighbour depth pyramid (depth[::2]) takes.
+    down = ConvBN(1, 1, 3, 2, padding="symmetric", dtype=jnp.float32, rngs=nnx.Rngs(0))
+    _centre_tap(down.conv)
+    down.eval()
+    x = jnp.asarray(np.random.default_rng(1).uniform(0.1, 1.0, (1, 8, 12, 1)), jnp.float32)
+    np.testing.assert_allclose(down(x), x[:, ::2, ::2], rtol=1e-4)

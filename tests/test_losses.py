@@ -1,10 +1,11 @@
-"""The paper's loss: masked L1 terms with the right weights, normal term, empty masks give 0 (not NaN)."""
+"""The paper's loss: masked L1 terms with the right weights, normal term, empty masks give 0 (not NaN);
+the mask head's BCE + Dice term, present only with mask logits."""
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tdc_jax.losses import LossWeights, depth_completion_loss, masked_mean
+from tdc_jax.losses import LossWeights, depth_completion_loss, mask_loss, masked_mean
 
 B, H, W = 2, 6, 8
 K = np.array([[8.0, 0, 3.5], [0, 8.0, 2.5], [0, 0, 1]], np.float32)
@@ -29,6 +30,7 @@ def test_terms_are_masked_l1_and_weighted():
     multi = np.where(mask, 0.8, far).astype(np.float32)
     single = gt.copy()  # identical planes: the normal term is 0 too
     total, terms = depth_completion_loss(_outputs(depth, multi, single), _batch(gt, mask), LossWeights())
+    assert set(terms) == {"restored", "multi", "single", "normal"}  # the paper's terms, no mask term
     np.testing.assert_allclose(terms["restored"], 0.1, rtol=1e-5)
     np.testing.assert_allclose(terms["multi"], 0.2, rtol=1e-5)
     np.testing.assert_allclose(terms["single"], 0.0, atol=1e-7)
@@ -65,3 +67,34 @@ def test_empty_mask_gives_zero_loss_and_finite_gradients():
     assert float(loss) == 0.0
     assert np.isfinite(np.asarray(grad)).all() and not np.any(np.asarray(grad))
     assert float(masked_mean(jnp.ones(3), jnp.zeros(3, bool))) == 0.0
+
+
+def test_mask_term_is_bce_plus_dice_over_valid_pixels_and_weighted():
+    gt = np.ones((B, H, W), np.float32)
+    gt[:, 0] = 0.0  # no ground truth in the first row: left out of the mask term
+    mask = np.zeros((B, H, W), bool)
+    mask[:, 2:5, 3:7] = True
+    logits = np.zeros((B, H, W), np.float32)
+    logits[:, 0] = 50.0  # confidently wrong where there is no ground truth: must not count
+    depth = np.where(mask, 1.1, 1.0).astype(np.float32)
+    paper_total, paper_terms = depth_completion_loss(_outputs(depth, depth, gt), _batch(gt, mask))
+    outputs = {**_outputs(depth, depth, gt), "mask_logits": logits}
+    total, terms = depth_completion_loss(outputs, _batch(gt, mask), LossWeights(mask=0.3))
+    assert set(terms) == {*paper_terms, "mask"}
+    for k in paper_terms:
+        np.testing.assert_allclose(terms[k], paper_terms[k])
+    # Logits 0: p = 0.5, BCE = log 2; Dice with +1 smoothing over the valid pixels.
+    t, v = mask.astype(np.float32), (gt > 0).astype(np.float32)
+    dice = 1 - (2 * np.sum(0.5 * t * v) + 1) / (np.sum((0.5 + t) * v) + 1)
+    np.testing.assert_allclose(terms["mask"], np.log(2) + dice, rtol=1e-5)
+    np.testing.assert_allclose(total, paper_total + 0.3 * terms["mask"], rtol=1e-5)
+
+
+def test_mask_term_is_small_for_confident_right_logits():
+    mask = np.zeros((B, H, W), bool)
+    mask[:, 1:3] = True
+    right = np.where(mask, 20.0, -20.0).astype(np.float32)
+    valid = np.ones((B, H, W), bool)
+    assert float(mask_loss(jnp.asarray(right), mask, valid)) < 1e-3
+    assert float(mask_loss(jnp.asarray(-right), mask, valid)) > 10.0
+    assert float(mask_loss(jnp.asarray(right), mask, np.zeros_like(valid))) == 0.0  # no valid pixel

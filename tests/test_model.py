@@ -1,5 +1,6 @@
-"""TDCNet: shapes, dtypes and invariants for every ablation switch, gradients reach every parameter,
-a jitted donated train step overfits a fixed batch, configs round-trip.
+"""TDCNet: shapes, dtypes and invariants for every ablation switch, the injection ablation's independence
+of the single-view branch, the mask head (predicted-mask input, paper network without it, FLOP share),
+gradients reach every parameter, a jitted donated train step overfits a fixed batch, configs round-trip.
 
 Compiles are the cost here: each model configuration is compiled once per module (fixtures) and one
 compiled value-and-grad serves both the output checks and the gradient checks.
@@ -16,22 +17,8 @@ from flax import nnx
 from tdc_jax.losses import LossWeights, depth_completion_loss
 from tdc_jax.model import ModelConfig, TDCNet, example_batch
 
-W, H, D = 32, 24, 8
-# The small preset's structure, shrunk further so each compile takes seconds.
-TINY = dict(
-    image_size=(W, H),
-    num_planes=D,
-    sv_width=8,
-    sv_levels=2,
-    sv_dense_layers=2,
-    sv_growth=4,
-    feat_widths=(8, 8, 16, 16),
-    feat_blocks=(1, 1, 1, 1),
-    feat_channels=8,
-    spp_pools=(4, 2),
-    cost_widths=(4, 8, 8),
-    fusion_width=8,
-)
+TINY = ModelConfig.preset("tiny")
+(W, H), D = TINY.image_size, TINY.num_planes
 
 
 def split(net: TDCNet):
@@ -54,20 +41,29 @@ def loss_and_grads_fn(graphdef):
     return f
 
 
-# All four switch combinations; bfloat16 and remat ride along on two of them (saving compiles). The
-# gradient (3x a forward compile) is taken for "both off" here and for "both on" through the train step.
+# The switch combinations; bfloat16 and remat ride along on two of them (saving compiles). The gradient
+# (3x a forward compile) is taken for "both off" here and for "both on" through the train step.
 VARIANTS = {
     "injection+refinement": dict(injection=True, refinement=True),
     "injection-only": dict(injection=True, refinement=False),
-    "refinement-only-bf16": dict(injection=False, refinement=True, dtype="bfloat16"),
+    "unet-no-injection-refinement-bf16": dict(
+        injection=False, cost_regularizer="unet", refinement=True, dtype="bfloat16"
+    ),
     "plain-remat": dict(injection=False, refinement=False, remat=True),
 }
+
+
+def holier(batch: dict) -> dict:
+    """The batch with other raw depth: every other row of the raw depth becomes a hole."""
+    raw = batch["depth_raw"].copy()
+    raw[:, ::2] = 0.0
+    return {**batch, "depth_raw": raw}
 
 
 @pytest.fixture(scope="module")
 def trained():
     """30 steps of a jitted, donated train step on one fixed batch (injection + refinement on)."""
-    cfg = ModelConfig(**TINY)
+    cfg = TINY.replace(**VARIANTS["injection+refinement"])
     net = TDCNet(cfg, rngs=nnx.Rngs(0))
     graphdef, params, state = split(net)
     tx = optax.adam(1e-3)
@@ -103,34 +99,46 @@ def trained():
 
 @pytest.fixture(scope="module")
 def plain():
-    """Outputs, params and gradients of the both-switches-off variant (with remat)."""
-    cfg = ModelConfig(**TINY, **VARIANTS["plain-remat"])
+    """Outputs, params and gradients of the both-switches-off variant (with remat), and its outputs on a
+    batch with other raw depth (the same compiled program)."""
+    cfg = TINY.replace(**VARIANTS["plain-remat"])
     graphdef, params, state = split(TDCNet(cfg, rngs=nnx.Rngs(0)))
-    (_, out), grads = loss_and_grads_fn(graphdef)(params, state, example_batch(2, 1, (W, H), seed=5))
-    return cfg, jax.device_get(out), params, grads
+    f = loss_and_grads_fn(graphdef)
+    batch = example_batch(2, 1, (W, H), seed=5)
+    (_, out), grads = f(params, state, batch)
+    (_, out_holier), _ = f(params, state, holier(batch))
+    return cfg, jax.device_get(out), params, grads, jax.device_get(out_holier)
 
 
 @pytest.fixture(scope="module", params=list(VARIANTS), ids=list(VARIANTS))
 def variant(request):
-    """(config, outputs) of one switch combination on a 2-sample batch (train mode)."""
-    cfg = ModelConfig(**TINY, **VARIANTS[request.param])
+    """(config, outputs, outputs on `holier` raw depth or None) of one switch combination on a 2-sample
+    batch (train mode)."""
+    cfg = TINY.replace(**VARIANTS[request.param])
     # Reuse the compiles the gradient tests need anyway (looked up lazily, so -k selects cheaply).
     if request.param == "injection+refinement":
-        return cfg, request.getfixturevalue("trained")["outputs"]
+        return cfg, request.getfixturevalue("trained")["outputs"], None
     if request.param == "plain-remat":
-        return request.getfixturevalue("plain")[:2]
+        cfg, out, _, _, out_holier = request.getfixturevalue("plain")
+        return cfg, out, out_holier
     net = TDCNet(cfg, rngs=nnx.Rngs(0))
-    return cfg, jax.device_get(nnx.jit(lambda m, b: m(b))(net, example_batch(2, 1, (W, H), seed=5)))
+    forward = nnx.jit(lambda m, b: m(b))
+    batch = example_batch(2, 1, (W, H), seed=5)
+    return cfg, jax.device_get(forward(net, batch)), jax.device_get(forward(net, holier(batch)))
 
 
 def test_outputs_shapes_dtypes_and_invariants(variant):
-    cfg, out = variant
+    cfg, out, _ = variant
     b = 2
-    for key in ("depth", "depth_single", "depth_multi", "conf_single", "conf_multi"):
+    for key in ("depth", "depth_single", "depth_multi", "conf_single", "conf_multi", "mask_logits"):
         assert out[key].shape == (b, H, W), key
     for key in ("prob_single", "prob_multi"):
         assert out[key].shape == (b, D, H, W), key
+    # The given mask is what the single-view branch was fed.
+    np.testing.assert_array_equal(out["mask_input"], example_batch(2, 1, (W, H), seed=5)["mask"])
     for key, val in out.items():
+        if key == "mask_input":
+            continue
         assert val.dtype == np.float32, key  # float32 outputs also under bfloat16 compute
         assert np.isfinite(val).all(), key
     for key in ("prob_single", "prob_multi"):
@@ -149,6 +157,17 @@ def test_outputs_shapes_dtypes_and_invariants(variant):
         assert not np.allclose(out["depth"], out["depth_multi"])  # the fusion really mixes the two
 
 
+@pytest.mark.parametrize("variant", [n for n in VARIANTS if n != "injection+refinement"], indirect=True)
+def test_multi_view_depth_depends_on_the_single_view_branch_only_with_injection(variant):
+    cfg, out, out_holier = variant
+    # Other raw depth always moves the single-view depth ...
+    assert not np.array_equal(out["depth_single"], out_holier["depth_single"])
+    if cfg.injection:
+        assert not np.array_equal(out["depth_multi"], out_holier["depth_multi"])
+    else:  # ... but reaches the multi-view depth only through the injected probability volume.
+        np.testing.assert_array_equal(out["depth_multi"], out_holier["depth_multi"])
+
+
 def _dead(flat_values) -> list[str]:
     return [
         "/".join(map(str, path))
@@ -158,14 +177,15 @@ def _dead(flat_values) -> list[str]:
 
 
 def test_every_parameter_gets_a_gradient_all_switches_off(plain):
-    _, _, params, grads = plain
+    _, _, params, grads, _ = plain
     flat_p = {path: v[...] for path, v in nnx.to_flat_state(params)}
     flat_g = {path: v[...] for path, v in nnx.to_flat_state(grads)}
     assert flat_p.keys() == flat_g.keys()
     assert not _dead(flat_g), f"parameters without a (finite, non-zero) gradient: {_dead(flat_g)}"
-    # The switches change the structure: no fusion weights, no injection encoders.
+    # The switches change the structure: no fusion weights, no encoders (the plain regulariser).
     names = {"/".join(map(str, path[:2])) for path in flat_p}
     assert not any(n.startswith("fusion") for n in names) and not any(n.startswith("cost/enc") for n in names)
+    assert any(n.startswith("mask_head") for n in names)  # the mask head's loss term reaches it
 
 
 def test_every_parameter_gets_a_gradient_all_switches_on(trained):
@@ -178,6 +198,7 @@ def test_every_parameter_gets_a_gradient_all_switches_on(trained):
     assert all(v.dtype == np.float32 for v in after.values())
     names = {"/".join(map(str, path[:2])) for path in after}
     assert any(n.startswith("fusion") for n in names) and any(n.startswith("cost/enc") for n in names)
+    assert any(n.startswith("mask_head") for n in names)
 
 
 def test_jitted_donated_train_step_overfits_a_fixed_batch(trained):
@@ -202,6 +223,54 @@ def test_small_preset_two_views_eval_mode():
     assert all(np.isfinite(v).all() for v in out.values())
     np.testing.assert_allclose(out["prob_multi"].sum(axis=1), 1.0, atol=1e-5)
     np.testing.assert_allclose(out["conf_single"] + out["conf_multi"], 1.0, atol=1e-5)
+    # 128x96 as well: traced only (shapes), no compile.
+    big = ModelConfig.preset("small", image_size=(128, 96))
+    shapes = nnx.eval_shape(lambda: TDCNet(big, rngs=nnx.Rngs(0))(example_batch(1, 1, (128, 96))))
+    assert shapes["depth"].shape == shapes["mask_logits"].shape == (1, 96, 128)
+
+
+def _param_count(net: TDCNet) -> int:
+    return sum(int(np.prod(v[...].shape)) for _, v in nnx.to_flat_state(nnx.state(net, nnx.Param)))
+
+
+def test_without_mask_head_the_network_is_the_papers():
+    with_head = TDCNet(TINY, rngs=nnx.Rngs(0))
+    without = TDCNet(TINY.replace(mask_head=False), rngs=nnx.Rngs(0))
+    assert without.mask_head is None
+    assert _param_count(without) == _param_count(with_head) - _param_count(with_head.mask_head) > 0
+    # The head is built last: every other parameter starts from the same values.
+    shared = {p: v[...] for p, v in nnx.to_flat_state(nnx.state(without, nnx.Param))}
+    for path, v in nnx.to_flat_state(nnx.state(with_head, nnx.Param)):
+        if path[0] != "mask_head":
+            np.testing.assert_array_equal(v[...], shared[path])
+    # ... and needs the mask.
+    batch = example_batch(1, 1, (W, H))
+    with pytest.raises(ValueError, match="no mask head"):
+        without(batch, predicted_mask=True)
+    del batch["mask"]
+    with pytest.raises(ValueError, match='no "mask"'):
+        without(batch)
+
+
+def test_predicted_mask_is_fed_without_a_given_one():
+    net = TDCNet(TINY, rngs=nnx.Rngs(0))
+    net.eval()
+    batch = example_batch(1, 1, (W, H), seed=2)
+    given = jax.device_get(nnx.jit(lambda m, b: m(b, predicted_mask=True))(net, batch))
+    np.testing.assert_array_equal(given["mask_input"], given["mask_logits"] > 0)  # sigmoid(l) > 0.5
+    assert given["mask_input"].dtype == bool
+    del batch["mask"]
+    absent = jax.device_get(nnx.jit(lambda m, b: m(b))(net, batch))
+    for key in ("mask_input", "mask_logits", "depth_single", "depth"):
+        np.testing.assert_array_equal(absent[key], given[key], err_msg=key)
+
+
+def test_mask_head_adds_under_five_percent_of_forward_flops():
+    from tdc_jax.model.flops import forward_gflop
+
+    with_head = forward_gflop(TINY, compiled=False)
+    without = forward_gflop(TINY.replace(mask_head=False), compiled=False)
+    assert 0 < with_head / without - 1 <= 0.05, (with_head, without)
 
 
 def test_config_presets_validation_and_json_round_trip():
@@ -212,17 +281,28 @@ def test_config_presets_validation_and_json_round_trip():
         1.5,
         (320, 240),
     )
-    assert paper.feat_channels == 32 and paper.injection and paper.refinement
+    assert paper.feat_channels == 32 and paper.injection and paper.refinement and paper.mask_head
+    # DFNet's widths: 64 channels, 4 dense levels, 5 layers of growth 12.
+    assert (paper.sv_width, paper.sv_levels, paper.sv_dense_layers, paper.sv_growth) == (64, 4, 5, 12)
+    assert all(ModelConfig.preset(n).mask_head for n in ("paper", "small", "tiny"))
     small = ModelConfig.preset("small", injection=False)
     assert not small.injection and small.image_size == (64, 48)
     back = ModelConfig.from_dict(json.loads(json.dumps(small.to_dict())))
     assert back == small and hash(back) == hash(small)
+    # The cost regulariser follows injection unless set; injection=False alone is the paper's ablation.
+    assert paper.resolved_cost_regularizer == "unet"
+    assert paper.replace(injection=False).resolved_cost_regularizer == "plain"
+    assert paper.replace(injection=False, cost_regularizer="unet").resolved_cost_regularizer == "unet"
+    with pytest.raises(ValueError, match="injection=True needs"):
+        ModelConfig.preset("small", cost_regularizer="plain")
+    with pytest.raises(ValueError, match="cost_regularizer"):
+        ModelConfig.preset("small", injection=False, cost_regularizer="resnet")
     with pytest.raises(ValueError, match="unknown ModelConfig preset"):
         ModelConfig.preset("huge")
     with pytest.raises(ValueError, match="unknown fields"):
         ModelConfig.preset("small", planes=3)
     with pytest.raises(ValueError, match="image_size"):
-        ModelConfig.preset("paper", image_size=(321, 240))
+        ModelConfig.preset("paper", image_size=(328, 240))  # a multiple of 8, not of 16
     with pytest.raises(ValueError, match="dtype"):
         ModelConfig.preset("small", dtype="float16")
     with pytest.raises(ValueError, match="depth range"):
@@ -230,7 +310,7 @@ def test_config_presets_validation_and_json_round_trip():
 
 
 def test_missing_batch_keys_are_named():
-    net = TDCNet(ModelConfig(**TINY), rngs=nnx.Rngs(0))
+    net = TDCNet(TINY, rngs=nnx.Rngs(0))
     batch = example_batch(1, 1, (W, H))
     del batch["K_src"]
     with pytest.raises(ValueError, match="K_src"):

@@ -1,4 +1,4 @@
-"""The network (Flax NNX): `ModelConfig` (presets "paper" / "small"), `TDCNet`, and `example_batch`."""
+"""The network (Flax NNX): `ModelConfig` (presets "paper" / "small" / "tiny"), `TDCNet`, `example_batch`."""
 
 from tdc_jax.model.config import PRESETS, ModelConfig
 from tdc_jax.model.example_batch import example_batch

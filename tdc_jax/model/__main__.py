@@ -1,4 +1,6 @@
-"""`python -m tdc_jax.model --summary paper`: a table of the network's modules and parameter counts."""
+"""`python -m tdc_jax.model --summary paper [--flops]`: a table of the network's modules and parameter
+counts; with --flops also the forward GFLOP per frame (XLA's cost analysis of the compiled program): the
+whole network, the single-view branch alone and the mask head's share."""
 
 from __future__ import annotations
 
@@ -10,6 +12,7 @@ import numpy as np
 from flax import nnx
 
 from tdc_jax.model.config import PRESETS, ModelConfig
+from tdc_jax.model.flops import forward_gflop
 from tdc_jax.model.network import TDCNet
 
 
@@ -38,8 +41,9 @@ def format_table(config: ModelConfig, rows: list[tuple[str, int]], title: str) -
     w, h = config.image_size
     lines = [
         f"TDCNet {title}: {w}x{h}, {config.num_planes} planes in [{config.depth_min}, {config.depth_max}] m, "
-        f"V={config.num_source_views}, injection={config.injection}, refinement={config.refinement}, "
-        f"dtype={config.dtype}",
+        f"V={config.num_source_views}, injection={config.injection}, "
+        f"cost_regularizer={config.resolved_cost_regularizer}, refinement={config.refinement}, "
+        f"mask_head={config.mask_head}, dtype={config.dtype}",
         f"{'module':<34}{'parameters':>14}",
         "-" * 48,
     ]
@@ -61,10 +65,30 @@ def main(argv: list[str] | None = None) -> int:
         help=f"print the module/parameter table of a preset ({', '.join(sorted(PRESETS))})",
     )
     parser.add_argument("--depth", type=int, default=2, help="module nesting levels to list (default 2)")
+    parser.add_argument(
+        "--flops", action="store_true", help="also the forward GFLOP per frame (compiles: a minute for paper)"
+    )
     args = parser.parse_args(argv)
     config = ModelConfig.preset(args.summary)
     print(format_table(config, parameter_table(config, args.depth), f'preset "{args.summary}"'))
+    if args.flops:
+        print(format_flops(config), flush=True)
     return 0
+
+
+def format_flops(config: ModelConfig) -> str:
+    """Forward GFLOP per frame: whole network, single-view branch, and the mask head's share."""
+    total = forward_gflop(config)
+    lines = [
+        f"forward GFLOP per frame (batch 1, V={config.num_source_views}):",
+        f"  network              {total:10.3f}",
+        f"  single-view branch   {forward_gflop(config, 'single_view'):10.3f}",
+    ]
+    if config.mask_head:
+        without = forward_gflop(config.replace(mask_head=False))
+        share = 100 * (total / without - 1)
+        lines.append(f"  without mask head    {without:10.3f}  (mask head: {share:.2f}%)")
+    return "\n".join(lines)
 
 
 if __name__ == "__main__":

@@ -1,9 +1,9 @@
 """Model hyper-parameters: one frozen dataclass with named presets.
 
-The paper fixes the number of planes (45), the depth range and the feature resolution (1/4, 32 channels);
-the widths it leaves open are taken from the designs it builds on: TransCG's DFNet for the single-view
-U-Net (64 channels, dense blocks of 5 layers with growth 12), PSMNet's SPP feature extractor, and MVSNet's
-3D U-Net (8-16-32-64 channels) for the cost-volume encoder/decoder (DESIGN.md §2).
+The paper fixes only the number of planes (N = 45). Everything else is taken from the designs it builds
+on: TransCG's DFNet for the single-view U-Net (64 channels, 4 dense levels at 1/2 .. 1/16, dense blocks
+of 5 bottleneck layers with growth 12), PSMNet's SPP feature extractor (32 channels at 1/4), MVSNet's 3D
+U-Net widths (8-16-32-64) for the cost-volume encoder/decoder, and TransCG's 0.3-1.5 m working range.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from typing import Any
 
 _DTYPES = ("float32", "bfloat16")
 _CONV3D_IMPLS = ("auto", "folded", "native")
+_COST_REGULARIZERS = ("unet", "plain")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -20,24 +21,34 @@ class ModelConfig:
     """Everything that fixes the network's structure and numerics (JSON-able via `to_dict`).
 
     Attributes:
-      image_size: (W, H) of the input images; both must be multiples of 2**max(sv_levels, 2).
+      image_size: (W, H) of the input images; both must be multiples of `downsampling`
+        = 2**max(sv_levels, 2) (the single-view U-Net's depth, and the 1/4 cost volume).
       num_planes: number D of fronto-parallel depth hypotheses.
       depth_min, depth_max: metres, range of the planes in the reference camera.
       num_source_views: V, the number of source images the data provides; the network itself accepts any
         V >= 1 (the variance cost is view-count agnostic), so this is bookkeeping for data and checkpoints.
-      injection: fuse the single-view probability volume into the cost-volume encoder/decoder;
-        False = the paper's "w/o injection" baseline (plain 3D convolutions of comparable depth).
+      injection: fuse the single-view probability volume into the cost-volume encoder/decoder; False =
+        the multi-view depth does not depend on the single-view branch at all.
+      cost_regularizer: the 3D network after the cost volume: "unet" (the multi-scale encoder/decoder) or
+        "plain" (the same number of 3D conv layers at one scale). None (default) = "unet" with injection,
+        "plain" without, so `injection=False` alone is the paper's "w/o injection" ablation ("replacing
+        the depth injection module with additional 3D convolutions"); `injection=False,
+        cost_regularizer="unet"` keeps the encoder/decoder and drops only the probability volume.
+        Injection needs the U-Net. The value in effect is `resolved_cost_regularizer`.
       refinement: confidence fusion of the two depths; False = "w/o refinement" (depth = depth_multi).
       dtype: compute dtype ("float32" or "bfloat16"); parameters and softmax/soft-argmin stay float32.
       remat: rematerialise the heavy blocks in the backward pass (saves activation memory).
-      sv_width: channels of the single-view U-Net; sv_levels: its number of 2x downsamplings;
-        sv_dense_layers / sv_growth: layers and growth rate of each dense block.
+      sv_width: channels of the single-view U-Net (DFNet's hidden channels); sv_levels: its dense levels,
+        at 1/2 .. 1/2**sv_levels (a stride-2 first conv, then sv_levels - 1 stride-2 stages);
+        sv_dense_layers / sv_growth: bottleneck layers and growth rate of each dense block.
       feat_widths: widths of PSMNet's four residual stages (the first two end at 1/4 resolution);
         feat_blocks: residual blocks per stage; feat_channels: output channels of the extractor;
         spp_pools: average-pool window sizes (at 1/4 resolution) of the pyramid branches.
       cost_widths: channels of the cost-volume encoder/decoder, one per scale (first = full cost scale).
       fusion_width: channels of the confidence CNN.
       conv3d_impl: "auto" (depth-folded 2D convs on CPU, native 3D conv elsewhere), "folded" or "native".
+      mask_head: predict transparent-mask logits from the reference view (not in the paper), so the
+        network can run without a given mask; False = the paper's network exactly.
     """
 
     image_size: tuple[int, int] = (320, 240)
@@ -46,6 +57,7 @@ class ModelConfig:
     depth_max: float = 1.5
     num_source_views: int = 1
     injection: bool = True
+    cost_regularizer: str | None = None
     refinement: bool = True
     dtype: str = "float32"
     remat: bool = False
@@ -60,13 +72,16 @@ class ModelConfig:
     cost_widths: tuple[int, ...] = (8, 16, 32, 64)
     fusion_width: int = 32
     conv3d_impl: str = "auto"
+    mask_head: bool = True
 
     def __post_init__(self) -> None:
         # JSON round trips give lists: store tuples so the config stays hashable (it is a jit static).
         for name in ("image_size", "feat_widths", "feat_blocks", "spp_pools", "cost_widths"):
             object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
+        if self.sv_levels < 1:
+            raise ValueError(f"ModelConfig.sv_levels={self.sv_levels}: need at least 1")
         w, h = self.image_size
-        step = 2 ** max(self.sv_levels, 2)
+        step = self.downsampling
         if len(self.image_size) != 2 or w <= 0 or h <= 0 or w % step or h % step:
             raise ValueError(
                 f"ModelConfig.image_size={self.image_size}: (W, H) must be positive multiples of {step} "
@@ -89,8 +104,28 @@ class ModelConfig:
             raise ValueError("ModelConfig.feat_widths and feat_blocks need 4 entries (PSMNet's stages)")
         if len(self.cost_widths) < 2:
             raise ValueError(f"ModelConfig.cost_widths={self.cost_widths}: need at least 2 scales")
-        if self.sv_levels < 1:
-            raise ValueError(f"ModelConfig.sv_levels={self.sv_levels}: need at least 1")
+        if self.cost_regularizer not in (None, *_COST_REGULARIZERS):
+            raise ValueError(
+                f"ModelConfig.cost_regularizer={self.cost_regularizer!r}: expected None or one of "
+                f"{_COST_REGULARIZERS}"
+            )
+        if self.injection and self.cost_regularizer == "plain":
+            raise ValueError(
+                'ModelConfig: injection=True needs cost_regularizer="unet" (or None): the probability '
+                "volume is injected at every scale of the encoder"
+            )
+
+    @property
+    def resolved_cost_regularizer(self) -> str:
+        """The cost regulariser in effect: `cost_regularizer`, or "unet" / "plain" by `injection`."""
+        if self.cost_regularizer is not None:
+            return self.cost_regularizer
+        return "unet" if self.injection else "plain"
+
+    @property
+    def downsampling(self) -> int:
+        """The network's total downsampling: image sizes must be multiples of it."""
+        return 2 ** max(self.sv_levels, 2)
 
     @property
     def height(self) -> int:
@@ -102,7 +137,8 @@ class ModelConfig:
 
     @classmethod
     def preset(cls, name: str, **overrides: Any) -> ModelConfig:
-        """`paper` (the paper's sizes) or `small` (same structure, CPU-friendly), with field overrides."""
+        """`paper` (the paper's sizes), `small` (same structure, CPU-friendly) or `tiny` (the smallest
+        network with every module, for smoke runs and tests), with field overrides."""
         if name not in PRESETS:
             raise ValueError(f"unknown ModelConfig preset {name!r}; expected one of {sorted(PRESETS)}")
         fields = {**PRESETS[name], **overrides}
@@ -128,7 +164,8 @@ class ModelConfig:
 
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
-    # Same modules, about 1/20 of the paper's FLOPs: for the built-in demo, notebooks and tests on a CPU.
+    # Same modules, about 1/15 of the paper's FLOPs per pixel: for the built-in demo, notebooks and tests on
+    # a CPU. Works at 64x48 and any other multiple of 8 (e.g. 128x96).
     "small": dict(
         image_size=(64, 48),
         num_planes=16,
@@ -142,5 +179,22 @@ PRESETS: dict[str, dict[str, Any]] = {
         spp_pools=(8, 4, 2),
         cost_widths=(8, 16, 32),
         fusion_width=16,
+    ),
+    # The smallest network that still runs every module (skip, strided and bottom dense stages, dense
+    # layers that concatenate, two cost-volume scales, fusion, mask head): each compile takes seconds.
+    # 32x24 works because the total downsampling is 4 (sv_levels=2).
+    "tiny": dict(
+        image_size=(32, 24),
+        num_planes=8,
+        sv_width=8,
+        sv_levels=2,
+        sv_dense_layers=2,
+        sv_growth=4,
+        feat_widths=(8, 8, 8, 8),
+        feat_blocks=(1, 1, 1, 1),
+        feat_channels=8,
+        spp_pools=(4, 2),
+        cost_widths=(4, 8),
+        fusion_width=8,
     ),
 }

@@ -6,8 +6,11 @@ enter as `(B, D, h, w)`.
 Depth injection (GeoMVSNet-like, MVSNet's 3D U-Net widths): the first encoder takes the regularised
 cost volume concatenated with `prob_single` at the cost volume's size; each later encoder takes the
 previous encoded volume concatenated with `prob_single` 3D-max-pooled to that scale; decoders upsample
-(sub-pixel 3D conv, no stride-2 ConvTranspose) and add the encoder skips. `injection=False` replaces the
-encoder/decoder by the same number of plain 3D conv layers at the first width, without `prob_single`.
+(sub-pixel 3D conv, no stride-2 ConvTranspose) and add the encoder skips.
+
+Without injection (`config.injection=False`) nothing of `prob_single` enters. The regulariser is then
+either the same encoder/decoder (`resolved_cost_regularizer == "unet"`) or, the paper's ablation,
+"plain": the same number of 3D conv layers (2 per encoder + 1 per decoder) at the first width, one scale.
 """
 
 from __future__ import annotations
@@ -55,7 +58,10 @@ def max_pool3d(x: jax.Array) -> jax.Array:
 
 
 class CostRegularizer(nnx.Module):
-    """(cost (B,D,h,w,C), prob_single (B,D,h,w)) -> enhanced cost logits (B, D, h, w) float32."""
+    """(cost (B,D,h,w,C), prob_single (B,D,h,w) or None) -> enhanced cost logits (B, D, h, w) float32.
+
+    `prob_single` is required with `config.injection` and ignored without.
+    """
 
     def __init__(self, config, *, rngs: nnx.Rngs):
         dt = jnp.dtype(config.dtype)
@@ -70,8 +76,8 @@ class CostRegularizer(nnx.Module):
 
         # "Refined with 3D convolutions" before the injection network.
         self.pre = nnx.Sequential(cbr(config.feat_channels, c0), cbr(c0, c0))
-        if config.injection:
-            extra = 1  # the probability volume is concatenated as one channel
+        if config.resolved_cost_regularizer == "unet":
+            extra = 1 if config.injection else 0  # the probability volume is concatenated as one channel
             self.enc = nnx.List(
                 [
                     nnx.Sequential(
@@ -88,7 +94,6 @@ class CostRegularizer(nnx.Module):
             )
             self.plain = None
         else:
-            # Same count of 3D conv layers as the encoder/decoder (2 per encoder + 1 per decoder).
             self.enc = self.dec = None
             self.plain = nnx.Sequential(*[cbr(c0, c0) for _ in range(3 * (len(widths) - 1))])
         # No bias: softmax over depth ignores a constant shift of all logits (its gradient would be 0).
@@ -97,18 +102,19 @@ class CostRegularizer(nnx.Module):
     def __call__(self, cost: jax.Array, prob_single: jax.Array | None) -> jax.Array:
         block = maybe_remat(lambda m, h: m(h), self.remat)
         x = block(self.pre, cost)
+        if self.plain is not None:
+            return self.prob(block(self.plain, x))[..., 0].astype(jnp.float32)
         if self.injection:
             if prob_single is None:
                 raise ValueError("CostRegularizer: injection=True needs prob_single")
             p = prob_single[..., None].astype(x.dtype)
-            skips = [x]
-            for i, enc in enumerate(self.enc):
-                if i > 0:
-                    p = max_pool3d(p)
-                x = block(enc, jnp.concatenate([x, p], axis=-1))
-                skips.append(x)
-            for dec, skip in zip(self.dec, reversed(skips[:-1]), strict=True):
-                x = dec(x, skip.shape[1:4]) + skip
-        else:
-            x = block(self.plain, x)
+        skips = [x]
+        for i, enc in enumerate(self.enc):
+            if self.injection:
+                p = p if i == 0 else max_pool3d(p)
+                x = jnp.concatenate([x, p], axis=-1)
+            x = block(enc, x)
+            skips.append(x)
+        for dec, skip in zip(self.dec, reversed(skips[:-1]), strict=True):
+            x = dec(x, skip.shape[1:4]) + skip
         return self.prob(x)[..., 0].astype(jnp.float32)

@@ -20,7 +20,15 @@ import jax.numpy as jnp
 from flax import nnx
 
 from tdc_jax.model.layers import ConvBN, conv2d, maybe_remat
-from tdc_jax.model.single_view import normalize_rgb
+
+# ImageNet statistics: PSMNet's input standardisation.
+RGB_MEAN = jnp.array([0.485, 0.456, 0.406], jnp.float32)
+RGB_STD = jnp.array([0.229, 0.224, 0.225], jnp.float32)
+
+
+def normalize_rgb(rgb: jax.Array) -> jax.Array:
+    """(..., 3) RGB in [0, 1] -> zero-mean, unit-variance channels."""
+    return (rgb - RGB_MEAN) / RGB_STD
 
 
 class BasicBlock(nnx.Module):

@@ -1,7 +1,9 @@
 """TDCNet: single-view completion + plane-sweep stereo with depth injection + confidence fusion.
 
-rgb_ref, depth_raw, mask -> SingleViewUNet -> softmax -> prob_single -> soft-argmin -> depth_single
 rgb_ref, rgb_src -> SPPFeatures (shared weights, 1/4 res) -> plane sweep -> variance cost volume
+F0 (reference features), depth_raw -> MaskHead -> mask_logits          (mask_head=True only)
+rgb_ref, depth_raw, mask -> SingleViewUNet -> softmax -> prob_single -> soft-argmin -> depth_single
+  (mask: the given one; the predicted one, sigmoid(mask_logits) > 0.5, when none is given)
 cost volume (+ prob_single avg-pooled to 1/4) -> CostRegularizer (injection) -> softmax -> prob_multi
 prob_multi -> bilinear upsampling -> soft-argmin -> depth_multi
 ConfidenceFusion(F0, prob_multi) -> conf_multi, conf_single (sum to 1)
@@ -22,10 +24,11 @@ from tdc_jax.model.cost_volume import CostRegularizer, build_cost_volume
 from tdc_jax.model.features import SPPFeatures
 from tdc_jax.model.fusion import ConfidenceFusion
 from tdc_jax.model.layers import avg_pool_factor, upsample_bilinear
+from tdc_jax.model.mask_head import MaskHead
 from tdc_jax.model.single_view import SingleViewUNet
 
 FEATURE_SCALE = 4  # the SPP features (and the cost volume) are at 1/4 of the input resolution
-INPUT_KEYS = ("rgb_ref", "rgb_src", "depth_raw", "mask", "K_ref", "K_src", "T_src_ref")
+INPUT_KEYS = ("rgb_ref", "rgb_src", "depth_raw", "K_ref", "K_src", "T_src_ref")  # + "mask" (see __call__)
 
 
 class TDCNet(nnx.Module):
@@ -41,25 +44,41 @@ class TDCNet(nnx.Module):
         self.features = SPPFeatures(config, rngs=rngs)
         self.cost = CostRegularizer(config, rngs=rngs)
         self.fusion = ConfidenceFusion(config, rngs=rngs) if config.refinement else None
+        # Built last, so the other modules draw the same initial parameters with or without it.
+        self.mask_head = MaskHead(config, rngs=rngs) if config.mask_head else None
 
-    def __call__(self, batch: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
+    def __call__(
+        self, batch: Mapping[str, jax.Array], *, predicted_mask: bool = False
+    ) -> dict[str, jax.Array]:
         """Runs the network on a batch.
 
         Args:
           batch: rgb_ref (B,H,W,3) in [0,1], rgb_src (B,V,H,W,3), depth_raw (B,H,W) metres (0 = hole),
-            mask (B,H,W) bool, K_ref (B,3,3), K_src (B,V,3,3), T_src_ref (B,V,4,4). Other keys are ignored.
+            mask (B,H,W) bool (optional with a mask head), K_ref (B,3,3), K_src (B,V,3,3),
+            T_src_ref (B,V,4,4). Other keys are ignored.
+          predicted_mask: feed the single-view branch the mask head's prediction even if the batch has a
+            mask (what a camera user gets; training feeds the given mask, as the paper does).
         Returns:
           float32 dict: depth, depth_single, depth_multi, conf_single, conf_multi (B,H,W);
-          prob_single, prob_multi (B,D,H,W) (each sums to 1 over D).
+          prob_single, prob_multi (B,D,H,W) (each sums to 1 over D); mask_logits (B,H,W) with a mask head;
+          and mask_input (B,H,W) bool, the mask the single-view branch was fed: batch["mask"], or
+          sigmoid(mask_logits) > 0.5 when predicted_mask is set or the batch has no mask.
         """
         cfg = self.config
         missing = [k for k in INPUT_KEYS if k not in batch]
         if missing:
             raise ValueError(f"TDCNet: batch lacks keys {missing} (has {sorted(batch)})")
+        use_prediction = predicted_mask or "mask" not in batch
+        if use_prediction and self.mask_head is None:
+            why = "predicted_mask=True" if predicted_mask else 'the batch has no "mask"'
+            raise ValueError(
+                f"TDCNet: {why}, but this network has no mask head (ModelConfig.mask_head=False): "
+                'give the transparent mask as batch["mask"]'
+            )
         rgb_ref = jnp.asarray(batch["rgb_ref"], jnp.float32)
         rgb_src = jnp.asarray(batch["rgb_src"], jnp.float32)
         b, h, w, _ = rgb_ref.shape
-        step = 2 ** max(cfg.sv_levels, 2)
+        step = cfg.downsampling
         if h % step or w % step:
             raise ValueError(f"TDCNet: image size (W, H)=({w}, {h}) must be multiples of {step}")
         if rgb_src.ndim != 5 or rgb_src.shape[0] != b or rgb_src.shape[2:] != rgb_ref.shape[1:]:
@@ -69,18 +88,27 @@ class TDCNet(nnx.Module):
         v = rgb_src.shape[1]
         depths = geometry.depth_hypotheses(cfg.depth_min, cfg.depth_max, cfg.num_planes)
 
-        # Single view: logits (B,H,W,D) -> probability volume (B,D,H,W), softmax in float32.
-        logits_s = self.single_view(
-            rgb_ref, jnp.asarray(batch["depth_raw"], jnp.float32), jnp.asarray(batch["mask"])
-        )
-        prob_single = jnp.moveaxis(jax.nn.softmax(logits_s, axis=-1), -1, 1)
-        depth_single = geometry.soft_argmin(prob_single, depths)
-
         # Multi view: shared features for all views in one pass.
         feats = self.features(
             jnp.concatenate([rgb_ref[:, None], rgb_src], axis=1).reshape(b * (v + 1), h, w, 3)
         )
         feats = feats.reshape(b, v + 1, *feats.shape[1:])
+        depth_raw = jnp.asarray(batch["depth_raw"], jnp.float32)
+        outputs = {}
+        if self.mask_head is not None:
+            outputs["mask_logits"] = self.mask_head(feats[:, 0], depth_raw, FEATURE_SCALE)
+        if use_prediction:
+            # sigmoid(logit) > 0.5, with no gradient into the head through the thresholded input.
+            mask = jax.nn.sigmoid(jax.lax.stop_gradient(outputs["mask_logits"])) > 0.5
+        else:
+            mask = jnp.asarray(batch["mask"]).astype(bool)
+        outputs["mask_input"] = mask
+
+        # Single view: logits (B,H,W,D) -> probability volume (B,D,H,W), softmax in float32.
+        logits_s = self.single_view(rgb_ref, depth_raw, mask)
+        prob_single = jnp.moveaxis(jax.nn.softmax(logits_s, axis=-1), -1, 1)
+        depth_single = geometry.soft_argmin(prob_single, depths)
+
         s = 1.0 / FEATURE_SCALE
         K_ref = geometry.scale_intrinsics(jnp.asarray(batch["K_ref"], jnp.float32), s, s)
         K_src = geometry.scale_intrinsics(jnp.asarray(batch["K_src"], jnp.float32), s, s)
@@ -101,6 +129,7 @@ class TDCNet(nnx.Module):
             conf_multi, conf_single = jnp.ones_like(depth_multi), jnp.zeros_like(depth_multi)
             depth = depth_multi
         return {
+            **outputs,
             "depth": depth,
             "depth_single": depth_single,
             "depth_multi": depth_multi,

@@ -1,9 +1,31 @@
-"""Single-view depth completion (paper §3.1): a DFNet-style U-Net (TransCG) over RGB + raw depth + mask.
+"""Single-view depth completion (paper §3.1): TransCG's DFNet over RGB + raw depth + mask, with a head of
+one logit per depth plane (the paper's change); the network turns them into `prob_single` and
+`depth_single` by softmax and soft-argmin.
 
-Dense blocks at every scale; the raw depth is fed again into every block at that block's resolution
-(TransCG's depth pyramid, nearest-neighbour downsampling so holes stay holes); upsampling by dense
-upsampling convolution (sub-pixel, as DFNet's DUC). The head gives one logit per depth plane; the
-network turns them into `prob_single` and `depth_single` by softmax and soft-argmin.
+DFNet's layout (TransCG, models/DFNet.py and models/dense.py), for `sv_levels` = L (DFNet: 4):
+- a stride-2 3x3 first conv: the dense levels sit at 1/2 ... 1/2**L, nothing runs at full resolution
+  but the head;
+- every stage is conv3x3 -> [concatenate the raw depth at that scale] -> dense block -> conv3x3; the
+  encoder stages at levels 1 .. L-1 end with a stride-2 conv, the one at level L with a stride-1 conv;
+- separate skip stages (the same layout, stride 1) at levels 1 .. L-1 feed the decoder;
+- L decoder stages (the first on the bottom features, the others on [upsampled, skip]) end with dense
+  upsampling convolution (DUC: conv to 4x the channels + pixel shuffle) back to full resolution;
+- the dense layer is a bottleneck, 1x1 conv to 4k then 3x3 conv to the growth rate k, each BN-ReLU; a
+  block outputs only its last layer's k channels.
+
+Input choices:
+- RGB enters in [0, 1] as in DFNet (TransCG feeds RGB/255): the first conv is followed by BatchNorm,
+  which absorbs any per-channel scaling, so a mean/std standardisation would add nothing.
+- Depth: DFNet feeds metres / 10 with holes at 0, which puts the holes 0.03 from the nearest valid value
+  of a 0.3 m range start. Here the plane range maps to [0, 1] and holes to -1, so a hole is one full range
+  away from any valid depth (the raw depth is clipped to the plane range by the readers).
+- The depth pyramid is nearest-neighbour subsampling (pixel 2**l * i at level l), so holes stay holes; the
+  strided convs pad symmetrically (PyTorch's padding=1, as DFNet), so their output i sits on input 2i,
+  the pixel the pyramid takes.
+- The transparent mask is a fifth input channel (the paper feeds it; DFNet does not).
+- Initialisation: He-normal everywhere (DFNet uses Xavier-normal in its dense layers and PyTorch's
+  default elsewhere). Every conv but the logits is followed by BatchNorm, which normalises the initial
+  scale away, so one init for the whole network is kept.
 """
 
 from __future__ import annotations
@@ -16,14 +38,7 @@ from flax import nnx
 
 from tdc_jax.model.layers import ConvBN, SubPixelUp, conv2d, maybe_remat
 
-# ImageNet statistics: the usual input normalisation of DFNet/PSMNet-style encoders.
-RGB_MEAN = jnp.array([0.485, 0.456, 0.406], jnp.float32)
-RGB_STD = jnp.array([0.229, 0.224, 0.225], jnp.float32)
-
-
-def normalize_rgb(rgb: jax.Array) -> jax.Array:
-    """(..., 3) RGB in [0, 1] -> zero-mean, unit-variance channels."""
-    return (rgb - RGB_MEAN) / RGB_STD
+BOTTLENECK = 4  # a dense layer's 1x1 conv widens to BOTTLENECK * growth channels (DenseNet-B, as DFNet)
 
 
 def normalize_depth(depth: jax.Array, d_min: float, d_max: float) -> jax.Array:
@@ -33,59 +48,102 @@ def normalize_depth(depth: jax.Array, d_min: float, d_max: float) -> jax.Array:
 
 
 class DenseBlock(nnx.Module):
-    """DenseNet block: each 3x3 conv-BN-ReLU layer sees the concatenation of all earlier outputs, then a
-    1x1 transition back to `out_features`."""
+    """DFNet's dense block: (B, h, w, in_features) -> (B, h, w, growth).
 
-    def __init__(self, in_features: int, out_features: int, layers: int, growth: int, *, dtype: Any, rngs):
+    Layer i (1x1 conv-BN-ReLU to BOTTLENECK * growth, then 3x3 conv-BN-ReLU to growth) sees the block
+    input and the outputs of layers 0 .. i-1; the block returns the last layer's output only.
+    """
+
+    def __init__(self, in_features: int, layers: int, growth: int, *, dtype: Any, rngs: nnx.Rngs):
         self.layers = nnx.List(
-            [ConvBN(in_features + i * growth, growth, 3, dtype=dtype, rngs=rngs) for i in range(layers)]
+            [
+                nnx.Sequential(
+                    ConvBN(in_features + i * growth, BOTTLENECK * growth, 1, dtype=dtype, rngs=rngs),
+                    ConvBN(BOTTLENECK * growth, growth, 3, dtype=dtype, rngs=rngs),
+                )
+                for i in range(layers)
+            ]
         )
-        self.transition = ConvBN(in_features + layers * growth, out_features, 1, dtype=dtype, rngs=rngs)
 
     def __call__(self, x: jax.Array) -> jax.Array:
+        seen = [x]
         for layer in self.layers:
-            x = jnp.concatenate([x, layer(x)], axis=-1)
-        return self.transition(x)
+            y = layer(jnp.concatenate(seen, axis=-1) if len(seen) > 1 else x)
+            seen.append(y)
+        return y
+
+
+class DenseStage(nnx.Module):
+    """One DFNet stage: (x (B, h, w, in_features), depth (B, h, w, 1)) -> (B, h', w', width).
+
+    conv3x3-BN-ReLU to `width`, concatenate the depth, DenseBlock to `growth`, then `out`:
+    "same" (3x3 conv-BN-ReLU), "down" (the same with stride 2) or "up" (DUC: 2x sub-pixel upsampling).
+    """
+
+    def __init__(
+        self, in_features: int, width: int, layers: int, growth: int, out: str, *, dtype: Any, rngs: nnx.Rngs
+    ):
+        self.conv_in = ConvBN(in_features, width, 3, dtype=dtype, rngs=rngs)
+        self.dense = DenseBlock(width + 1, layers, growth, dtype=dtype, rngs=rngs)
+        if out == "up":
+            self.conv_out = SubPixelUp(growth, width, ndim=2, dtype=dtype, rngs=rngs)
+        elif out in ("same", "down"):
+            stride = 2 if out == "down" else 1
+            self.conv_out = ConvBN(growth, width, 3, stride, padding="symmetric", dtype=dtype, rngs=rngs)
+        else:
+            raise ValueError(f"DenseStage: out={out!r}, expected 'same', 'down' or 'up'")
+        self.upsamples = out == "up"
+
+    def __call__(self, x: jax.Array, depth: jax.Array) -> jax.Array:
+        y = self.dense(jnp.concatenate([self.conv_in(x), depth], axis=-1))
+        if self.upsamples:
+            return self.conv_out(y, (2 * y.shape[1], 2 * y.shape[2]))
+        return self.conv_out(y)
 
 
 class SingleViewUNet(nnx.Module):
-    """(rgb (B,H,W,3), depth_raw (B,H,W), mask (B,H,W)) -> plane logits (B, H, W, num_planes) float32."""
+    """(rgb (B,H,W,3) in [0,1], depth_raw (B,H,W) metres, mask (B,H,W)) -> plane logits (B,H,W,D) float32.
+
+    H and W must be multiples of 2**sv_levels.
+    """
 
     def __init__(self, config, *, rngs: nnx.Rngs):
-        c, L, k = config.sv_width, config.sv_dense_layers, config.sv_growth
+        c, n, k = config.sv_width, config.sv_dense_layers, config.sv_growth
+        levels = config.sv_levels
         dt = jnp.dtype(config.dtype)
         self.config = config
-        self.stem = ConvBN(5, c, 3, dtype=dt, rngs=rngs)
-        # Every dense block gets the depth map at its scale as one extra channel.
-        self.enc = nnx.List(
-            [DenseBlock(c + 1, c, L, k, dtype=dt, rngs=rngs) for _ in range(config.sv_levels + 1)]
-        )
-        self.down = nnx.List([ConvBN(c, c, 3, 2, dtype=dt, rngs=rngs) for _ in range(config.sv_levels)])
-        self.up = nnx.List([SubPixelUp(c, c, ndim=2, dtype=dt, rngs=rngs) for _ in range(config.sv_levels)])
-        self.dec = nnx.List(
-            [DenseBlock(2 * c + 1, c, L, k, dtype=dt, rngs=rngs) for _ in range(config.sv_levels)]
-        )
+
+        def stage(cin: int, out: str) -> DenseStage:
+            return DenseStage(cin, c, n, k, out, dtype=dt, rngs=rngs)
+
+        # rgb (3) + normalised depth (1) + mask (1) -> 1/2 resolution.
+        self.first = ConvBN(5, c, 3, 2, padding="symmetric", dtype=dt, rngs=rngs)
+        self.skips = nnx.List([stage(c, "same") for _ in range(levels - 1)])  # levels 1 .. L-1
+        self.downs = nnx.List([stage(c, "down") for _ in range(levels - 1)])  # level l -> l + 1
+        self.bottom = stage(c, "same")  # level L
+        # Decoder: level L -> L-1 on the bottom features, then [upsampled, skip] at each level back to 0.
+        self.ups = nnx.List([stage(c if i == 0 else 2 * c, "up") for i in range(levels)])
         self.head = ConvBN(c, c, 3, dtype=dt, rngs=rngs)
-        self.logits = conv2d(c, config.num_planes, 1, use_bias=True, dtype=dt, rngs=rngs)
+        self.logits = conv2d(c, config.num_planes, 3, use_bias=True, dtype=dt, rngs=rngs)
 
     def __call__(self, rgb: jax.Array, depth_raw: jax.Array, mask: jax.Array) -> jax.Array:
         cfg = self.config
         dt = jnp.dtype(cfg.dtype)
+        levels = cfg.sv_levels
         depth_n = normalize_depth(depth_raw, cfg.depth_min, cfg.depth_max)
-        x = jnp.concatenate([normalize_rgb(rgb), depth_n, mask[..., None].astype(jnp.float32)], -1).astype(dt)
-        # Depth pyramid: nearest-neighbour subsampling keeps holes as holes (DFNet).
-        pyramid = [depth_n[:, :: 2**i, :: 2**i].astype(dt) for i in range(cfg.sv_levels + 1)]
-        block = maybe_remat(lambda m, h: m(h), cfg.remat)
+        x = jnp.concatenate([rgb, depth_n, mask[..., None].astype(jnp.float32)], -1).astype(dt)
+        # pyramid[l]: the raw depth at 1/2**l by nearest-neighbour subsampling (holes stay holes).
+        pyramid = [depth_n[:, :: 2**lv, :: 2**lv].astype(dt) for lv in range(levels + 1)]
+        run = maybe_remat(lambda m, h, d: m(h, d), cfg.remat)
 
-        x = self.stem(x)
+        x = self.first(x)
         skips = []
-        for i in range(cfg.sv_levels + 1):
+        for lv in range(1, levels):
+            skips.append(run(self.skips[lv - 1], x, pyramid[lv]))
+            x = run(self.downs[lv - 1], x, pyramid[lv])
+        x = run(self.bottom, x, pyramid[levels])
+        for i, lv in enumerate(range(levels, 0, -1)):
             if i > 0:
-                x = self.down[i - 1](x)
-            x = block(self.enc[i], jnp.concatenate([x, pyramid[i]], -1))
-            skips.append(x)
-        for j, i in enumerate(range(cfg.sv_levels - 1, -1, -1)):
-            skip = skips[i]
-            x = self.up[j](x, skip.shape[1:3])
-            x = block(self.dec[j], jnp.concatenate([x, skip, pyramid[i]], -1))
+                x = jnp.concatenate([x, skips[lv - 1]], axis=-1)
+            x = run(self.ups[i], x, pyramid[lv])
         return self.logits(self.head(x)).astype(jnp.float32)
