@@ -10,7 +10,7 @@ def example_batch(
 ) -> dict[str, np.ndarray]:
     """A slanted plane seen from `num_views` sources shifted sideways, with holes in the raw depth.
 
-    `image_size` is `(W, H)`. The keys and shapes are the sample-dict layout of DESIGN.md §3 with a batch
+    `image_size` is `(W, H)`. The keys and shapes are the sample layout of `tdc_jax.data.schema` with a batch
     axis: `rgb_ref (B, H, W, 3)`, `rgb_src (B, V, H, W, 3)`, `depth_raw`/`depth_gt (B, H, W)` metres,
     `mask (B, H, W)` (the central quarter, where 70% of the raw depth is missing), `K_ref (B, 3, 3)`,
     `K_src (B, V, 3, 3)`, `T_src_ref (B, V, 4, 4)` (source v is 0.05 (v + 1) m to the side). The colours

@@ -1,7 +1,7 @@
 """Building blocks shared by the modules: a fast 3D convolution, conv-BN-ReLU units, sub-pixel
 upsampling and cheap resampling helpers. Layouts are channels-last: NHWC and NDHWC.
 
-Why a custom 3D conv: XLA's CPU conv3d runs at about a tenth of the machine's speed (DESIGN.md §6); the
+Why a custom 3D conv: XLA's CPU conv3d runs at about a tenth of the machine's speed (docs/design.md); the
 same op written as a sum over the kernel's depth taps of 2D convolutions (depth folded into the batch) is
 4-5x faster, forward and backward. On accelerators the native op is fast, so `impl="auto"` picks by
 `jax.default_backend()`. Stride-2 3D ConvTranspose is slower still: upsampling uses sub-pixel convolution.
