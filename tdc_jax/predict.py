@@ -16,8 +16,9 @@ The cases:
 - mask_source: a given mask, or ("predicted") the network's own mask head (probability > 0.5), which the
   network is then also fed.
 - pose_source: given T_src_ref, or ("estimated") estimated per source view from the two RGB-D frames
-  (tdc_jax.pose); without a given mask the predicted one is excluded from the pose's 3D points, from a
-  first single-view pass.
+  (tdc_jax.pose), leaving the mask's raw depth out of the 3D points. Without a given mask that is the
+  predicted one, from a first single-view pass; a predicted mask over half the image or more is not
+  used (a warning says so): RANSAC and the source-depth check then reject the wrong points.
 - The network runs at its trained size (inputs resized as the training data is: RGB by area, depth and
   mask by nearest at pixel centres, intrinsics scaled); its depth comes back to the camera's size through
   tdc_jax.composite (raw depth kept outside the mask unless keep_raw=False).
@@ -43,6 +44,8 @@ from tdc_jax.data import io
 from tdc_jax.inference import forward_maps
 
 DEFAULT_DEPTH_SCALE = 1000.0  # depth units per metre (millimetres)
+# A predicted mask over more of the image than this is not trusted to say where the raw depth is wrong.
+MAX_EXCLUDED_FRACTION = 0.5
 
 
 @dataclasses.dataclass(frozen=True)
@@ -309,6 +312,13 @@ def complete(
                 model, model_sample(rgb, raw, None, K, [(rgb, K, np.eye(4))], cfg.image_size, d_range)
             )
             exclude = composite.upsample_mask(first["mask_prob"], hw)
+            if exclude.mean() > MAX_EXCLUDED_FRACTION:
+                notes.append(
+                    f"{x.name('rgb')}: the predicted transparent mask covers {exclude.mean():.0%} of the "
+                    "image, too much to leave out of the pose estimation; all matches were used (RANSAC and "
+                    "the source depth reject those whose raw depth is wrong)"
+                )
+                exclude = None
         estimates = [
             pose_mod.estimate_pose(
                 rgb, raw, K, s, k, exclude=exclude, depth_src=d, min_inliers=min_inliers,

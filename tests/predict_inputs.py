@@ -125,3 +125,20 @@ def predict_cli_args(workdir: Path, frame_dir: Path, out: Path, intrinsics: str 
         "--out",
         str(out),
     ]
+
+
+def write_frame_folder(d: Path, n: int, h: int = 96, w: int = 128) -> Path:
+    """n ClearPose-named frames (NNNNNN-color.png, NNNNNN-depth.png in mm) of the plane, frame k's camera
+    at relative_pose()^k from frame 0's, and intrinsics.json as a RealSense-SDK dump."""
+    d.mkdir(parents=True, exist_ok=True)
+    K, step, tex = intrinsics(h, w), relative_pose(), _texture()
+    T = np.eye(4)
+    for k in range(n):
+        rgb, depth = render_plane(K, T, h, w, tex)
+        cv2.imwrite(str(d / f"{k:06d}-color.png"), rgb[..., ::-1])
+        cv2.imwrite(str(d / f"{k:06d}-depth.png"), np.round(depth * 1000.0).astype(np.uint16))
+        T = step @ T
+    dump = {"width": w, "height": h, "ppx": K[0, 2], "ppy": K[1, 2], "fx": K[0, 0], "fy": K[1, 1],
+            "model": "Inverse Brown Conrady", "coeffs": [0.0] * 5}  # fmt: skip
+    (d / "intrinsics.json").write_text(json.dumps(dump))
+    return d

@@ -14,7 +14,7 @@ import cv2
 import grain
 import numpy as np
 import pytest
-from predict_inputs import predict_cli_args
+from predict_inputs import predict_cli_args, relative_pose, two_view_scene, write_frame_folder, write_scene
 
 from tdc_jax.cli import main
 from tdc_jax.metrics import depth_metrics
@@ -108,59 +108,143 @@ def test_evaluate_cli_errors(run_dir, tmp_path, capsys):
     assert "needs a root directory" in capsys.readouterr().err
 
 
-def _write_user_frame(d, h=48, w=64):
-    """A 64x48 RGB-D frame with a source view (the model runs at 32x24: predict must resize)."""
-    rng = np.random.default_rng(0)
-    d.mkdir()
-    for name in ("rgb.png", "src.png"):
-        cv2.imwrite(str(d / name), rng.integers(0, 256, (h, w, 3), dtype=np.uint8))
-    depth = rng.integers(500, 1200, (h, w)).astype(np.uint16)
-    depth[10:20, 10:30] = 0
-    cv2.imwrite(str(d / "depth.png"), depth)
-    mask = np.zeros((h, w), np.uint8)
-    mask[8:24, 8:36] = 1  # TransCG-style 0/1 mask
-    cv2.imwrite(str(d / "mask.png"), mask)
-    (d / "K.json").write_text(json.dumps({"fx": 50.0, "fy": 50.0, "cx": 31.5, "cy": 23.5}))
-    T = np.eye(4)
-    T[0, 3] = -0.05
-    np.save(d / "T.npy", T)
+def _write_user_frame(d, depth_scale=1000.0):
+    """The two-view plane scene at 128x96 (the model runs at 32x24: predict must resize and come back)."""
+    return write_scene(d, two_view_scene(96, 128), depth_scale)
 
 
-def test_predict_cli_and_library_agree(run_dir, tmp_path, capsys):
+def _png(path):
+    return cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+
+
+def _ply_vertex_count(path):
+    data = path.read_bytes()
+    header = data[: data.index(b"end_header\n")].decode("ascii")
+    assert "format binary_little_endian 1.0" in header
+    n = int(header.split("element vertex ")[1].split()[0])
+    assert len(data) - len(header) - len("end_header\n") == n * 15  # 3 float32 + 3 uchar
+    return n
+
+
+def _raw_kept_outside_mask(out_png, in_png, mask):
+    outside = ~mask & (in_png > 0)
+    assert outside.sum() > 0.5 * mask.size
+    assert np.abs(out_png[outside].astype(int) - in_png[outside]).max() <= 1
+
+
+def test_predict_cli_with_given_mask_and_pose(run_dir, tmp_path, capsys):
     from tdc_jax import predict as pred
     from tdc_jax.inference import load_run
 
-    d = tmp_path / "frame"
-    _write_user_frame(d)
+    d = _write_user_frame(tmp_path / "frame")
     out = tmp_path / "pred"
-    args = predict_cli_args(run_dir, d, out, intrinsics="K.json")
-    assert main(args) == 0, capsys.readouterr().err
-    assert "restored depth 32x24" in capsys.readouterr().out
+    assert main(predict_cli_args(run_dir, d, out)) == 0, capsys.readouterr().err
+    assert "completed depth 128x96 (multi-view, given mask, given pose)" in capsys.readouterr().out
+    png, raw_in = _png(out / "depth.png"), _png(d / "depth.png")
+    assert png.dtype == np.uint16 and png.shape == raw_in.shape == (96, 128)
+    mask = _png(d / "mask.png") > 0
+    _raw_kept_outside_mask(png, raw_in, mask)
     depth = np.load(out / "depth.npy")
-    assert depth.shape == (24, 32) and np.isfinite(depth).all()
-    assert (depth >= 0.3 - 1e-4).all() and (depth <= 1.5 + 1e-4).all()  # soft-argmin over the planes
-    png = cv2.imread(str(out / "depth.png"), cv2.IMREAD_UNCHANGED)
-    np.testing.assert_array_equal(png, pred.depth_to_png16(depth))
-    for name in (
-        "depth_color.png",
-        "depth_single_color.png",
-        "depth_multi_color.png",
-        "confidence_color.png",
-    ):
-        assert cv2.imread(str(out / name)).shape == (24, 32, 3), name
+    assert depth.shape == (96, 128) and depth.dtype == np.float32
+    np.testing.assert_array_equal(png, pred.depth_to_png16(depth, 1000.0))
+    assert (depth[mask] >= 0.3 - 1e-4).all() and (depth[mask] <= 1.5 + 1e-4).all()  # the network's planes
+    assert _ply_vertex_count(out / "points.ply") == (depth > 0).sum()
+    info = json.loads((out / "prediction.json").read_text())
+    assert (info["views"], info["mask_source"], info["pose_source"]) == ("multi", "given", "given")
+    np.testing.assert_allclose(info["T_src_ref"], [np.load(d / "T.npy")])
+    assert info["depth_units_per_metre"] == 1000.0 and info["image_size"] == [128, 96]
+    assert info["pose_estimates"] == [None] and not (out / "mask_pred.png").exists()
 
-    # The library path gives the same maps, and they satisfy the network's fusion identity.
-    model, config, _ = load_run(run_dir)
-    frames = pred.load_frames(
-        d / "rgb.png", d / "depth.png", d / "mask.png", [d / "src.png"], d / "K.json", [d / "T.npy"]
-    )
-    sample = pred.prepare_sample(
-        frames, config.model.image_size, (config.model.depth_min, config.model.depth_max)
-    )
-    o = pred.predict(model, sample)
-    np.testing.assert_allclose(o["depth"], depth, atol=1e-6)
-    np.testing.assert_allclose(o["conf_multi"] + o["conf_single"], 1.0, atol=1e-5)
-    fused = o["conf_multi"] * o["depth_multi"] + o["conf_single"] * o["depth_single"]
-    np.testing.assert_allclose(o["depth"], fused, atol=1e-5)
-    with pytest.raises(ValueError, match="expects image_size"):
-        pred.predict(model, pred.prepare_sample(frames, (64, 48), (0.3, 1.5)))
+    # The library on the same arrays gives the same depth.
+    model, _, _ = load_run(run_dir)
+    kw = pred.read_inputs(d / "rgb.png", d / "depth.png", d / "K.json", mask=d / "mask.png",
+                          sources=[d / "src.png"], poses=[d / "T.npy"])  # fmt: skip
+    np.testing.assert_allclose(pred.complete(model, **kw).depth, depth, atol=1e-6)
+
+
+def test_predict_cli_estimates_the_pose_and_predicts_the_mask(run_dir, tmp_path, capsys):
+    # L515-style depth, 4000 units per metre: the output PNG comes in the same units.
+    d = _write_user_frame(tmp_path / "frame", depth_scale=4000.0)
+    out = tmp_path / "pred"
+    args = ["predict", "--workdir", str(run_dir), "--rgb", str(d / "rgb.png"), "--depth",
+            str(d / "depth.png"), "--intrinsics", str(d / "K.json"), "--source", str(d / "src.png"),
+            "--source-depth", str(d / "src_depth.png"), "--depth-scale", "4000", "--ply-stride", "2",
+            "--out", str(out)]  # fmt: skip
+    assert main(args) == 0, capsys.readouterr().err
+    assert "predicted mask, estimated pose, PnP inliers [" in capsys.readouterr().out
+    info = json.loads((out / "prediction.json").read_text())
+    assert (info["views"], info["mask_source"], info["pose_source"]) == ("multi", "predicted", "estimated")
+    T, T_true = np.array(info["T_src_ref"][0]), np.load(d / "T.npy")
+    angle = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3] @ T_true[:3, :3].T) - 1) / 2, -1, 1)))
+    assert angle < 0.5 and np.linalg.norm(T[:3, 3] - T_true[:3, 3]) < 0.005
+    assert info["pose_estimates"][0]["inliers"] >= 30 and info["depth_units_per_metre"] == 4000.0
+    mask_pred = _png(out / "mask_pred.png") > 0
+    assert mask_pred.shape == (96, 128)
+    png, raw_in = _png(out / "depth.png"), _png(d / "depth.png")
+    if (~mask_pred).any():
+        outside = ~mask_pred & (raw_in > 0)
+        assert np.abs(png[outside].astype(int) - raw_in[outside]).max() <= 1
+    depth = np.load(out / "depth.npy")
+    assert np.abs(depth * 4000.0 - png).max() <= 0.5 + 1e-3
+    assert _ply_vertex_count(out / "points.ply") == (depth[::2, ::2] > 0).sum()
+
+
+def test_predict_library_single_view_and_no_keep_raw(run_dir, tmp_path):
+    from tdc_jax import composite
+    from tdc_jax import predict as pred
+    from tdc_jax.inference import load_run
+
+    s = two_view_scene(96, 128)
+    model, _, _ = load_run(run_dir)
+    single = pred.complete(model, s["rgb_ref"], s["depth_ref_raw"], s["K"], mask=s["mask"])
+    info = single.info
+    assert (info["views"], info["delivered"], info["pose_source"]) == ("single", "depth_single", None)
+    assert info["T_src_ref"] == []
+    assert single.depth.shape == (96, 128) and set(single.maps) == {"depth_single", "mask_prob"}
+    outside = ~s["mask"] & (s["depth_ref_raw"] > 0)
+    np.testing.assert_array_equal(single.depth[outside], s["depth_ref_raw"][outside])
+    full = pred.complete(model, s["rgb_ref"], s["depth_ref_raw"], s["K"], mask=s["mask"], keep_raw=False)
+    np.testing.assert_allclose(full.depth, single.maps["depth_single"], atol=1e-6)
+    assert not np.allclose(full.depth[outside], s["depth_ref_raw"][outside], atol=1e-3)
+
+    # No mask, no source: the predicted mask, written by write_outputs, and said so.
+    bare = pred.complete(model, s["rgb_ref"], s["depth_ref_raw"], s["K"], warn=False)
+    assert (bare.info["views"], bare.info["mask_source"]) == ("single", "predicted")
+    np.testing.assert_array_equal(bare.mask, composite.upsample_mask(bare.maps["mask_prob"], (96, 128)))
+    names = {p.name for p in pred.write_outputs(tmp_path / "bare", bare)}
+    assert {"depth.png", "depth.npy", "points.ply", "mask_pred.png", "prediction.json"} <= names
+    assert "depth_multi.npy" not in names  # a self-warped cost volume is not a result
+    meta = json.loads((tmp_path / "bare" / "prediction.json").read_text())
+    assert (meta["views"], meta["mask_source"]) == ("single", "predicted")
+
+
+def test_predict_refuses_depth_in_other_units_before_loading(run_dir, tmp_path, capsys):
+    d = _write_user_frame(tmp_path / "frame", depth_scale=4000.0)
+    out = tmp_path / "pred"
+    assert main(predict_cli_args(run_dir, d, out)) == 2  # the default --depth-scale 1000
+    err = capsys.readouterr().err
+    assert f"{d / 'depth.png'}: no raw depth pixel is usable" in err
+    assert "4000 units per metre would put 100% in range" in err and not out.exists()
+    small = d / "small.png"
+    cv2.imwrite(str(small), cv2.resize(_png(d / "src.png"), (64, 48)))
+    args = [a if a != str(d / "src.png") else str(small) for a in predict_cli_args(run_dir, d, out)]
+    assert main([*args, "--depth-scale", "4000"]) == 2
+    assert "small.png: is 64x48, the reference 128x96" in capsys.readouterr().err
+
+
+def test_predict_frames_folder(run_dir, tmp_path, capsys):
+    d = write_frame_folder(tmp_path / "frames", 3)
+    out = tmp_path / "pred"
+    args = ["predict", "--workdir", str(run_dir), "--frames", str(d), "--gap", "1", "--intrinsics",
+            str(d / "intrinsics.json"), "--out", str(out), "--no-progress"]  # fmt: skip
+    assert main(args) == 0, capsys.readouterr().err
+    assert "completed 3 of 3 frames" in capsys.readouterr().out
+    assert sorted(p.name for p in out.iterdir()) == ["000000", "000001", "000002"]
+    step = relative_pose()
+    for k, partner, T_true in (("000000", 1, step), ("000001", 2, step), ("000002", 1, np.linalg.inv(step))):
+        info = json.loads((out / k / "prediction.json").read_text())
+        assert (info["views"], info["pose_source"]) == ("multi", "estimated"), k
+        assert info["inputs"]["sources"] == [str(d / f"{partner:06d}-color.png")]
+        assert info["pose_estimates"][0]["inliers"] >= 30
+        np.testing.assert_allclose(info["T_src_ref"][0], T_true, atol=0.01)
+        assert _png(out / k / "depth.png").shape == (96, 128)
