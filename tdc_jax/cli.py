@@ -319,6 +319,10 @@ def _predict(args: argparse.Namespace) -> int:
     common = {"intrinsics": args.intrinsics, "depth_scale": args.depth_scale,
               "source_depth_scale": args.source_depth_scale, "source_intrinsics": args.source_intrinsics}
     try:
+        for flag, value, least in (("--ply-stride", args.ply_stride, 1),
+                                   ("--min-inliers", args.min_inliers, 6)):
+            if value < least:
+                raise ValueError(f"{flag} must be >= {least}, got {value}")
         if args.frames is not None:
             if args.rgb or args.depth or args.mask or args.source or args.source_depth or args.pose:
                 raise ValueError("--frames replaces --rgb, --depth, --mask, --source, --source-depth, --pose")

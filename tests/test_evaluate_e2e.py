@@ -155,6 +155,14 @@ def test_predict_cli_with_given_mask_and_pose(run_dir, tmp_path, capsys):
     assert info["depth_units_per_metre"] == 1000.0 and info["image_size"] == [128, 96]
     assert info["pose_estimates"] == [None] and not (out / "mask_pred.png").exists()
 
+    # A pose in millimetres runs, with a warning that says so.
+    T_mm = np.load(d / "T.npy")
+    T_mm[:3, 3] *= 1000.0
+    np.save(d / "T_mm.npy", T_mm)
+    args = [a if a != str(d / "T.npy") else str(d / "T_mm.npy") for a in predict_cli_args(run_dir, d, out)]
+    assert main([*args, "--overwrite"]) == 0
+    assert f"warning: {d / 'T_mm.npy'}: the pose translates the camera by" in capsys.readouterr().err
+
     # The library on the same arrays gives the same depth.
     model, _, _ = load_run(run_dir)
     kw = pred.read_inputs(d / "rgb.png", d / "depth.png", d / "K.json", mask=d / "mask.png",

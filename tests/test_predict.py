@@ -253,3 +253,5 @@ def test_cli_refuses_before_any_model_work(tmp_path, scene_dir, capsys):
     assert "give --rgb and --depth (or --frames DIR)" in capsys.readouterr().err
     assert main([*args, "--frames", str(d)]) == 2
     assert "--frames replaces" in capsys.readouterr().err
+    assert main([*args, "--ply-stride", "0"]) == 2
+    assert "--ply-stride must be >= 1, got 0" in capsys.readouterr().err
