@@ -296,6 +296,8 @@ def complete(
         source_K=source_K, T_src_ref=T_src_ref, depth_scale=depth_scale,
         source_depth_scale=source_depth_scale, names=names,
     )  # fmt: skip
+    if ply_stride < 1:
+        raise ValueError(f"ply_stride must be >= 1, got {ply_stride}")
     if x.mask is None and not getattr(cfg, "mask_head", False):
         raise ValueError(
             "this run's network has no mask head (model.mask_head=False): give the transparent "
@@ -329,10 +331,7 @@ def complete(
         Ts = [e.T_src_ref for e in estimates]
         for i, T in enumerate(Ts):
             notes += camera.check_pose_plausible(T, f"estimated pose of {x.name(f'source[{i}]')}")
-    srcs, Ks = x.srcs, x.Ks
-    depth_scale = x.depth_scale
-
-    views = list(zip(srcs, Ks, Ts, strict=True)) if v else [(rgb, K, np.eye(4))]
+    views = list(zip(x.srcs, x.Ks, Ts, strict=True)) if v else [(rgb, K, np.eye(4))]
     sample = model_sample(rgb, raw, mask, K, views, cfg.image_size, d_range)
     out = run_network(model, sample)
     delivered_key = "depth" if v else "depth_single"
@@ -359,8 +358,8 @@ def complete(
         "pose_estimates": [e.summary() if e is not None else None for e in estimates],
         "image_size": [hw[1], hw[0]],
         "K": K.tolist(),
-        "K_src": [k.tolist() for k in Ks],
-        "depth_units_per_metre": float(depth_scale),
+        "K_src": [k.tolist() for k in x.Ks],
+        "depth_units_per_metre": x.depth_scale,
         "keep_raw": bool(keep_raw),
         "model_image_size": list(cfg.image_size),
         "depth_range": list(d_range),

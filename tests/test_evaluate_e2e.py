@@ -225,6 +225,17 @@ def test_predict_library_single_view_and_no_keep_raw(run_dir, tmp_path):
     meta = json.loads((tmp_path / "bare" / "prediction.json").read_text())
     assert (meta["views"], meta["mask_source"]) == ("single", "predicted")
 
+    # The paper's network has no mask head: without a mask it is refused before it runs.
+    import dataclasses
+
+    from flax import nnx
+
+    from tdc_jax.model import TDCNet
+
+    paper = TDCNet(dataclasses.replace(model.config, mask_head=False), rngs=nnx.Rngs(0))
+    with pytest.raises(ValueError, match="no mask head.*--mask"):
+        pred.complete(paper, s["rgb_ref"], s["depth_ref_raw"], s["K"])
+
 
 def test_predict_refuses_depth_in_other_units_before_loading(run_dir, tmp_path, capsys):
     d = _write_user_frame(tmp_path / "frame", depth_scale=4000.0)
