@@ -29,6 +29,7 @@ from tqdm.auto import tqdm
 from tdc_jax import files, inference
 from tdc_jax import visualize as vis
 from tdc_jax.baselines import nearest_fill
+from tdc_jax.composite import composite_depth
 from tdc_jax.data.io import masked_gt_out_of_range
 from tdc_jax.data.schema import SCORING_KEYS
 from tdc_jax.metrics import METRIC_KEYS, MetricAccumulator, per_image_metrics
@@ -64,11 +65,6 @@ def _pad_to(arrays: dict[str, np.ndarray], size: int) -> dict[str, np.ndarray]:
     return {k: v[idx] for k, v in arrays.items()}
 
 
-def keep_raw_outside_mask(depth: np.ndarray, depth_raw: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """The delivered depth: the raw depth where it is valid outside the mask, the network's elsewhere."""
-    return np.where(~np.asarray(mask, bool) & (depth_raw > 0), depth_raw, depth).astype(np.float32)
-
-
 class _Images:
     """PNG panels of the first `limit` images, and a contact sheet (one row per image) at the end."""
 
@@ -83,7 +79,8 @@ class _Images:
 
     def add(self, sample: Mapping[str, np.ndarray], maps: Mapping[str, np.ndarray], sample_id: str) -> None:
         maps = dict(maps)
-        maps["depth"] = keep_raw_outside_mask(maps["depth"], sample["depth_raw"], sample["mask"])
+        mask = np.asarray(sample["mask"], bool)
+        maps["depth"] = composite_depth(maps["depth"], mask, sample["depth_raw"], mask)  # as predict delivers
         panels = vis.sample_panels(sample, maps, *self.depth_range)
         stem = f"{len(self.rows):03d}_{vis.safe_name(sample_id)}"
         for kind, img in panels.items():
@@ -353,6 +350,5 @@ __all__ = [
     "evaluate_run",
     "format_metrics_table",
     "format_result",
-    "keep_raw_outside_mask",
     "mean_over",
 ]
