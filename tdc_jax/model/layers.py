@@ -282,7 +282,3 @@ def avg_pool_factor(x: jax.Array, factor: int, axes: Sequence[int] = (1, 2)) -> 
 def maybe_remat(fn: Callable[..., Any], enabled: bool) -> Callable[..., Any]:
     """`nnx.remat(fn)` when enabled (recompute activations in the backward pass), else `fn`."""
     return nnx.remat(fn) if enabled else fn
-
-
-def compute_dtype(name: str) -> Any:
-    return {"float32": jnp.float32, "bfloat16": jnp.bfloat16}[name]

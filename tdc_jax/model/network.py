@@ -19,6 +19,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from tdc_jax import geometry
+from tdc_jax.data.schema import MODEL_INPUT_KEYS
 from tdc_jax.model.config import ModelConfig
 from tdc_jax.model.cost_volume import CostRegularizer, build_cost_volume
 from tdc_jax.model.features import SPPFeatures
@@ -28,7 +29,7 @@ from tdc_jax.model.mask_head import MaskHead
 from tdc_jax.model.single_view import SingleViewUNet
 
 FEATURE_SCALE = 4  # the SPP features (and the cost volume) are at 1/4 of the input resolution
-INPUT_KEYS = ("rgb_ref", "rgb_src", "depth_raw", "K_ref", "K_src", "T_src_ref")  # + "mask" (see __call__)
+INPUT_KEYS = MODEL_INPUT_KEYS  # + "mask" unless predicted (see __call__)
 
 
 class TDCNet(nnx.Module):
