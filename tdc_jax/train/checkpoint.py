@@ -1,39 +1,186 @@
 """The one Orbax module: checkpoints of the train state, the grain iterator and the config.
 
-A checkpoint `<workdir>/checkpoints/<step>/` holds three items: `state` (the TrainState arrays),
-`data` (the grain iterator position, so a resumed run sees exactly the next batch) and `config`
-(TrainConfig as JSON, which makes a run directory self-describing for `tdc_jax.inference.load_run`).
+A checkpoint `<workdir>/checkpoints/<step>/` holds four items: `state` (the TrainState arrays),
+`data` (the grain iterator position, so a resumed run sees exactly the next batch), `config`
+(TrainConfig as JSON, which makes a run directory self-describing for `tdc_jax.inference.load_run`) and
+`integrity` (JSON: the SHA-256 of the state, see `state_sha256`).
 Orbax writes each checkpoint into a temporary directory and renames it when complete, so a process killed
 mid-save leaves the previous checkpoints intact (the leftover temporary directory is ignored and cleaned
 up on the next start). Saves are asynchronous: `wait()` before the process exits.
+
+Corruption: a restore verifies the restored state against the recorded SHA-256, and any unreadable file
+(truncated, emptied, garbled) or checksum mismatch is a `CorruptCheckpointError` naming the checkpoint and
+what failed, never a traceback of Orbax internals. Checkpoints written before checksums existed restore
+unverified (said once). `restore_latest` falls back from a corrupt checkpoint to the newest good older one;
+a writer then moves each corrupt newer one aside to `checkpoints/corrupt-<step>-<YYYYmmddTHHMMSS>/`, a name
+Orbax does not take for a step: it stays out of `all_steps()`, is never rotated or cleaned up by Orbax
+(kept for inspection; delete it by hand), and the next start does not try it again. Since only a
+verified restore is followed by new saves, rotation never drops the last good checkpoint for one made
+from a corrupted state. The iterator is moved only after the state verified, from the same checkpoint.
 """
 
 from __future__ import annotations
 
+import contextlib
+import hashlib
+import json
+import logging
+import os
+import re
+import sys
+import time
+import traceback
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import grain
+import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 from tdc_jax.train.config import TrainConfig
 from tdc_jax.train.state import TrainState
 
 CHECKPOINT_DIR = "checkpoints"
+INTEGRITY_ITEM = "integrity"
+CORRUPT_PREFIX = "corrupt-"
+# The loggers that Orbax (through absl) and the asyncio loops it runs report a failed read on.
+_NOISY_LOGGERS = ("absl", "asyncio")
+_ORBAX_DIR = Path(ocp.__file__).parent
+
+
+class CorruptCheckpointError(RuntimeError):
+    """Checkpoint `where` (a step directory, a file in one, or the checkpoint directory) cannot be used:
+    `problem` says what failed (an unreadable file, a checksum mismatch)."""
+
+    def __init__(self, where: str | Path, problem: str):
+        self.where = str(where)
+        self.problem = problem
+        super().__init__(f"corrupt checkpoint {where}: {problem}")
+
+    def __reduce__(self):  # the default would call __init__ with the message alone
+        return type(self), (self.where, self.problem)
+
+
+def print_to_stderr(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def state_sha256(state: Any) -> str:
+    """SHA-256 over every leaf of `state` (dtype, shape and bytes, in `jax.tree.leaves` order), computed
+    on this process's host copy; with several processes each hashes its local copy of the replicated
+    state. ValueError for a leaf that is sharded over processes (no process holds all of it)."""
+    digest = hashlib.sha256()
+    for leaf in jax.tree.leaves(state):
+        host = np.ascontiguousarray(_host_copy(leaf))
+        digest.update(f"{host.dtype.name}{host.shape};".encode())
+        digest.update(host.reshape(-1).view(np.uint8))
+    return digest.hexdigest()
+
+
+def _host_copy(leaf: Any) -> np.ndarray:
+    if isinstance(leaf, jax.Array):
+        if jax.dtypes.issubdtype(leaf.dtype, jax.dtypes.prng_key):
+            leaf = jax.random.key_data(leaf)
+        if not leaf.is_fully_addressable:
+            if not leaf.sharding.is_fully_replicated:
+                raise ValueError(
+                    f"cannot checksum a {leaf.shape} array sharded over processes: the train state "
+                    "must be replicated"
+                )
+            leaf = leaf.addressable_data(0)
+    return np.asarray(leaf)
+
+
+@contextlib.contextmanager
+def _quiet_orbax() -> Iterator[None]:
+    """Silence what Orbax logs while a read fails: the CorruptCheckpointError raised says it once."""
+    loggers = [logging.getLogger(name) for name in _NOISY_LOGGERS]
+    levels = [logger.level for logger in loggers]
+    for logger in loggers:
+        logger.setLevel(logging.CRITICAL + 1)
+    try:
+        yield
+    finally:
+        for logger, level in zip(loggers, levels, strict=True):
+            logger.setLevel(level)
+
+
+def _install_orphaned_read_filter() -> None:
+    """Keep quiet about the reads that Orbax leaves behind when one array of a restore fails.
+
+    Orbax gathers the reads of all arrays on an event loop that it closes as soon as one fails; the
+    other reads then complete into the closed loop (tensorstore reports each "Event loop is closed" as
+    an unraisable exception) and their coroutines are destroyed unfinished (unraisable too). Both arrive
+    at any time after the failure, so the filter stays for the process's life; it drops only these two
+    signatures and hands every other unraisable exception to the hook it replaced."""
+    if getattr(sys.unraisablehook, "_tdc_orphaned_read_filter", False):
+        return
+    previous = sys.unraisablehook
+
+    def unraisablehook(unraisable):
+        code = getattr(unraisable.object, "cr_code", None)
+        orphaned_coroutine = code is not None and _ORBAX_DIR in Path(code.co_filename).parents
+        frames = [frame.f_code for frame, _ in traceback.walk_tb(unraisable.exc_traceback)]
+        late_callback = (
+            isinstance(unraisable.exc_value, RuntimeError)
+            and str(unraisable.exc_value) == "Event loop is closed"
+            and bool(frames)
+            and frames[0].co_name == "call_soon_threadsafe"
+            and all(Path(code.co_filename).parent.name == "asyncio" for code in frames)
+        )
+        if not (orphaned_coroutine or late_callback):
+            previous(unraisable)
+
+    unraisablehook._tdc_orphaned_read_filter = True
+    sys.unraisablehook = unraisablehook
+
+
+def _root_cause(error: BaseException) -> BaseException:
+    while error.__cause__ is not None or (error.__context__ is not None and not error.__suppress_context__):
+        error = error.__cause__ or error.__context__
+    return error
+
+
+def _file_in(error: BaseException, step_dir: Path) -> Path | None:
+    """The file under `step_dir` that `error` is about, or None: the one its root cause quotes
+    (tensorstore does), or for a JSON error (json names no file) the one the innermost frame that held a
+    file path was parsing."""
+    cause = _root_cause(error)
+    candidates: list[Any] = re.findall(r'"([^"]+)"', str(cause))
+    if isinstance(cause, (json.JSONDecodeError, UnicodeDecodeError)):
+        for frame, _ in reversed(list(traceback.walk_tb(cause.__traceback__))):
+            candidates += [v for v in frame.f_locals.values() if isinstance(v, (str, os.PathLike))]
+    for candidate in candidates:
+        path = Path(os.fspath(candidate))
+        if path.is_relative_to(step_dir) and path.is_file():
+            return path
+    return None
+
+
+def _summary(error: BaseException, limit: int = 300) -> str:
+    """`error`'s root cause in one line (tensorstore appends a multi-line spec dump: cut it)."""
+    cause = _root_cause(error)
+    text = " ".join(str(cause).split()) or "(no message)"
+    text = text.split(" See full TensorStore details", 1)[0]
+    return f"{type(cause).__name__}: {text[:limit]}{'...' if len(text) > limit else ''}"
 
 
 class Checkpointer:
     """A CheckpointManager over `directory` keeping the `keep` most recent steps.
 
     create=False makes a reader (inference, evaluation) of a directory that a training run may be writing
-    at the same time: nothing is created, deleted or cleaned up there (so a writer's in-progress
-    temporary checkpoint stays untouched), and a missing directory is a FileNotFoundError.
+    at the same time: nothing is created, deleted, moved aside or cleaned up there (so a writer's
+    in-progress temporary checkpoint stays untouched), and a missing directory is a FileNotFoundError.
     """
 
     def __init__(self, directory: str | Path, *, keep: int = 3, async_save: bool = True, create: bool = True):
         self.directory = Path(directory).absolute()
         if not create and not self.directory.is_dir():
             raise FileNotFoundError(f"checkpoint directory {self.directory} does not exist")
+        self._writer = create
+        self._said_unverified = False
         # Readers: no directory creation, no clean-up of temporary checkpoints (Orbax's read_only mode
         # would do the same but logs warnings on every open).
         options = ocp.CheckpointManagerOptions(
@@ -59,31 +206,69 @@ class Checkpointer:
     def all_steps(self) -> list[int]:
         return list(self._manager.all_steps())
 
+    def step_dir(self, step: int) -> Path:
+        return self.directory / str(step)
+
     def save(self, step: int, state: TrainState, iterator: Any, config: TrainConfig) -> None:
-        """Start saving `state`, the iterator position and `config` as checkpoint `step` (asynchronous)."""
+        """Start saving `state`, its SHA-256, the iterator position and `config` as checkpoint `step`
+        (asynchronous; the checksum is computed before this returns)."""
         self._manager.save(
             step,
             args=ocp.args.Composite(
                 state=ocp.args.StandardSave(state),
                 data=grain.checkpoint.CheckpointSave(iterator),
                 config=ocp.args.JsonSave(config.to_dict()),
+                **{INTEGRITY_ITEM: ocp.args.JsonSave({"state_sha256": state_sha256(state)})},
             ),
             force=True,
         )
 
     def restore(self, step: int, abstract_state: TrainState, iterator: Any | None = None) -> TrainState:
-        """Restore checkpoint `step` into the shapes/shardings of `abstract_state`; when `iterator` is
-        given, also move it to the saved position (in place)."""
-        items: dict[str, Any] = {"state": ocp.args.StandardRestore(abstract_state)}
-        if iterator is not None:
-            items["data"] = grain.checkpoint.CheckpointRestore(iterator)
-        return self._manager.restore(step, args=ocp.args.Composite(**items)).state
+        """Restore checkpoint `step` into the shapes/shardings of `abstract_state` and verify it against
+        its checksum; when `iterator` is given, then move it to the saved position (in place).
+        CorruptCheckpointError on any unreadable file or a checksum mismatch (`iterator` untouched when
+        the state failed)."""
+        return self._restore(step, abstract_state, iterator, print_to_stderr)
+
+    def restore_latest(
+        self,
+        abstract_state: TrainState,
+        iterator: Any | None = None,
+        warn: Callable[[str], None] = print_to_stderr,
+    ) -> tuple[int, TrainState] | None:
+        """(step, state) of the newest checkpoint that restores and verifies, trying older ones after a
+        corrupt one (each named in a `warn`ing); None when there is no checkpoint. A writer then moves the
+        corrupt newer ones aside (module docstring). CorruptCheckpointError when every one is corrupt
+        (then nothing is moved)."""
+        failures: dict[int, CorruptCheckpointError] = {}
+        for step in sorted(self.all_steps(), reverse=True):
+            try:
+                state = self._restore(step, abstract_state, iterator, warn)
+            except CorruptCheckpointError as error:
+                warn(f"{error}; trying an older checkpoint")
+                failures[step] = error
+                continue
+            if failures:
+                self._set_aside(list(failures), step, warn)
+            return step, state
+        if failures:
+            problems = "; ".join(f"step {step}: {error}" for step, error in failures.items())
+            raise CorruptCheckpointError(
+                self.directory,
+                f"every checkpoint is corrupt ({problems}); start afresh with another "
+                "--workdir or --overwrite",
+            )
+        return None
 
     def read_config(self, step: int | None = None) -> TrainConfig:
-        """The TrainConfig stored with checkpoint `step` (default: the latest)."""
+        """The TrainConfig stored with checkpoint `step` (default: the latest); CorruptCheckpointError
+        naming the file when it is unreadable."""
         step = self.resolve_step(step)
-        restored = self._manager.restore(step, args=ocp.args.Composite(config=ocp.args.JsonRestore()))
-        return TrainConfig.from_dict(restored.config)
+        saved = self._read(step, config=ocp.args.JsonRestore()).config
+        if not isinstance(saved, dict):
+            where = self.step_dir(step) / "config"
+            raise CorruptCheckpointError(where, f"the config item holds a {type(saved).__name__}, not a dict")
+        return TrainConfig.from_dict(saved)
 
     def resolve_step(self, step: int | None) -> int:
         """`step` if a checkpoint has it, the latest step for None; FileNotFoundError otherwise."""
@@ -109,6 +294,58 @@ class Checkpointer:
 
     def close(self) -> None:
         self._manager.close()
+
+    def _restore(
+        self, step: int, abstract_state: TrainState, iterator: Any | None, warn: Callable[[str], None]
+    ) -> TrainState:
+        verified = (self.step_dir(step) / INTEGRITY_ITEM).is_dir()
+        items: dict[str, Any] = {"state": ocp.args.StandardRestore(abstract_state)}
+        if verified:
+            items[INTEGRITY_ITEM] = ocp.args.JsonRestore()
+        restored = self._read(step, **items)
+        if verified:
+            expected = restored[INTEGRITY_ITEM].get("state_sha256")
+            actual = state_sha256(restored.state)
+            if actual != expected:
+                raise CorruptCheckpointError(
+                    self.step_dir(step),
+                    f"the restored state's SHA-256 {actual[:16]}... differs from the {str(expected)[:16]}... "
+                    "recorded when it was saved (changed bytes on disk)",
+                )
+        elif not self._said_unverified:
+            warn(f"checkpoint {self.step_dir(step)} predates state checksums: restored without verification")
+            self._said_unverified = True
+        if iterator is not None:  # only now: a failed state restore must leave the iterator untouched
+            self._read(step, data=grain.checkpoint.CheckpointRestore(iterator))
+        return restored.state
+
+    def _read(self, step: int, **items: Any) -> Any:
+        """Orbax's restore of `items` of checkpoint `step`, any failure a CorruptCheckpointError naming
+        the file when the error lets us find it, else the step directory."""
+        step_dir = self.step_dir(step)
+        _install_orphaned_read_filter()
+        with _quiet_orbax():
+            try:
+                return self._manager.restore(step, args=ocp.args.Composite(**items))
+            except Exception as error:  # noqa: BLE001 -- Orbax, tensorstore and json raise many kinds
+                where = _file_in(error, step_dir) or step_dir
+                raise CorruptCheckpointError(
+                    where, f"cannot read item(s) {', '.join(items)}: {_summary(error)}"
+                ) from None
+
+    def _set_aside(self, corrupt_steps: list[int], good_step: int, warn: Callable[[str], None]) -> None:
+        """Move corrupt checkpoints out of Orbax's step naming (a writer's primary process; a reader
+        leaves them), so that the next start does not try them again."""
+        if self._writer and jax.process_index() == 0:
+            stamp = time.strftime("%Y%m%dT%H%M%S")
+            for step in corrupt_steps:
+                target = self.directory / f"{CORRUPT_PREFIX}{step}-{stamp}"
+                self.step_dir(step).rename(target)
+                warn(f"moved corrupt checkpoint {step} aside to {target}; resuming from step {good_step}")
+        if self._writer:
+            if jax.process_count() > 1:
+                ocp.multihost.sync_global_processes("tdc_jax_set_aside_corrupt_checkpoints")
+            self._manager.reload()
 
 
 def check_same_model(saved: TrainConfig, current: TrainConfig, where: str | Path) -> None:

@@ -1,0 +1,227 @@
+"""Checkpoints: bitwise round trip, and corrupt ones (flipped bytes, truncated or emptied files) detected,
+named and skipped for the newest good one, which is then never rotated out for the corrupt one."""
+
+import pickle
+import shutil
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import grain
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tdc_jax.train.checkpoint import Checkpointer, CorruptCheckpointError
+from tdc_jax.train.config import TrainConfig
+from tdc_jax.train.state import TrainState
+
+
+def tiny_state(step: int) -> TrainState:
+    """A TrainState-shaped pytree of a few small arrays; random values, so that compression cannot
+    turn flipped bytes into a decoding error."""
+    k = jax.random.split(jax.random.key(step), 3)
+    return TrainState(
+        step=jnp.asarray(step, jnp.int32),
+        params={
+            "w": jax.random.normal(k[0], (32, 64)),
+            "b": jax.random.normal(k[1], (64,)).astype(jnp.bfloat16),
+        },
+        rest={"mean": jax.random.uniform(k[2], (64,))},
+        opt_state=(jnp.full((32, 64), 0.5), jnp.zeros((64,), jnp.bfloat16)),
+    )
+
+
+ABSTRACT = jax.eval_shape(lambda: tiny_state(0))
+
+
+def iterator_at(position: int):
+    iterator = iter(grain.MapDataset.range(100).to_iter_dataset())
+    for _ in range(position):
+        next(iterator)
+    return iterator
+
+
+def save_steps(directory: Path, steps, keep: int = 3) -> None:
+    ckpt = Checkpointer(directory, keep=keep, async_save=False)
+    for step in steps:
+        ckpt.save(step, tiny_state(step), iterator_at(step), TrainConfig())
+    ckpt.wait()
+    ckpt.close()
+
+
+def assert_bitwise_equal(a, b) -> None:
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        assert x.dtype == y.dtype and x.shape == y.shape
+        assert np.asarray(x).tobytes() == np.asarray(y).tobytes()
+
+
+def largest_array_file(directory: Path, step: int) -> Path:
+    files = [p for p in (directory / str(step) / "state").rglob("*") if p.is_file()]
+    return max(files, key=lambda p: p.stat().st_size)
+
+
+def flip_bytes(path: Path) -> None:
+    data = bytearray(path.read_bytes())
+    middle = len(data) // 2
+    data[middle : middle + 8] = bytes(b ^ 0xFF for b in data[middle : middle + 8])
+    path.write_bytes(bytes(data))
+
+
+@pytest.fixture
+def ckpt_dir(tmp_path) -> Path:
+    directory = tmp_path / "checkpoints"
+    save_steps(directory, [4, 8])
+    return directory
+
+
+def test_good_checkpoint_round_trips_bitwise_with_its_iterator(ckpt_dir):
+    ckpt = Checkpointer(ckpt_dir, create=False)
+    iterator = iterator_at(0)
+    assert_bitwise_equal(ckpt.restore(8, ABSTRACT, iterator), tiny_state(8))
+    assert next(iterator) == 8
+    warnings = []
+    step, state = ckpt.restore_latest(ABSTRACT, warn=warnings.append)
+    assert step == 8 and warnings == []
+    assert_bitwise_equal(state, tiny_state(8))
+    assert ckpt.read_config(8) == TrainConfig()
+
+
+def test_flipped_bytes_fail_the_checksum_and_fall_back_to_the_previous_checkpoint(ckpt_dir):
+    flip_bytes(largest_array_file(ckpt_dir, 8))
+    ckpt = Checkpointer(ckpt_dir)
+    iterator = iterator_at(0)
+    with pytest.raises(CorruptCheckpointError, match="SHA-256") as raised:
+        ckpt.restore(8, ABSTRACT, iterator)
+    assert str(ckpt_dir / "8") in str(raised.value)
+    assert next(iterator) == 0  # a state that failed its check moves no iterator
+
+    warnings = []
+    iterator = iterator_at(0)
+    step, state = ckpt.restore_latest(ABSTRACT, iterator, warn=warnings.append)
+    assert step == 4
+    assert_bitwise_equal(state, tiny_state(4))
+    assert next(iterator) == 4  # the iterator of the same checkpoint as the state
+    assert any(str(ckpt_dir / "8") in w and "SHA-256" in w for w in warnings), warnings
+    ckpt.close()
+
+
+def test_truncated_file_falls_back_with_a_short_stderr(ckpt_dir):
+    truncated = largest_array_file(ckpt_dir, 8)
+    with truncated.open("r+b") as f:
+        f.truncate(truncated.stat().st_size // 2)
+    # A fresh process, so that whatever Orbax or asyncio print at exit is counted too.
+    script = textwrap.dedent(f"""
+        import jax
+        from tests.test_checkpoint import tiny_state
+        from tdc_jax.train.checkpoint import Checkpointer
+        ckpt = Checkpointer({str(ckpt_dir)!r})
+        step, _ = ckpt.restore_latest(jax.eval_shape(lambda: tiny_state(0)))
+        ckpt.close()
+        print("resumed", step)
+    """)
+    root = Path(__file__).parent.parent
+    done = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, cwd=root, timeout=120
+    )
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "resumed 4"
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) < 20, done.stderr
+    assert "Traceback" not in done.stderr and "Event loop is closed" not in done.stderr
+    assert any(f"corrupt checkpoint {ckpt_dir / '8'}" in line for line in lines), done.stderr
+
+
+def test_emptied_metadata_names_the_file(ckpt_dir, capfd):
+    metadata = ckpt_dir / "8" / "state" / "_METADATA"
+    metadata.write_text("")
+    ckpt = Checkpointer(ckpt_dir, create=False)
+    with pytest.raises(CorruptCheckpointError) as raised:
+        ckpt.restore(8, ABSTRACT)
+    assert raised.value.where == str(metadata)
+    assert "Expecting value" in str(raised.value)  # json's reason, now with the file it is about
+    warnings = []
+    assert ckpt.restore_latest(ABSTRACT, warn=warnings.append)[0] == 4
+    assert len(warnings) == 1 and str(metadata) in warnings[0]
+    assert "Traceback" not in capfd.readouterr().err
+
+
+def test_garbled_config_names_the_file(ckpt_dir):
+    config_file = ckpt_dir / "8" / "config" / "metadata"
+    config_file.write_text('{"name": "dem')
+    with pytest.raises(CorruptCheckpointError) as raised:
+        Checkpointer(ckpt_dir, create=False).read_config(8)
+    assert raised.value.where == str(config_file)
+    config_file.write_text("[1, 2]")
+    with pytest.raises(CorruptCheckpointError, match="not a dict"):
+        Checkpointer(ckpt_dir, create=False).read_config(8)
+
+
+def test_corrupt_checkpoint_is_moved_aside_and_the_run_continues_from_the_good_one(tmp_path):
+    directory = tmp_path / "checkpoints"
+    save_steps(directory, [4, 8], keep=2)
+    flip_bytes(largest_array_file(directory, 8))
+    ckpt = Checkpointer(directory, keep=2, async_save=False)
+    iterator = iterator_at(0)
+    step, state = ckpt.restore_latest(ABSTRACT, iterator, warn=lambda _: None)
+    assert step == 4
+    (aside,) = directory.glob("corrupt-8-*")
+    assert ckpt.all_steps() == [4]
+    # The run goes on from step 4 and saves twice: the new checkpoints rotate out 4, never for the
+    # corrupt 8, whose number the run reuses.
+    for new_step in (8, 12):
+        ckpt.save(new_step, state.replace(step=jnp.asarray(new_step, jnp.int32)), iterator, TrainConfig())
+    ckpt.wait()
+    assert ckpt.all_steps() == [8, 12]
+    ckpt.close()
+
+    restarted = Checkpointer(directory, keep=2)  # a new start: Orbax's clean-up leaves the corrupt copy
+    warnings = []
+    step, state = restarted.restore_latest(ABSTRACT, warn=warnings.append)
+    assert (step, warnings) == (12, [])
+    assert_bitwise_equal(state.params, tiny_state(4).params)
+    assert restarted.all_steps() == [8, 12] and aside.is_dir()
+    restarted.close()
+
+
+def test_a_reader_falls_back_but_moves_nothing(ckpt_dir):
+    flip_bytes(largest_array_file(ckpt_dir, 8))
+    ckpt = Checkpointer(ckpt_dir, create=False)
+    assert ckpt.restore_latest(ABSTRACT, warn=lambda _: None)[0] == 4
+    assert ckpt.all_steps() == [4, 8] and not list(ckpt_dir.glob("corrupt-*"))
+
+
+def test_all_corrupt_raises_naming_the_directory_and_each_step(ckpt_dir):
+    for step in (4, 8):
+        flip_bytes(largest_array_file(ckpt_dir, step))
+    ckpt = Checkpointer(ckpt_dir)
+    with pytest.raises(CorruptCheckpointError, match="every checkpoint is corrupt") as raised:
+        ckpt.restore_latest(ABSTRACT, warn=lambda _: None)
+    assert (
+        raised.value.where == str(ckpt_dir)
+        and "8: " in raised.value.problem
+        and "4: " in raised.value.problem
+    )
+    assert ckpt.all_steps() == [4, 8]  # nothing moved when there is nothing to resume from
+
+
+def test_no_checkpoint_gives_none(tmp_path):
+    assert Checkpointer(tmp_path / "checkpoints").restore_latest(ABSTRACT) is None
+
+
+def test_checkpoint_without_checksum_restores_unverified_said_once(ckpt_dir, capsys):
+    for step in (4, 8):
+        shutil.rmtree(ckpt_dir / str(step) / "integrity")
+    ckpt = Checkpointer(ckpt_dir, create=False)
+    assert_bitwise_equal(ckpt.restore(8, ABSTRACT), tiny_state(8))
+    assert_bitwise_equal(ckpt.restore(4, ABSTRACT), tiny_state(4))
+    err = capsys.readouterr().err
+    assert err.count("without verification") == 1 and str(ckpt_dir / "8") in err
+
+
+def test_error_pickles_with_its_fields():
+    error = pickle.loads(pickle.dumps(CorruptCheckpointError("/run/checkpoints/8", "bad checksum")))
+    assert (error.where, error.problem) == ("/run/checkpoints/8", "bad checksum")
+    assert str(error) == "corrupt checkpoint /run/checkpoints/8: bad checksum"
