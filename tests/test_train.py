@@ -1,8 +1,9 @@
-"""Training end to end on experiments/smoke.py: resume exactness, kills, NaN stop, data parallelism.
+"""Training end to end on the smoke config: resume exactness, kills, NaN stop, data parallelism.
 
 One uninterrupted reference run (in this process) is what the interrupted runs are compared with. Runs
-that must be killed, or need other device counts / several processes, are subprocesses: they share the
-compiled programs through the persistent compilation cache that tests/conftest.py exports.
+that must be killed, or need other device counts / several processes, are the programs in tests/workers/,
+run as subprocesses: they share the compiled programs through the persistent compilation cache that
+tests/conftest.py exports.
 """
 
 from __future__ import annotations
@@ -17,10 +18,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from workers.interrupt import InterruptAfter
 
 ROOT = Path(__file__).resolve().parents[1]
+WORKERS = Path(__file__).resolve().parent / "workers"
 # 12 steps, checkpoints at 4, 8, 12: a kill after the first checkpoint leaves steps to redo.
 SMOKE = ["steps=12", "checkpoint_every=4", "keep_checkpoints=3"]
+METRICS = {"rmse", "rel", "mae", "delta_1.05", "delta_1.10", "delta_1.25"}
 # Extra compiles (other device counts) need no optimized code: this roughly halves their compile time.
 FAST_COMPILE = "--xla_backend_optimization_level=0 --xla_llvm_disable_expensive_passes=true"
 
@@ -50,38 +54,41 @@ def reference(cache_dir, tmp_path_factory) -> tuple[Path, dict]:
 
 
 @pytest.fixture(scope="module", autouse=True)
-def background(request, cache_dir, tmp_path_factory):
-    """Start the runs that need other device counts (4 fake devices; 2 processes) at once, in parallel
-    with this process's reference run: XLA compiles on one core, so overlapping the compiles saves
-    minutes on a small machine. Their tests wait for them; nothing starts when neither is selected."""
+def _background_jobs(request, cache_dir, tmp_path_factory):
+    """Start the runs that need other device counts (4 fake devices; 2 processes) when the module starts,
+    in parallel with this process's reference run: XLA compiles on one core, so overlapping the compiles
+    saves minutes on a small machine. They start only when a selected test of this module asks for them
+    through the `background` fixture; those tests wait for them."""
+    from tdc_jax.data import sources
     from tdc_jax.train.config import load_config
-    from tdc_jax.train.inputs import synthetic_root
 
-    users = {
-        "test_data_parallel_step_equals_single_device",
-        "test_two_processes_stop_together_on_one_ctrl_c_and_resume_exactly",
-    }
-    if not users & {item.name for item in request.session.items}:
+    wanted = any(
+        getattr(item, "module", None) is request.module and "background" in item.fixturenames
+        for item in request.session.items
+    )
+    if not wanted:
         yield None
         return
-
-    synthetic_root(load_config("smoke"))  # render once, before anyone else reads the set
+    smoke = load_config("smoke")
+    sources.synthetic_root(smoke.data, smoke.model)  # render once, before anyone else reads the set
     tmp = tmp_path_factory.mktemp("background")
 
     def start(name: str, args: list[str], xla_flags: str) -> tuple[subprocess.Popen, Path]:
         log = tmp / f"{name}.log"
         with log.open("w") as f:
             env = {**os.environ, "XLA_FLAGS": xla_flags}
-            proc = subprocess.Popen([sys.executable, "-c", *args], cwd=ROOT, env=env, stdout=f, stderr=f)
+            proc = subprocess.Popen([sys.executable, *args], cwd=ROOT, env=env, stdout=f, stderr=f)
         return proc, log
 
     workdir = tmp / "two_processes"
     jobs = {
         "data_parallel": start(
-            "data_parallel", [_DATA_PARALLEL], f"--xla_force_host_platform_device_count=4 {FAST_COMPILE}"
+            "data_parallel",
+            [str(WORKERS / "data_parallel.py")],
+            f"--xla_force_host_platform_device_count=4 {FAST_COMPILE}",
         ),
         # The interrupted run, which the test resumes, and an uninterrupted one to compare with.
-        "processes": _two_processes(start, "process", workdir, interrupt_on_read=3),
+        "processes": _two_processes(start, "process", workdir, interrupt_after=3),
         "reference": _two_processes(start, "reference", tmp / "two_processes_reference", 0),
         "workdir": workdir,
         "start": start,
@@ -92,6 +99,12 @@ def background(request, cache_dir, tmp_path_factory):
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+@pytest.fixture(scope="module")
+def background(_background_jobs) -> dict:
+    """The background jobs (a test that asks for this fixture makes `_background_jobs` start them)."""
+    return _background_jobs
 
 
 def _losses(workdir: Path) -> dict[int, float]:
@@ -126,8 +139,9 @@ def test_run_directory_holds_logs_curve_images_and_metrics(reference):
         assert np.isfinite(r["loss"])
     val = [r for r in records if "val/depth/rmse" in r]
     assert val and val[-1]["step"] == 12
-    for out in ("depth", "depth_single", "depth_multi", "raw"):
-        assert set(summary["val"][out]) >= {"rmse", "rel", "mae", "delta_1.05", "delta_1.10", "delta_1.25"}
+    for out in ("depth", "depth_single", "depth_multi", "raw", "fill"):
+        assert set(summary["val"]["rows"][out]) >= METRICS
+        assert val[-1][f"val/{out}/rmse"] == pytest.approx(summary["val"]["rows"][out]["rmse"], nan_ok=True)
     assert (workdir / "loss_curve.png").stat().st_size > 1000
     assert (workdir / "images" / "step_12" / "contact_sheet.png").is_file()
     assert json.loads((workdir / "summary.json").read_text())["params_sha256"] == summary["params_sha256"]
@@ -178,30 +192,12 @@ def test_workdir_rules(reference, tmp_path, capsys):
     assert (foreign / "thesis.tex").read_text() == "keep me"
 
 
-# The child kills itself (SIGKILL) after its first checkpoint (4), at the moment Orbax has started writing
-# checkpoint 8 (its temporary directory exists) and before that write is complete.
-_KILL_MID_SAVE = """
-import os, signal, sys, threading, time
-from pathlib import Path
-ckpts = Path(sys.argv[1]) / "checkpoints"
-def watch():
-    while True:
-        names = os.listdir(ckpts) if ckpts.is_dir() else []
-        if "4" in names and any(n.startswith("8.") and "tmp" in n for n in names):
-            os.kill(os.getpid(), signal.SIGKILL)
-        time.sleep(0.0005)
-threading.Thread(target=watch, daemon=True).start()
-from tdc_jax.cli import main
-main(sys.argv[2:])
-"""
-
-
 @pytest.fixture(scope="module")
 def killed_run(reference, tmp_path_factory) -> Path:
     """A smoke run SIGKILLed mid-save of its second checkpoint (so after its first)."""
     workdir = tmp_path_factory.mktemp("killed") / "run"
     proc = subprocess.run(
-        [sys.executable, "-c", _KILL_MID_SAVE, str(workdir), *_cli(workdir)[3:]],
+        [sys.executable, str(WORKERS / "kill_mid_save.py"), str(workdir), *_cli(workdir)[3:]],
         cwd=ROOT,
         capture_output=True,
         text=True,
@@ -252,36 +248,22 @@ def test_resume_after_sigkill_repeats_the_same_losses(reference, killed_run, cap
     )
 
 
-class _InterruptAfter:
-    """A source that sends this process SIGINT (Ctrl-C) on its n-th read, returning the samples unchanged."""
-
-    def __init__(self, source, n: int):
-        self.source, self.n, self.reads = source, n, 0
-
-    def __len__(self) -> int:
-        return len(self.source)
-
-    def __getitem__(self, index: int) -> dict:
-        self.reads += 1
-        if self.reads == self.n:
-            os.kill(os.getpid(), signal.SIGINT)
-        return self.source[index]
-
-
 def test_ctrl_c_saves_a_checkpoint_and_resumes_exactly(reference, tmp_path):
-    from tdc_jax.train import inputs
+    from tdc_jax.data import sources
     from tdc_jax.train.checkpoint import Checkpointer
     from tdc_jax.train.config import load_config
     from tdc_jax.train.loop import train
 
     ref_dir, ref_summary = reference
     config = load_config("smoke", SMOKE)
-    train_source, val_source = inputs.make_sources(config)
-    # The 10th sample read is for step 3 (or a little earlier with prefetching): well before step 12.
+    train_source = sources.build(config.data, config.model, config.data.train_split)
+    val_source = sources.build(config.data, config.model, config.data.val_split)
+    # The 10th sample read by the pipeline is for step 3 (or a little earlier with prefetching): well
+    # before step 12.
     stopped = train(
         config,
         tmp_path,
-        train_source=_InterruptAfter(train_source, 10),
+        train_source=InterruptAfter(train_source, 10),
         val_source=val_source,
         progress=False,
     )
@@ -309,14 +291,15 @@ class _NaNInputs:
 
 
 def test_nan_loss_stops_the_run_naming_the_step(cache_dir, tmp_path):
-    from tdc_jax.train import inputs
+    from tdc_jax.data import sources
     from tdc_jax.train.checkpoint import Checkpointer
     from tdc_jax.train.config import load_config
     from tdc_jax.train.loop import NonFiniteLossError, train
 
     good = load_config("smoke", ["steps=2", "checkpoint_every=2"])
     train(good, tmp_path, progress=False)
-    train_source, val_source = inputs.make_sources(good)
+    train_source = sources.build(good.data, good.model, good.data.train_split)
+    val_source = sources.build(good.data, good.model, good.data.val_split)
     with pytest.raises(NonFiniteLossError, match=r"at step 3 \(.*loss=nan.*last good checkpoint is step 2"):
         train(
             good.replace(steps=4),
@@ -326,53 +309,6 @@ def test_nan_loss_stops_the_run_naming_the_step(cache_dir, tmp_path):
             progress=False,
         )
     assert Checkpointer(tmp_path / "checkpoints", create=False).all_steps() == [2]
-
-
-_DATA_PARALLEL = """
-import json
-import jax, numpy as np, optax
-from jax.sharding import Mesh
-from tdc_jax.model import example_batch
-from tdc_jax.train import distributed, state as S, step as St
-from tdc_jax.train.config import load_config
-assert jax.device_count() == 4, jax.devices()
-cfg = load_config("smoke")
-batch = example_batch(4, cfg.model.num_source_views, cfg.model.image_size)
-out = {}
-for name, devices in (("four", jax.devices()), ("one", jax.devices()[:1])):
-    mesh = Mesh(np.asarray(devices), ("data",))
-    tx, schedule = S.make_optimizer(cfg, cfg.steps)
-    repl = distributed.replicated(mesh)
-    state = S.create_train_state(cfg, tx, repl)
-    fn = St.jit_train_step(St.make_train_step(S.train_graphdef(cfg.model), tx, schedule, cfg.loss), repl,
-                           distributed.batch_sharding(mesh))
-    gbatch = distributed.to_global(batch, mesh)
-    assert len(gbatch["rgb_ref"].sharding.device_set) == len(devices)
-    state, metrics = fn(state, gbatch, jax.device_put(jax.random.key(0), repl))
-    out[name] = (jax.device_get(state), float(metrics["loss"]))
-four, one = out["four"][0], out["one"][0]
-def maxdiff(a, b):
-    pairs = zip(jax.tree.leaves(a), jax.tree.leaves(b))
-    return max(float(np.max(np.abs(np.float64(x) - np.float64(y)))) for x, y in pairs)
-def adam(state):
-    is_adam = lambda x: isinstance(x, optax.ScaleByAdamState)
-    return next(s for s in jax.tree.leaves(state.opt_state, is_leaf=is_adam) if is_adam(s))
-# Adam's first update is lr * g / (|g| + eps): where |g| is at rounding-noise level its sign is noise, so
-# parameters are compared where the gradient (10 x Adam's first moment) is clearly non-zero.
-grads = jax.tree.map(lambda m: 10 * np.asarray(m), adam(one).mu)
-param_diff = max(
-    float(np.max(np.where(np.abs(g) > 1e-5, np.abs(np.float64(a) - np.float64(b)), 0.0)))
-    for a, b, g in zip(jax.tree.leaves(four.params), jax.tree.leaves(one.params), jax.tree.leaves(grads))
-)
-print(json.dumps({
-    "loss": [out["four"][1], out["one"][1]],
-    "grad_diff": maxdiff(adam(four).mu, adam(one).mu) * 10,
-    "grad_scale": max(float(np.max(np.abs(g))) for g in jax.tree.leaves(grads)),
-    "batch_stats_diff": maxdiff(four.rest, one.rest),
-    "param_diff": param_diff,
-    "n": len(jax.tree.leaves(four.params)),
-}))
-"""
 
 
 def test_data_parallel_step_equals_single_device(background):
@@ -387,42 +323,20 @@ def test_data_parallel_step_equals_single_device(background):
     assert result["param_diff"] < 1e-6, result
 
 
-_PROCESS = """
-import json, os, signal, sys
-from tdc_jax.train import distributed
-distributed.initialize(sys.argv[1], 2, int(sys.argv[2]))
-import jax
-from tdc_jax.train import inputs
-from tdc_jax.train.config import load_config
-from tdc_jax.train.loop import train
-assert jax.process_count() == 2 and jax.device_count() == 2
-class InterruptAfter:  # Ctrl-C to this process alone, on its n-th sample read
-    def __init__(self, source, n):
-        self.source, self.n, self.reads = source, n, 0
-    def __len__(self):
-        return len(self.source)
-    def __getitem__(self, index):
-        self.reads += 1
-        if self.reads == self.n:
-            os.kill(os.getpid(), signal.SIGINT)
-        return self.source[index]
-config = load_config("smoke", ["steps=6", "checkpoint_every=6", "eval_batches=0", "batch_size=2"])
-train_source, val_source = inputs.make_sources(config)
-interrupt_on_read = int(sys.argv[4])
-if interrupt_on_read and jax.process_index() == 1:
-    train_source = InterruptAfter(train_source, interrupt_on_read)
-summary = train(config, sys.argv[3], train_source=train_source, val_source=val_source, progress=False)
-print("RESULT " + json.dumps({"process": jax.process_index(), **summary}))
-"""
-
-
-def _two_processes(start, name: str, workdir: Path, interrupt_on_read: int) -> list:
+def _two_processes(start, name: str, workdir: Path, interrupt_after: int) -> list:
     """Both processes of a 2-process smoke run (6 steps) on localhost; process 1 may get Ctrl-C alone."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    args = [f"127.0.0.1:{port}", str(workdir), str(interrupt_on_read)]
-    return [start(f"{name}{i}", [_PROCESS, args[0], str(i), *args[1:]], FAST_COMPILE) for i in range(2)]
+    worker = str(WORKERS / "two_processes.py")
+    return [
+        start(
+            f"{name}{i}",
+            [worker, f"127.0.0.1:{port}", str(i), str(workdir), str(interrupt_after)],
+            FAST_COMPILE,
+        )
+        for i in range(2)
+    ]
 
 
 def _results(processes) -> list[dict]:

@@ -1,0 +1,258 @@
+"""`tdc-jax train` under bad input and faults (issue 12): nothing is deleted, overwritten or compiled before
+the run is known to be able to start, and every refusal says why.
+
+Most cases are refused before anything is compiled, so they are fast. One short smoke run (2 steps, the
+same network and optimizer as tests/test_train.py, so its compiled programs come from the persistent
+cache when that file ran first) gives the run directory that the overwrite, lock and resume cases use.
+The data is the smoke synthetic set rendered into a temporary folder (`data.root`) and copies of it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from tdc_jax.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+WORKERS = Path(__file__).resolve().parent / "workers"
+STEPS = ["--steps", "2", "--checkpoint-every", "2"]
+
+
+@pytest.fixture(autouse=True)
+def _keep_signal_handlers():
+    """`tdc-jax train` installs its Ctrl-C handler first thing; give pytest its own back afterwards."""
+    saved = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    yield
+    for s, handler in saved.items():
+        signal.signal(s, handler)
+
+
+@pytest.fixture(scope="module")
+def smoke_set(tmp_path_factory) -> Path:
+    """The smoke config's synthetic set (TransCG layout), rendered into a temporary folder."""
+    from tdc_jax.data import sources
+    from tdc_jax.train.config import load_config
+
+    root = tmp_path_factory.mktemp("data") / "smoke"
+    config = load_config("smoke", [f"data.root={root}"])
+    return sources.synthetic_root(config.data, config.model)
+
+
+def _train_args(workdir: Path, data_root: Path | None, *extra: str) -> list[str]:
+    """`tdc-jax train` of the 2-step smoke run; `data_root`: the synthetic set, set on purpose as data.root
+    (None: the caller names the data)."""
+    data = ["--set", f"data.root={data_root}"] if data_root is not None else []
+    return ["train", "--config", "smoke", "--workdir", str(workdir), "--no-progress", *STEPS, *data, *extra]
+
+
+@pytest.fixture(scope="module")
+def finished_run(smoke_set, tmp_path_factory) -> Path:
+    """A finished 2-step smoke run that `tdc-jax evaluate` has written eval/ into."""
+    workdir = tmp_path_factory.mktemp("runs") / "finished"
+    assert main(_train_args(workdir, smoke_set)) == 0
+    assert main(["evaluate", "--workdir", str(workdir), "--no-progress", "--max-images", "1"]) == 0
+    assert (workdir / "eval").is_dir() and (workdir / "checkpoints" / "2").is_dir()
+    return workdir
+
+
+def _snapshot(directory: Path) -> dict[str, str]:
+    """Every file under `directory` by relative path -> SHA-1 of its bytes (the lock file by name only: it
+    names whichever process held it last)."""
+    from tdc_jax.train.rundir import LOCK_FILE
+
+    return {
+        str(p.relative_to(directory)): "" if p.name == LOCK_FILE else hashlib.sha1(p.read_bytes()).hexdigest()
+        for p in sorted(directory.rglob("*"))
+        if p.is_file()
+    }
+
+
+@pytest.mark.parametrize(
+    "case, error",
+    [
+        pytest.param(
+            "missing data root", "TransCG root directory not found: /nonexistent/TransCG", id="no-data"
+        ),
+        pytest.param(
+            "batch larger than the set",
+            "the training set has [0-9]+ samples, fewer than batch_size=1000",
+            id="batch-too-large",
+        ),
+        pytest.param(
+            "a file that is not ours",
+            r"not a tdc-jax run directory \(it holds \['notes.txt'\]\)",
+            id="foreign-file",
+        ),
+    ],
+)
+def test_overwrite_that_cannot_start_deletes_nothing(finished_run, smoke_set, tmp_path, capsys, case, error):
+    workdir = Path(shutil.copytree(finished_run, tmp_path / "run"))
+    args = _train_args(workdir, smoke_set, "--overwrite")
+    if case == "missing data root":
+        args = _train_args(workdir, None, "--data", "/nonexistent/TransCG", "--overwrite")
+    elif case == "batch larger than the set":
+        args.extend(["--batch-size", "1000"])
+    else:
+        (workdir / "notes.txt").write_text("keep me")
+    before = _snapshot(workdir)
+    assert main(args) == 2
+    assert re.search(error, capsys.readouterr().err)
+    assert _snapshot(workdir) == before
+
+
+def test_overwrite_deletes_eval_as_our_own(finished_run, smoke_set, tmp_path, capsys):
+    workdir = Path(shutil.copytree(finished_run, tmp_path / "run"))
+    (workdir / "metrics.jsonl").write_text('{"step": 1, "loss": 99.0}\n')  # marks the old run's log
+    assert main([*_train_args(workdir, smoke_set), "--overwrite"]) == 0
+    captured = capsys.readouterr()
+    assert "not a tdc-jax run directory" not in captured.err
+    assert not (workdir / "eval").exists()
+    records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records if "loss" in r] == [1, 2] and records[0]["loss"] != 99.0
+    assert (workdir / "checkpoints" / "2").is_dir() and (workdir / "summary.json").is_file()
+
+
+def test_second_trainer_exits_at_once_and_a_dead_holders_lock_is_taken_over(
+    finished_run, smoke_set, tmp_path, capsys
+):
+    from tdc_jax.train import rundir
+
+    workdir = Path(shutil.copytree(finished_run, tmp_path / "run"))
+    holder = subprocess.Popen(
+        [sys.executable, str(WORKERS / "hold_lock.py"), str(workdir)],
+        cwd=ROOT,
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        before = _snapshot(workdir)
+        t0 = time.perf_counter()
+        # Two more steps: without the lock this would resume and train.
+        assert main([*_train_args(workdir, smoke_set), "--steps", "4"]) == 2
+        seconds = time.perf_counter() - t0
+        err = capsys.readouterr().err
+        assert f"is in use by process {holder.pid}" in err and "another trainer" in err
+        assert seconds < 30, f"the second trainer took {seconds:.1f} s to give up"
+        assert _snapshot(workdir) == before  # metrics.jsonl and the checkpoints untouched
+    finally:
+        holder.kill()
+        holder.wait()
+    lock = rundir.lock(workdir)  # the kernel dropped the dead process's lock: the stale file is taken over
+    try:
+        assert (workdir / rundir.LOCK_FILE).read_text().startswith(f"process {os.getpid()} ")
+    finally:
+        lock.close()
+
+
+def _copy_of(smoke_set: Path, where: Path) -> Path:
+    return Path(shutil.copytree(smoke_set, where))
+
+
+def test_a_training_set_without_transparent_pixels_is_refused_before_compiling(smoke_set, tmp_path, capsys):
+    data = _copy_of(smoke_set, tmp_path / "no_masks")
+    masks = sorted(data.glob("scene*/*/depth*-gt-mask.png"))
+    assert masks
+    for path in masks:
+        cv2.imwrite(str(path), np.zeros_like(cv2.imread(str(path), cv2.IMREAD_UNCHANGED)))
+    workdir = tmp_path / "run"
+    assert main(["train", "--config", "smoke", "--workdir", str(workdir), "--data", str(data)]) == 2
+    assert "has a transparent pixel with valid ground truth: the loss would be 0" in capsys.readouterr().err
+    assert not workdir.exists()  # refused before the run directory was even made
+
+
+@pytest.mark.parametrize(
+    "split, error",
+    [
+        pytest.param("train", "the training split 'train' has no samples", id="train"),
+        pytest.param("test", "the validation split 'test' has no samples", id="validation"),
+    ],
+)
+def test_an_empty_split_is_refused_before_compiling(smoke_set, tmp_path, capsys, split, error):
+    data = _copy_of(smoke_set, tmp_path / f"no_{split}")
+    meta = json.loads((data / "metadata.json").read_text())
+    meta[split] = []
+    (data / "metadata.json").write_text(json.dumps(meta))
+    workdir = tmp_path / "run"
+    assert main(["train", "--config", "smoke", "--workdir", str(workdir), "--data", str(data)]) == 2
+    assert error in capsys.readouterr().err
+    assert not workdir.exists()
+
+
+def test_resume_refuses_another_data_root_unless_set_on_purpose(finished_run, smoke_set, tmp_path, capsys):
+    workdir = Path(shutil.copytree(finished_run, tmp_path / "run"))
+    moved = _copy_of(smoke_set, tmp_path / "moved")
+    before = _snapshot(workdir)
+    # --data names a dataset, it does not say that the run's data changed on purpose.
+    assert main(_train_args(workdir, None, "--dataset", "synthetic", "--data", str(moved))) == 2
+    err = capsys.readouterr().err
+    assert f"trained on data.root={str(smoke_set)!r}, not {str(moved)!r}" in err and "--set data.root" in err
+    assert _snapshot(workdir) == before
+    assert main(_train_args(workdir, moved)) == 0  # --set data.root=...: on purpose
+    captured = capsys.readouterr()
+    assert f"data.root {str(smoke_set)!r} -> {str(moved)!r}" in captured.err
+    assert "already holds a finished run" in captured.out
+
+
+def test_resume_with_another_learning_rate_warns_naming_it(finished_run, smoke_set, tmp_path, capsys):
+    workdir = Path(shutil.copytree(finished_run, tmp_path / "run"))
+    assert main([*_train_args(workdir, smoke_set), "--set", "learning_rate=5e-4"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: resuming with a config that differs" in err and "learning_rate 0.001 -> 0.0005" in err
+    assert "data.root" not in err  # only what changed is named
+
+
+@pytest.mark.parametrize("config", ["demo", "smoke"])
+def test_train_data_option_from_the_command_line(smoke_set, tmp_path, monkeypatch, capsys, config):
+    # `--data DIR` sets data.dataset and data.root together (this used to fail with "needs data.root").
+    # A ./experiments/demo.py in the working directory is not the demo config and is never executed.
+    (tmp_path / "experiments").mkdir()
+    (tmp_path / "experiments" / "demo.py").write_text("raise SystemExit('executed ./experiments/demo.py')\n")
+    monkeypatch.chdir(tmp_path)
+    args = ["train", "--workdir", str(tmp_path / "run"), "--data", str(smoke_set), "--batch-size", "1000"]
+    # The config validates and the data root is read; then the (deliberately) too large batch is refused
+    # before anything is compiled.
+    assert main([*args, *(["--config", config] if config != "demo" else [])]) == 2
+    err = capsys.readouterr().err
+    assert "needs data.root" not in err
+    assert "the training set has" in err and "fewer than batch_size=1000" in err
+
+
+def test_ctrl_c_while_jax_starts_stops_the_run(smoke_set, tmp_path):
+    # A Ctrl-C during JAX's start-up used to be swallowed by a callback of JAX's, and the run trained to
+    # its end. The signal is sent the moment jaxlib is loaded (`tdc-jax train` records signals from its
+    # first instruction, before it imports JAX).
+    workdir = tmp_path / "run"
+    cmd = [sys.executable, "-m", "tdc_jax", *_train_args(workdir, smoke_set), "--steps", "50"]
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        maps = Path(f"/proc/{proc.pid}/maps")
+        while proc.poll() is None and "jaxlib" not in maps.read_text():
+            time.sleep(0.01)
+        sent_after = time.perf_counter() - t0
+        proc.send_signal(signal.SIGINT)
+        output, _ = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    seconds = time.perf_counter() - t0
+    assert proc.returncode == 130, output[-3000:]
+    assert "stopped by SIGINT" in output, output[-3000:]
+    assert not any((workdir / "checkpoints").glob("[0-9]*")), "a checkpoint was written after Ctrl-C"
+    print(f"SIGINT after {sent_after:.2f} s; the run exited after {seconds:.1f} s")
