@@ -225,3 +225,57 @@ def test_error_pickles_with_its_fields():
     error = pickle.loads(pickle.dumps(CorruptCheckpointError("/run/checkpoints/8", "bad checksum")))
     assert (error.where, error.problem) == ("/run/checkpoints/8", "bad checksum")
     assert str(error) == "corrupt checkpoint /run/checkpoints/8: bad checksum"
+
+
+def test_late_reads_into_a_closed_loop_are_not_printed(monkeypatch):
+    """What Orbax leaves behind when one read fails: tensorstore completes another read into the loop
+    that Orbax already closed, and reports "Event loop is closed" as unraisable. Only that is dropped."""
+    import asyncio
+    import gc
+
+    import tensorstore as ts
+
+    from tdc_jax.train.checkpoint import _install_orphaned_read_filter
+
+    seen = []
+    monkeypatch.setattr(sys, "unraisablehook", seen.append)
+    _install_orphaned_read_filter()
+
+    promise, future = ts.Promise.new()
+
+    async def wait_for_read():
+        await future
+
+    loop = asyncio.new_event_loop()
+    task = loop.create_task(wait_for_read())
+    loop.run_until_complete(asyncio.sleep(0.01))  # the task now waits on the tensorstore future
+    loop.close()
+    promise.set_result(1)  # the read completes into the closed loop
+    del task
+    gc.collect()
+
+    class FailsOnDelete:
+        def __del__(self):
+            raise ValueError("another problem")
+
+    FailsOnDelete()
+    assert [type(u.exc_value).__name__ for u in seen] == ["ValueError"]
+
+
+def test_a_state_of_another_shape_is_a_mismatch_not_corruption(ckpt_dir):
+    wider = jax.eval_shape(lambda: tiny_state(0).replace(rest={"mean": jnp.zeros((65,))}))
+    ckpt = Checkpointer(ckpt_dir)
+    with pytest.raises(ValueError, match="does not fit the requested state") as raised:
+        ckpt.restore_latest(wider, warn=lambda _: None)
+    assert not isinstance(raised.value, CorruptCheckpointError)
+    assert ckpt.all_steps() == [4, 8] and not list(ckpt_dir.glob("corrupt-*"))
+
+
+def test_unreadable_iterator_position_falls_back_with_the_iterator_of_the_good_one(ckpt_dir):
+    (position,) = (ckpt_dir / "8" / "data").glob("*.json")
+    position.write_text("")
+    warnings = []
+    iterator = iterator_at(0)
+    step, _ = Checkpointer(ckpt_dir).restore_latest(ABSTRACT, iterator, warn=warnings.append)
+    assert step == 4 and next(iterator) == 4
+    assert str(ckpt_dir / "8") in warnings[0]

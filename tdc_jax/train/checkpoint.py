@@ -14,9 +14,12 @@ what failed, never a traceback of Orbax internals. Checkpoints written before ch
 unverified (said once). `restore_latest` falls back from a corrupt checkpoint to the newest good older one;
 a writer then moves each corrupt newer one aside to `checkpoints/corrupt-<step>-<YYYYmmddTHHMMSS>/`, a name
 Orbax does not take for a step: it stays out of `all_steps()`, is never rotated or cleaned up by Orbax
-(kept for inspection; delete it by hand), and the next start does not try it again. Since only a
-verified restore is followed by new saves, rotation never drops the last good checkpoint for one made
-from a corrupted state. The iterator is moved only after the state verified, from the same checkpoint.
+(kept for inspection; delete it by hand), and the next start does not try it again. New saves thus follow
+only a verified restore (or an unverified one of an old checkpoint, said so), and rotation never drops
+the last good checkpoint for one made from a corrupted state. The iterator is moved only after the state
+verified, from the same checkpoint. A checkpoint of another tree structure or shapes than requested is a
+ValueError (a caller's mistake), not corruption. Restore and read_config silence Orbax's logging for the
+call; see `_install_orphaned_read_filter` for what a failed read would otherwise print later.
 """
 
 from __future__ import annotations
@@ -48,6 +51,9 @@ CORRUPT_PREFIX = "corrupt-"
 # The loggers that Orbax (through absl) and the asyncio loops it runs report a failed read on.
 _NOISY_LOGGERS = ("absl", "asyncio")
 _ORBAX_DIR = Path(ocp.__file__).parent
+# Orbax's words for a readable checkpoint of another tree structure or shape than the requested one: a
+# caller's mistake, not corruption (no fallback to an older checkpoint, nothing moved aside).
+_MISMATCH_SIGNS = ("Structure mismatch", "is not compatible with the stored shape")
 
 
 class CorruptCheckpointError(RuntimeError):
@@ -241,11 +247,12 @@ class Checkpointer:
         corrupt newer ones aside (module docstring). CorruptCheckpointError when every one is corrupt
         (then nothing is moved)."""
         failures: dict[int, CorruptCheckpointError] = {}
-        for step in sorted(self.all_steps(), reverse=True):
+        steps = sorted(self.all_steps(), reverse=True)
+        for step in steps:
             try:
                 state = self._restore(step, abstract_state, iterator, warn)
             except CorruptCheckpointError as error:
-                warn(f"{error}; trying an older checkpoint")
+                warn(f"{error}; trying an older checkpoint" if step != steps[-1] else str(error))
                 failures[step] = error
                 continue
             if failures:
@@ -328,6 +335,11 @@ class Checkpointer:
             try:
                 return self._manager.restore(step, args=ocp.args.Composite(**items))
             except Exception as error:  # noqa: BLE001 -- Orbax, tensorstore and json raise many kinds
+                if any(sign in str(_root_cause(error)) for sign in _MISMATCH_SIGNS):
+                    raise ValueError(
+                        f"checkpoint {step_dir} does not fit the requested state (another model or code "
+                        f"version?): {_summary(error)}"
+                    ) from None
                 where = _file_in(error, step_dir) or step_dir
                 raise CorruptCheckpointError(
                     where, f"cannot read item(s) {', '.join(items)}: {_summary(error)}"
