@@ -73,6 +73,7 @@ def _train(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"error: {e} (flags: --coordinator, --num-processes, --process-id)", file=sys.stderr)
         return 2
+    from tdc_jax.train.checkpoint import CorruptCheckpointError
     from tdc_jax.train.config import load_config
     from tdc_jax.train.loop import NonFiniteLossError, train
     from tdc_jax.train.rundir import RunLockedError
@@ -101,7 +102,7 @@ def _train(args: argparse.Namespace) -> int:
     except NonFiniteLossError as e:
         print(f"error: {e}", file=sys.stderr)
         return 1
-    except (ValueError, OSError, RunLockedError) as e:
+    except (ValueError, OSError, RunLockedError, CorruptCheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     return 130 if summary.get("interrupted") else 0

@@ -34,7 +34,7 @@ from tdc_jax.cache import user_cache_dir
 from tdc_jax.data import sources
 from tdc_jax.data.schema import ARRAY_KEYS
 from tdc_jax.train import distributed, inputs, rundir, signals
-from tdc_jax.train.checkpoint import CHECKPOINT_DIR, Checkpointer, check_same_model
+from tdc_jax.train.checkpoint import CHECKPOINT_DIR, Checkpointer, CorruptCheckpointError, check_same_model
 from tdc_jax.train.config import TrainConfig
 from tdc_jax.train.state import (
     TrainState,
@@ -217,14 +217,17 @@ def open_run(
             lock.close()
         raise
     try:
-        start = ckpt.latest_step() or 0
+        latest = ckpt.latest_step() or 0
         summary_path = workdir / "summary.json"
-        if start:
-            _check_resume(ckpt.read_config(start), config, workdir, intended)
-        if start >= steps and summary_path.exists():  # finished: report it, nothing to restore
+        try:
+            if latest:  # before anything is restored; a corrupt latest one is checked after the fallback
+                _check_resume(ckpt.read_config(latest), config, workdir, intended)
+        except CorruptCheckpointError:
+            latest = -1
+        if latest >= steps and summary_path.exists():  # finished: report it, nothing to restore
             summary = json.loads(summary_path.read_text())
             _say(
-                f"{workdir} already holds a finished run ({start} steps; config asks for {steps}). Pass a "
+                f"{workdir} already holds a finished run ({latest} steps; config asks for {steps}). Pass a "
                 "larger --steps to train on, or --overwrite to start afresh.\n"
                 + _format_val(summary.get("val"))
             )
@@ -236,11 +239,19 @@ def open_run(
         repl = distributed.replicated(mesh)
         graphdef = train_graphdef(config.model)
         iterator = inputs.train_iterator(train_source, config, local_bs)
-        if start:
-            state = ckpt.restore(start, abstract_train_state(config, tx, repl), iterator)
+        # The newest checkpoint that verifies; corrupt newer ones are named and moved aside.
+        restored = (
+            ckpt.restore_latest(abstract_train_state(config, tx, repl), iterator, warn=_warn)
+            if latest
+            else None
+        )
+        if restored is not None:
+            start, state = restored
+            if start != latest:
+                _check_resume(ckpt.read_config(start), config, workdir, intended)
             _say(f"resuming {workdir} from step {start} of {steps}")
         else:
-            state = create_train_state(config, tx, repl)
+            start, state = 0, create_train_state(config, tx, repl)
         if main:
             files.write_json(workdir / "config.json", config.to_dict())
         step_fn = jit_train_step(
