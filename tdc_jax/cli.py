@@ -150,7 +150,7 @@ def _render(args: argparse.Namespace) -> int:
             perspectives_per_scene=args.perspectives, test_fraction=args.test_fraction,
             progress=not args.no_progress,
         )
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(f"rendered {args.scenes} scenes x {args.perspectives} perspectives into {root} "
@@ -354,7 +354,7 @@ def _predict(args: argparse.Namespace) -> int:
             checkpointer.close()
         pred.check_inputs(**first, depth_range=(config.model.depth_min, config.model.depth_max))
         model, config, step = load_run(args.workdir, step)
-    except (ValueError, FileNotFoundError, FileExistsError) as e:
+    except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     from tqdm import tqdm
