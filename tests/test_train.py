@@ -317,8 +317,11 @@ def test_data_parallel_step_equals_single_device(background):
     result = json.loads(log.read_text().strip().splitlines()[-1])
     assert result["n"] > 10
     np.testing.assert_allclose(result["loss"][0], result["loss"][1], rtol=1e-5)
-    # Gradients (all-reduced over 4 devices vs computed on one), BatchNorm statistics, parameters.
-    assert result["grad_diff"] < 1e-5 * result["grad_scale"], result
+    # Gradients (all-reduced over 4 devices vs computed on one), BatchNorm statistics, parameters. The
+    # gradients differ by float32 rounding (another summation order), amplified where BatchNorm's backward
+    # pass cancels: measured 1.5e-5 of the largest gradient, spread over every layer. A sharding mistake
+    # (statistics per device, a missing all-reduce) makes them differ by the order of the gradient itself.
+    assert result["grad_diff"] < 1e-4 * result["grad_scale"], result
     assert result["batch_stats_diff"] < 1e-5, result
     assert result["param_diff"] < 1e-6, result
 
