@@ -21,13 +21,10 @@ def total_steps(config: TrainConfig, train_size: int) -> int:
 
 
 def train_iterator(source: Any, config: TrainConfig, local_batch_size: int) -> Any:
-    """Endless shuffled, augmented (if configured) iterator of this process's batches; checkpointable."""
+    """Endless shuffled, augmented (if configured) iterator of this process's batches; checkpointable.
+    The source must hold at least one global batch (`loop.open_run` checks it first)."""
     from tdc_jax.data.pipeline import make_dataset
 
-    if len(source) < config.batch_size:
-        raise ValueError(
-            f"the training set has {len(source)} samples, fewer than batch_size={config.batch_size}"
-        )
     dataset = make_dataset(
         source,
         batch_size=local_batch_size,

@@ -452,20 +452,25 @@ def train(
     trainer holds the directory. After SIGINT/SIGTERM the summary has "interrupted": True.
     """
     enable_compilation_cache()
-    opened = open_run(
-        config,
-        Path(workdir).absolute(),
-        overwrite=overwrite,
-        train_source=train_source,
-        val_source=val_source,
-        intended=intended,
-    )
+    try:
+        opened = open_run(
+            config,
+            Path(workdir).absolute(),
+            overwrite=overwrite,
+            train_source=train_source,
+            val_source=val_source,
+            intended=intended,
+        )
+    except BaseException:
+        signals.forget()  # a signal recorded during a refused start must not stop the next run
+        raise
     if not isinstance(opened, Run):
         return opened
     try:
         step, interrupted = run_steps(opened, progress=progress)
         if interrupted:
-            _say(f"stopped by {interrupted} at step {step}; checkpoint saved. Rerun the command to resume.")
+            saved = "checkpoint saved" if step else "before the first step; nothing to save"
+            _say(f"stopped by {interrupted} at step {step}; {saved}. Rerun the command to resume.")
             return {"step": step, "interrupted": True}
         return finish(opened, step, progress=progress)
     finally:

@@ -32,6 +32,11 @@ def install() -> None:
         pass
 
 
+def forget() -> None:
+    """Drop a recorded signal (one this process's next run must not see)."""
+    _received["signal"] = None
+
+
 def requested() -> str | None:
     """The name of the signal received so far, if any."""
     return _received["signal"]
@@ -76,4 +81,4 @@ def stop_on_signals() -> Iterator[Callable[[int], str | None]]:
     finally:
         for s, h in previous.items():
             signal.signal(s, h)
-        _received["signal"] = None  # consumed by this run; a later run in this process starts clean
+        forget()  # consumed by this run; a later run in this process starts clean
