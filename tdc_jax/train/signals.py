@@ -37,11 +37,6 @@ def forget() -> None:
     _received["signal"] = None
 
 
-def requested() -> str | None:
-    """The name of the signal received so far, if any."""
-    return _received["signal"]
-
-
 @contextmanager
 def stop_on_signals() -> Iterator[Callable[[int], str | None]]:
     """While active, SIGINT/SIGTERM ask the loop to save and exit; yields `should_stop(step)`, asked at every
