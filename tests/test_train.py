@@ -371,3 +371,34 @@ def test_two_processes_stop_together_on_one_ctrl_c_and_resume_exactly(background
     assert {r["params_sha256"] for r in reference} == {reference[0]["params_sha256"]}
     records = [json.loads(line) for line in (workdir / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in records] == [1, 2, 3, 4, 5, 6] and all(np.isfinite(r["loss"]) for r in records)
+
+
+def test_a_corrupt_latest_checkpoint_is_skipped_and_training_goes_on_from_the_previous(
+    reference, tmp_path, capsys
+):
+    """Flipped bytes in the newest checkpoint: the rerun names it, resumes from the one before and ends
+    bitwise where the uninterrupted run ends (the corrupt one is moved aside, never restored)."""
+    import shutil
+
+    from tdc_jax.train.checkpoint import Checkpointer
+    from tdc_jax.train.config import load_config
+    from tdc_jax.train.loop import train
+
+    ref_dir, ref_summary = reference
+    workdir = Path(shutil.copytree(ref_dir, tmp_path / "run"))
+    (workdir / "summary.json").unlink()  # as if killed after the last checkpoint: the rerun must restore
+    arrays = sorted(
+        (p for p in (workdir / "checkpoints" / "12" / "state").rglob("*") if p.is_file()),
+        key=lambda p: p.stat().st_size,
+    )
+    data = bytearray(arrays[-1].read_bytes())  # the largest file holds array data
+    data[len(data) // 2 : len(data) // 2 + 8] = bytes(
+        b ^ 0xFF for b in data[len(data) // 2 : len(data) // 2 + 8]
+    )
+    arrays[-1].write_bytes(bytes(data))
+    summary = train(load_config("smoke", SMOKE), workdir, progress=False)
+    err = capsys.readouterr().err
+    assert "12" in err and "corrupt" in err.lower()
+    assert summary["params_sha256"] == ref_summary["params_sha256"]
+    assert Checkpointer(workdir / "checkpoints", create=False).all_steps()[-1] == 12
+    assert any(p.name.startswith("corrupt-12") for p in (workdir / "checkpoints").iterdir())
