@@ -540,6 +540,37 @@ def render_scene(
     }
 
 
+def _open_render_dir(root: Path, config: dict[str, Any]) -> Path:
+    """Validate the render settings and claim `root` for them: a new or empty directory gets
+    render_config.json; one holding it must hold the same settings. Anything else is refused, so a real
+    dataset given by mistake never gets new intrinsics and metadata."""
+    for name, lo in (("num_scenes", 1), ("spp", 1), ("perspectives_per_scene", 1)):
+        v = config[name]
+        if int(v) != v or v < lo:
+            raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+        config[name] = int(v)
+    if not 0.0 <= config["test_fraction"] < 1.0:
+        raise ValueError(f"test_fraction must be in [0, 1), got {config['test_fraction']}")
+    cfg_path = root / "render_config.json"
+    if not cfg_path.is_file() and root.exists() and (not root.is_dir() or any(root.iterdir())):
+        what = "is not a directory" if not root.is_dir() else "is not empty and holds no render_config.json"
+        raise FileExistsError(
+            f"{root} {what}: it is not a synthetic set made by tdc-jax render; choose a new or empty folder"
+        )
+    root.mkdir(parents=True, exist_ok=True)
+    if cfg_path.is_file():
+        old = io.read_json(cfg_path, "render config")
+        if old != config:
+            diff = {k: (old.get(k), v) for k, v in config.items() if old.get(k) != v}
+            raise ValueError(
+                f"{root} holds a render with other settings {diff} (old, new): use another "
+                "out_dir or delete this one"
+            )
+    else:
+        _write_text_atomic(cfg_path, json.dumps(config, indent=1))
+    return root
+
+
 def render_dataset(
     out_dir: PathLike,
     num_scenes: int,
@@ -572,49 +603,18 @@ def render_dataset(
     from tqdm.auto import tqdm
 
     w, h = io.validate_image_size(image_size)
-    for name, v, lo in (
-        ("num_scenes", num_scenes, 1),
-        ("spp", spp, 1),
-        ("perspectives_per_scene", perspectives_per_scene, 1),
-    ):
-        if int(v) != v or v < lo:
-            raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
-    if not 0.0 <= test_fraction < 1.0:
-        raise ValueError(f"test_fraction must be in [0, 1), got {test_fraction}")
-    root = Path(out_dir)
-    if (
-        not (root / "render_config.json").is_file()
-        and root.exists()
-        and (not root.is_dir() or any(root.iterdir()))
-    ):
-        # Only a directory the renderer made (it holds render_config.json) is ever written into: a real
-        # dataset given by mistake must not get new intrinsics and metadata.
-        what = "is not a directory" if not root.is_dir() else "is not empty and holds no render_config.json"
-        raise FileExistsError(
-            f"{root} {what}: it is not a synthetic set made by tdc-jax render; choose a new or empty folder"
-        )
-    root.mkdir(parents=True, exist_ok=True)
     config = {
         "version": RENDER_VERSION,
-        "num_scenes": int(num_scenes),
+        "num_scenes": num_scenes,
         "image_size": [w, h],
-        "spp": int(spp),
+        "spp": spp,
         "seed": int(seed),
-        "perspectives_per_scene": int(perspectives_per_scene),
+        "perspectives_per_scene": perspectives_per_scene,
         "test_fraction": float(test_fraction),
         "max_depth": int(max_depth),
     }
-    cfg_path = root / "render_config.json"
-    if cfg_path.is_file():
-        old = io.read_json(cfg_path, "render config")
-        if old != config:
-            diff = {k: (old.get(k), v) for k, v in config.items() if old.get(k) != v}
-            raise ValueError(
-                f"{root} holds a render with other settings {diff} (old, new): use another "
-                "out_dir or delete this one"
-            )
-    else:
-        _write_text_atomic(cfg_path, json.dumps(config, indent=1))
+    root = _open_render_dir(Path(out_dir), config)
+    num_scenes, spp = config["num_scenes"], config["spp"]  # validated integers
 
     K1, K2, T21 = make_rig((w, h), np.random.default_rng([int(seed), 0]))
     _write_npy_atomic(root / "camera_intrinsics" / INTRINSICS_NAMES[1][0], K1)

@@ -16,6 +16,7 @@ metrics.json and images. Used by the train loop for validation too.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
@@ -93,6 +94,78 @@ class _Images:
             files.write_png(self.directory / "contact_sheet.png", vis.image_grid(self.rows, self.labels))
 
 
+class _Scoring:
+    """The state of one `evaluate` call: the compiled forward, per-row accumulators, counts, images."""
+
+    def __init__(self, model: nnx.Module, images: _Images):
+        cfg = model.config
+        self.depth_range = (float(cfg.depth_min), float(cfg.depth_max))
+        self.mask_head = bool(getattr(cfg, "mask_head", False))
+        rows = [*inference.PRED_KEYS, *BASELINE_KEYS]
+        self.rows = rows + ([f"{r}{PRED_MASK}" for r in rows if r != "raw"] if self.mask_head else [])
+        self.accs = {name: MetricAccumulator() for name in self.rows}
+        self.counts = {"intersection": 0, "union": 0, "outside": 0, "scored": 0}
+        self.images = images
+        self.graphdef, self.state = inference.eval_split(model)
+        self.compiled_batch = 0
+
+    def dispatch(self, batch: Mapping[str, Any]) -> tuple:
+        """Queue the forward passes and scores of one batch on the device; return what `consume` needs."""
+        arrays = _numeric(batch)
+        n = arrays["depth_gt"].shape[0]
+        self.compiled_batch = max(self.compiled_batch, n)
+        padded = _pad_to(arrays, self.compiled_batch)
+        maps = inference.forward_split(self.graphdef, self.state, padded, False)
+        preds = {k: maps[k] for k in inference.PRED_KEYS}
+        preds["raw"] = padded["depth_raw"]
+        preds["fill"] = nearest_fill(padded["depth_raw"], padded["mask"])
+        masked = None
+        if self.mask_head:
+            masked = inference.forward_split(self.graphdef, self.state, padded, True)
+            preds.update({f"{k}{PRED_MASK}": masked[k] for k in inference.PRED_KEYS})
+            # The host fill waits for the predicted mask; the device runs the next batch meanwhile.
+            mask_pred = np.asarray(jax.device_get(masked["mask_input"]))
+            preds[f"fill{PRED_MASK}"] = nearest_fill(padded["depth_raw"], mask_pred)
+        scores = _score(preds, padded["depth_gt"], padded["mask"])
+        return batch, arrays, n, maps, masked, scores
+
+    def consume(
+        self, batch: Mapping[str, Any], arrays: dict, n: int, maps: Any, masked: Any, scores: Any
+    ) -> None:
+        """Host side of one batch: accumulate its metrics and counts, write its first images."""
+        scores = jax.device_get(scores)
+        for name in self.rows:
+            self.accs[name].update({k: np.asarray(v)[:n] for k, v in scores[name].items()})
+        mask = arrays["mask"][:n].astype(bool)
+        outside, scored = masked_gt_out_of_range(arrays["depth_gt"][:n], mask, *self.depth_range)
+        self.counts["outside"] += outside
+        self.counts["scored"] += scored
+        if masked is not None:
+            pred_mask = np.asarray(jax.device_get(masked["mask_prob"]))[:n] > 0.5
+            self.counts["intersection"] += int((pred_mask & mask).sum())
+            self.counts["union"] += int((pred_mask | mask).sum())
+        k = min(n, self.images.wanted)
+        if k:
+            host = {key: np.asarray(v)[:k] for key, v in jax.device_get(maps).items()}
+            ids = batch.get("sample_id")
+            for i in range(k):
+                sid = str(np.asarray(ids)[i]) if ids is not None else f"image{len(self.images.rows)}"
+                sample = {key: arrays[key][i] for key in SCORING_KEYS}
+                self.images.add(sample, {key: v[i] for key, v in host.items()}, sid)
+
+    def result(self) -> dict[str, Any]:
+        c = self.counts
+        return {
+            "rows": {name: self.accs[name].result() for name in self.rows},
+            "mask_iou": c["intersection"] / c["union"] if self.mask_head and c["union"] else None,
+            "outside_planes": {
+                "pixels": c["outside"],
+                "scored_pixels": c["scored"],
+                "fraction": c["outside"] / c["scored"] if c["scored"] else math.nan,
+            },
+        }
+
+
 def evaluate(
     model: nnx.Module,
     batches: Iterable[Mapping[str, Any]],
@@ -116,90 +189,30 @@ def evaluate(
     ground truth that lies outside the model's plane range (no prediction can reach it)}.
     """
     cfg = model.config
-    d_min, d_max = float(cfg.depth_min), float(cfg.depth_max)
-    has_mask_head = bool(getattr(cfg, "mask_head", False))
-    pred_rows = [*inference.PRED_KEYS, *BASELINE_KEYS]
-    row_names = pred_rows + ([f"{r}{PRED_MASK}" for r in pred_rows if r != "raw"] if has_mask_head else [])
-    accs = {name: MetricAccumulator() for name in row_names}
-    counts = {"intersection": 0, "union": 0, "outside": 0, "scored": 0}
-    images = _Images(Path(image_dir) if image_dir is not None else None, max_images, (d_min, d_max))
-    graphdef, state = inference.eval_split(model)
-    compiled_batch = 0
+    images = _Images(
+        Path(image_dir) if image_dir is not None else None, max_images, (cfg.depth_min, cfg.depth_max)
+    )
+    scoring = _Scoring(model, images)
     if total_batches is None and hasattr(batches, "__len__"):
         total_batches = len(batches)  # type: ignore[arg-type]
     bar = tqdm(total=total_batches, desc="evaluate", unit="batch", disable=not progress, dynamic_ncols=True)
-
-    def dispatch(batch: Mapping[str, Any]) -> tuple:
-        """Queue the forward passes and scores of one batch on the device; return what `consume` needs."""
-        nonlocal compiled_batch
-        arrays = _numeric(batch)
-        n = arrays["depth_gt"].shape[0]
-        compiled_batch = max(compiled_batch, n)
-        padded = _pad_to(arrays, compiled_batch)
-        maps = inference.forward_split(graphdef, state, padded, False)
-        preds = {k: maps[k] for k in inference.PRED_KEYS}
-        preds["raw"] = padded["depth_raw"]
-        preds["fill"] = nearest_fill(padded["depth_raw"], padded["mask"])
-        masked = None
-        if has_mask_head:
-            masked = inference.forward_split(graphdef, state, padded, True)
-            preds.update({f"{k}{PRED_MASK}": masked[k] for k in inference.PRED_KEYS})
-            # The host fill waits for the predicted mask; the device runs the next batch meanwhile.
-            mask_pred = np.asarray(jax.device_get(masked["mask_input"]))
-            preds[f"fill{PRED_MASK}"] = nearest_fill(padded["depth_raw"], mask_pred)
-        scores = _score(preds, padded["depth_gt"], padded["mask"])
-        return batch, arrays, n, maps, masked, scores
-
-    def consume(batch: Mapping[str, Any], arrays: dict, n: int, maps: Any, masked: Any, scores: Any) -> None:
-        """Host side of one batch: accumulate its metrics and counts, write its first images."""
-        scores = jax.device_get(scores)
-        for name in row_names:
-            accs[name].update({k: np.asarray(v)[:n] for k, v in scores[name].items()})
-        mask = arrays["mask"][:n].astype(bool)
-        outside, scored = masked_gt_out_of_range(arrays["depth_gt"][:n], mask, d_min, d_max)
-        counts["outside"] += outside
-        counts["scored"] += scored
-        if masked is not None:
-            pred_mask = np.asarray(jax.device_get(masked["mask_prob"]))[:n] > 0.5
-            counts["intersection"] += int((pred_mask & mask).sum())
-            counts["union"] += int((pred_mask | mask).sum())
-        if images.wanted:
-            k = min(n, images.wanted)
-            host = {key: np.asarray(v)[:k] for key, v in jax.device_get(maps).items()}
-            ids = batch.get("sample_id")
-            for i in range(k):
-                sid = str(np.asarray(ids)[i]) if ids is not None else f"image{len(images.rows)}"
-                images.add(
-                    {key: arrays[key][i] for key in SCORING_KEYS}, {key: v[i] for key, v in host.items()}, sid
-                )
-        bar.update(1)
-        rmse = accs["depth"].result()["rmse"]
-        if not math.isnan(rmse):
-            bar.set_postfix(rmse=f"{rmse:.4f}", images=accs["depth"].num_images)
-
     # Batch i is fetched only after batch i+1 is dispatched, so the device never waits for the host's
     # metric bookkeeping, PNG writing or data loading.
     pending: tuple | None = None
     try:
-        for batch in batches:
-            queued = dispatch(batch)
+        for batch in itertools.chain(batches, [None]):  # None: flush the last pending batch
+            queued = scoring.dispatch(batch) if batch is not None else None
             if pending is not None:
-                consume(*pending)
+                scoring.consume(*pending)
+                bar.update(1)
+                rmse = scoring.accs["depth"].result()["rmse"]
+                if not math.isnan(rmse):
+                    bar.set_postfix(rmse=f"{rmse:.4f}", images=scoring.accs["depth"].num_images)
             pending = queued
-        if pending is not None:
-            consume(*pending)
     finally:
         bar.close()
     images.finish()
-    return {
-        "rows": {name: accs[name].result() for name in row_names},
-        "mask_iou": counts["intersection"] / counts["union"] if has_mask_head and counts["union"] else None,
-        "outside_planes": {
-            "pixels": counts["outside"],
-            "scored_pixels": counts["scored"],
-            "fraction": counts["outside"] / counts["scored"] if counts["scored"] else math.nan,
-        },
-    }
+    return scoring.result()
 
 
 def check_scored(result: Mapping[str, Any], what: str) -> None:

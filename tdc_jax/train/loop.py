@@ -15,6 +15,7 @@ and exit (`tdc_jax.train.signals`); only process 0 logs and writes files other t
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -178,6 +179,35 @@ class Run:
             self.lock.close()
 
 
+def _resumable_step(ckpt: Checkpointer, config: TrainConfig, workdir: Path, intended: Collection[str]) -> int:
+    """The latest checkpoint step after checking its config against `config` (0: none; -1: its config is
+    unreadable, so `restore_latest` must fall back)."""
+    latest = ckpt.latest_step() or 0
+    try:
+        if latest:
+            _check_resume(ckpt.read_config(latest), config, workdir, intended)
+    except CorruptCheckpointError:
+        return -1
+    return latest
+
+
+def _restore_or_init(
+    ckpt: Checkpointer, latest: int, config: TrainConfig, tx: Any, repl: Any, iterator: Any, **check: Any
+) -> tuple[int, TrainState]:
+    """(step, state) of the newest checkpoint that verifies (corrupt newer ones are named and moved
+    aside), with `iterator` moved to its position; (0, a fresh state) without checkpoints."""
+    restored = (
+        ckpt.restore_latest(abstract_train_state(config, tx, repl), iterator, warn=_warn) if latest else None
+    )
+    if restored is None:
+        return 0, create_train_state(config, tx, repl)
+    start, state = restored
+    if start != latest:
+        _check_resume(ckpt.read_config(start), config, **check)
+    _say(f"resuming {check['workdir']} from step {start}")
+    return start, state
+
+
 def open_run(
     config: TrainConfig,
     workdir: Path,
@@ -192,101 +222,55 @@ def open_run(
     main = distributed.is_main_process()
     if main:
         rundir.check_workdir(workdir, overwrite)
-    train_source = (
-        train_source
-        if train_source is not None
-        else sources.build(config.data, config.model, config.data.train_split)
-    )
-    val_source = (
-        val_source
-        if val_source is not None
-        else sources.build(config.data, config.model, config.data.val_split)
-    )
+    if train_source is None:
+        train_source = sources.build(config.data, config.model, config.data.train_split)
+    if val_source is None:
+        val_source = sources.build(config.data, config.model, config.data.val_split)
     _check_sources(config, train_source, val_source)
     mesh = distributed.make_mesh()
     local_bs = distributed.local_batch_size(config.batch_size, mesh)
-    lock = rundir.lock(workdir) if main else None
-    try:
+    with contextlib.ExitStack() as opened:  # closes what was opened unless the Run takes it over
+        lock = rundir.lock(workdir) if main else None
+        if lock is not None:
+            opened.callback(lock.close)
         if main and overwrite:
             rundir.clear_artefacts(workdir)
         _sync("tdc-jax workdir ready")
         steps = inputs.total_steps(config, len(train_source))
         ckpt = Checkpointer(workdir / CHECKPOINT_DIR, keep=config.keep_checkpoints)
-    except BaseException:
-        if lock is not None:
-            lock.close()
-        raise
-    try:
-        latest = ckpt.latest_step() or 0
-        summary_path = workdir / "summary.json"
-        try:
-            if latest:  # before anything is restored; a corrupt latest one is checked after the fallback
-                _check_resume(ckpt.read_config(latest), config, workdir, intended)
-        except CorruptCheckpointError:
-            latest = -1
-        if latest >= steps and summary_path.exists():  # finished: report it, nothing to restore
-            summary = json.loads(summary_path.read_text())
+        opened.callback(ckpt.close)
+        latest = _resumable_step(ckpt, config, workdir, intended)
+        if latest >= steps and (workdir / "summary.json").exists():  # finished: report it, restore nothing
+            summary = json.loads((workdir / "summary.json").read_text())
             _say(
                 f"{workdir} already holds a finished run ({latest} steps; config asks for {steps}). Pass a "
                 "larger --steps to train on, or --overwrite to start afresh.\n"
                 + _format_val(summary.get("val"))
             )
-            ckpt.close()
-            if lock is not None:
-                lock.close()
             return summary
         tx, schedule = make_optimizer(config, steps)
         repl = distributed.replicated(mesh)
-        graphdef = train_graphdef(config.model)
         iterator = inputs.train_iterator(train_source, config, local_bs)
-        # The newest checkpoint that verifies; corrupt newer ones are named and moved aside.
-        restored = (
-            ckpt.restore_latest(abstract_train_state(config, tx, repl), iterator, warn=_warn)
-            if latest
-            else None
+        start, state = _restore_or_init(
+            ckpt, latest, config, tx, repl, iterator, workdir=workdir, intended=intended
         )
-        if restored is not None:
-            start, state = restored
-            if start != latest:
-                _check_resume(ckpt.read_config(start), config, workdir, intended)
-            _say(f"resuming {workdir} from step {start} of {steps}")
-        else:
-            start, state = 0, create_train_state(config, tx, repl)
         if main:
             files.write_json(workdir / "config.json", config.to_dict())
+        graphdef = train_graphdef(config.model)
         step_fn = jit_train_step(
             make_train_step(graphdef, tx, schedule, config.loss), repl, distributed.batch_sharding(mesh)
         )
         # Made by a jitted function so that it is a global array even when the mesh spans several processes.
         rng = jax.jit(lambda: jax.random.key(config.seed), out_shardings=repl)()
         log = rundir.MetricsLog(workdir, start, enabled=main)
-    except BaseException:
-        ckpt.close()
-        if lock is not None:
-            lock.close()
-        raise
+        opened.pop_all()
     _say(
-        f"training {config.name}: {steps} steps, batch {config.batch_size} on {mesh.devices.size} device(s) "
-        f"({jax.process_count()} process(es)), {len(train_source)} train / {len(val_source)} val samples"
+        f"training {config.name}: {steps} steps from step {start}, batch {config.batch_size} on "
+        f"{mesh.devices.size} device(s) ({jax.process_count()} process(es)), {len(train_source)} train / "
+        f"{len(val_source)} val samples"
     )
-    return Run(
-        config,
-        workdir,
-        main,
-        mesh,
-        train_source,
-        val_source,
-        steps,
-        graphdef,
-        step_fn,
-        rng,
-        ckpt,
-        iterator,
-        start,
-        state,
-        log,
-        lock,
-    )
+    return Run(config, workdir, main, mesh, train_source, val_source, steps, graphdef, step_fn, rng, ckpt,
+               iterator, start, state, log, lock)  # fmt: skip
 
 
 def _validate(run: Run, step: int, *, images: bool, progress: bool) -> dict[str, Any]:
