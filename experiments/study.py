@@ -318,8 +318,11 @@ def train_and_score(
     }
 
 
-def run_study(scale_name: str, workdir: Path, variants: Sequence[str], num_seeds: int) -> dict[str, Any]:
-    """Tune, train every variant x seed, score; returns {"study": study.json's dict, "runs": per run}."""
+def run_study(
+    scale_name: str, workdir: Path, variants: Sequence[str], num_seeds: int, command: str
+) -> dict[str, Any]:
+    """Tune, train every variant x seed, score; returns {"study": study.json's dict, "runs": per run}.
+    command: the command line that ran the study (recorded)."""
     import jax
 
     from tdc_jax.data.sources import synthetic_render_params, synthetic_root
@@ -388,7 +391,7 @@ def run_study(scale_name: str, workdir: Path, variants: Sequence[str], num_seeds
     first = runs[chosen[variants[0]][0]]
     s = recipe.SCALES[scale_name]
     config = {
-        "command": shlex.join([Path(sys.executable).name, *sys.argv]),
+        "command": command,
         "scale": scale_name,
         "num_seeds": num_seeds,
         "variants": {v: recipe.VARIANTS[v] for v in variants},
@@ -441,6 +444,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--workdir", type=Path, help="run directories (default runs/study[-SCALE])")
     parser.add_argument("--seeds", type=int, help="seeds per variant (default: the scale's)")
     parser.add_argument("--variants", nargs="+", choices=list(recipe.VARIANTS), default=list(recipe.VARIANTS))
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     if args.quick and args.scale not in (None, "quick"):
         parser.error(f"--quick and --scale {args.scale} disagree")
@@ -451,7 +455,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if seeds < 1:
         parser.error(f"--seeds {seeds}: need at least 1")
     workdir = args.workdir or Path("runs") / ("study" if scale == "full" else f"study-{scale}")
-    result = run_study(scale, workdir, args.variants, seeds)
+    command = shlex.join(["python", "experiments/study.py", *argv])
+    result = run_study(scale, workdir, args.variants, seeds, command)
     out = args.json
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result["study"], indent=1) + "\n")
