@@ -252,6 +252,37 @@ def check_inputs(
     return CameraInputs(rgb, raw, mask, K, srcs, src_depths, Ks, Ts, float(depth_scale), notes, names)
 
 
+def _estimate_poses(model: nnx.Module, x: CameraInputs, min_inliers: int, notes: list[str]) -> list:
+    """T_src_ref of every source of `x` from the two RGB-D frames (`pose.estimate_pose`), leaving the
+    transparent mask (given, else the network's) out of the matches; plausibility notes go to `notes`."""
+    cfg = model.config
+    d_range = (float(cfg.depth_min), float(cfg.depth_max))
+    rgb, raw, K, hw = x.rgb, x.raw, x.K, x.rgb.shape[:2]
+    exclude = x.mask
+    if exclude is None:  # the network's mask, from a single-view pass (same shapes: no extra compile)
+        first = run_network(
+            model, model_sample(rgb, raw, None, K, [(rgb, K, np.eye(4))], cfg.image_size, d_range)
+        )
+        exclude = composite.upsample_mask(first["mask_prob"], hw)
+        if exclude.mean() > MAX_EXCLUDED_FRACTION:
+            notes.append(
+                f"{x.name('rgb')}: the predicted transparent mask covers {exclude.mean():.0%} of the "
+                "image, too much to leave out of the pose estimation; all matches were used (RANSAC and "
+                "the source depth reject those whose raw depth is wrong)"
+            )
+            exclude = None
+    estimates = [
+        pose_mod.estimate_pose(
+            rgb, raw, K, s, k, exclude=exclude, depth_src=d, min_inliers=min_inliers,
+            name=x.name(f"source[{i}]"),
+        )
+        for i, (s, k, d) in enumerate(zip(x.srcs, x.Ks, x.src_depths, strict=True))
+    ]  # fmt: skip
+    for i, e in enumerate(estimates):
+        notes += camera.check_pose_plausible(e.T_src_ref, f"estimated pose of {x.name(f'source[{i}]')}")
+    return estimates
+
+
 def complete(
     model: nnx.Module,
     rgb: np.ndarray,
@@ -308,29 +339,8 @@ def complete(
     estimates: list[pose_mod.PoseEstimate | None] = [None] * v
     Ts = x.Ts
     if Ts is None:
-        exclude = mask
-        if exclude is None:  # the network's mask, from a single-view pass (same shapes: no extra compile)
-            first = run_network(
-                model, model_sample(rgb, raw, None, K, [(rgb, K, np.eye(4))], cfg.image_size, d_range)
-            )
-            exclude = composite.upsample_mask(first["mask_prob"], hw)
-            if exclude.mean() > MAX_EXCLUDED_FRACTION:
-                notes.append(
-                    f"{x.name('rgb')}: the predicted transparent mask covers {exclude.mean():.0%} of the "
-                    "image, too much to leave out of the pose estimation; all matches were used (RANSAC and "
-                    "the source depth reject those whose raw depth is wrong)"
-                )
-                exclude = None
-        estimates = [
-            pose_mod.estimate_pose(
-                rgb, raw, K, s, k, exclude=exclude, depth_src=d, min_inliers=min_inliers,
-                name=x.name(f"source[{i}]"),
-            )
-            for i, (s, k, d) in enumerate(zip(x.srcs, x.Ks, x.src_depths, strict=True))
-        ]  # fmt: skip
+        estimates = _estimate_poses(model, x, min_inliers, notes)
         Ts = [e.T_src_ref for e in estimates]
-        for i, T in enumerate(Ts):
-            notes += camera.check_pose_plausible(T, f"estimated pose of {x.name(f'source[{i}]')}")
     views = list(zip(x.srcs, x.Ks, Ts, strict=True)) if v else [(rgb, K, np.eye(4))]
     sample = model_sample(rgb, raw, mask, K, views, cfg.image_size, d_range)
     out = run_network(model, sample)
