@@ -1,8 +1,8 @@
 """The reproduction study: the four variants of the network x several seeds on a rendered benchmark,
 scored on held-out test scenes beside the raw and fill baselines.
 
-    python experiments/study.py --json experiments/results/study.json    # the full study (~90 min, 2 cores)
-    python experiments/study.py --quick --json /tmp/study-quick.json     # same layout, 1 seed, minutes
+    python experiments/study.py --json experiments/results/study.json    # the full study
+    python experiments/study.py --quick --json /tmp/study-quick.json     # same layout, 1 seed, tiny
 
 The recipe (data, network, schedule, learning-rate candidates) is `tdc_jax.configs.study`. Three disjoint
 scene sets of one synthetic render (one camera rig): the training scenes, the study's validation scenes
@@ -20,6 +20,10 @@ the paper's orderings), OUT.png (bars with error bars, validation curves) and OU
 test rows, mask IoU, curves, timings). std is the sample standard deviation over seeds (None for one
 seed). Each run has its own directory under --workdir, so an interrupted study resumes where it stopped
 (a finished run is only reported, a scored one not scored again).
+
+Time on the 2-core project machine (tdc_jax.configs.study has the full study's): --quick took 6.1 min of
+CPU (21 min of wall time while the machine was shared, load 8-16); the test scale (tests/test_study.py)
+1.5 min of CPU.
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Study config: the recipe of the reproduction study (`experiments/study.py`), one variant per ablation.
 
-    python experiments/study.py --json experiments/results/study.json     # 4 variants x 3 seeds, ~90 min
+    python experiments/study.py --json experiments/results/study.json     # 4 variants x 3 seeds
     tdc-jax train --config study:full --workdir runs/study-full            # one run of the recipe
 
 Data: the built-in synthetic set at 128x96, 48 scenes x 4 perspectives (the render holds out its last
@@ -21,11 +21,17 @@ choice, `experiments/study.py`). Variants (the paper's ablations, Tables 3 and 4
 
 `study:quick-VARIANT` and `study:test-VARIANT` are the smaller scales of `experiments/study.py --quick`
 (tiny network at 64x48, minutes) and of its test (tiny at 32x24, seconds); their numbers mean nothing.
-Expected result of the full study: experiments/results/study.md.
+Expected result of the full study: experiments/results/study.md. Its size was set from measurements on
+the 2-core project machine while 3-4 others shared it (load 5-20): the small preset at 128x96, batch 4,
+trains at 0.5-1.0 steps/s (first step, i.e. compile, 40-120 s per variant); the render took 7.3 min. At
+1 step/s the 13 runs (2 tuning runs, one of them also the `full` seed-0 run, + 11) take about 60 min and
+the whole study about 75; on the shared machine the first run took 14.5 min (0.2-0.45 steps/s), i.e.
+about 3 hours for the study. The full variant's first run (lr 1e-3, seed 0): test RMSE fused 0.080,
+multi-view 0.095, single-view 0.091, fill 0.163.
 """
 
-from __future__ import annotations
-
+# No `from __future__ import annotations`: load_config may run this file by its path, outside sys.modules,
+# where dataclasses cannot resolve annotations given as strings.
 import dataclasses
 from typing import Any
 
