@@ -31,7 +31,6 @@ import datetime
 import json
 import os
 import platform
-import resource
 import statistics
 import subprocess
 import sys
@@ -47,7 +46,11 @@ TRAIN_BATCH, INFER_BATCH = 4, 1
 
 
 def peak_rss_gib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # Linux reports KiB
+    """This process's RSS high-water mark (VmHWM). Not getrusage's ru_maxrss: Linux carries that across
+    fork + exec, so a worker would report at least its parent's peak."""
+    with open("/proc/self/status") as f:
+        kib = next(int(line.split()[1]) for line in f if line.startswith("VmHWM:"))
+    return kib / 2**20
 
 
 def rss_gib() -> float:
@@ -330,13 +333,20 @@ def compare(args) -> dict:
     check = torch_twin.output_diffs(model, example_batch(1, 1, cfg.image_size, seed=1))
     result["twin_check"] = {**check, "seconds": time.perf_counter() - t}
     result["outputs_max_abs_diff_m"] = check["depth_max_abs_diff"]
+    # The gate: 1e-4 m, or (unless --strict-check) twice the float32 noise floor where that is larger --
+    # at the paper's size torch's own two conv backends disagree by ~1.4e-4 m (its single-view branch
+    # amplifies rounding), while a porting error shows up at 1e-2 m and more.
+    noise = check["depth_noise_floor_m"]
+    tolerance = DEPTH_TOLERANCE_M if args.strict_check else max(DEPTH_TOLERANCE_M, 2 * noise)
+    result["twin_check"]["tolerance_m"] = tolerance
+    result["twin_check"]["within_1e-4_m"] = check["depth_max_abs_diff"] <= DEPTH_TOLERANCE_M
     print(
         f"twin check ({args.preset}, {cfg.width}x{cfg.height}, float32): max |depth diff| = "
-        f"{check['depth_max_abs_diff']:.2e} m",
+        f"{check['depth_max_abs_diff']:.2e} m (float32 noise floor {noise:.2e} m, tolerance {tolerance:.2e})",
         flush=True,
     )
-    if not check["depth_max_abs_diff"] <= DEPTH_TOLERANCE_M:
-        result["refused"] = f"twin differs by more than {DEPTH_TOLERANCE_M} m: no speed reported"
+    if not check["depth_max_abs_diff"] <= tolerance:
+        result["refused"] = f"twin differs by more than {tolerance:.2e} m: no speed reported"
         return result
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -395,12 +405,11 @@ def print_table(result: dict) -> None:
 
 
 def scaling(args) -> dict:
-    sizes = [(160, 120), (320, 240), (640, 480)]
-    planes = [24, 45, 90]
+    """Inference (remat only acts in the backward pass) at the sizes and plane counts of `infer_grid`,
+    the train step (batch 1) at those of `train_grid`, with remat on or off. Writes the JSON (if --json)
+    after every run, so a cut-short grid keeps what it measured."""
     runs = []
-    # Inference for the whole grid (remat only acts in the backward pass); the train step, batch 1, with
-    # remat on and off at the sizes and plane counts listed in `train_grid`.
-    grid = [("infer", s, d, False) for s in sizes for d in planes]
+    grid = [("infer", s, d, False) for s, d in args.infer_grid]
     grid += [("train", s, d, r) for s, d, r in args.train_grid]
     result = {
         "date": datetime.datetime.now().astimezone().isoformat(timespec="seconds"),
@@ -429,10 +438,44 @@ def scaling(args) -> dict:
             }
         )
         print({k: v for k, v in res.items() if not k.endswith("times_s")}, flush=True)
-    result["runs"] = runs
-    result["fits"] = fit_exponents(runs)
-    result["load_average_end"] = os.getloadavg()
+        result["runs"] = runs
+        result["fits"] = fit_exponents(runs)
+        result["batch_in_24_gib_at_640x480_remat"] = batch_estimate(runs)
+        result["load_average_end"] = os.getloadavg()
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(result, f, indent=2)
     return result
+
+
+def batch_estimate(runs: list[dict], budget_gib: float = 24.0, pixels: int = 640 * 480) -> dict:
+    """An extrapolation: the largest train batch whose memory fits `budget_gib` at `pixels`, with remat.
+
+    Memory of the batch-1 remat train runs (45 planes) is fitted as fixed + slope x pixels; a batch of B
+    at `pixels` is taken to need fixed + B x slope x pixels (activations grow with batch x pixels, the
+    parameters, Adam state and runtime do not). Done for the peak RSS and for XLA's buffer assignment
+    (temp + arguments + outputs, what the compiled program allocates; closer to a GPU's need).
+    """
+    rs = [r for r in runs if r["what"] == "train" and r["remat"] and r["planes"] == 45]
+    px = [r["width"] * r["height"] for r in rs]
+    if len(set(px)) < 2:
+        return {}
+    out = {"extrapolated_from": sorted({f"{r['width']}x{r['height']}" for r in rs}), "budget_gib": budget_gib}
+    series = {
+        "peak_rss": [r["peak_rss_gib"] for r in rs],
+        "xla_buffers": [
+            r["train_xla_temp_gib"] + r["train_xla_argument_gib"] + r["train_xla_output_gib"] for r in rs
+        ],
+    }
+    for name, gib in series.items():
+        slope, fixed = np.polyfit(px, gib, 1)
+        per_sample = slope * pixels
+        out[name] = {
+            "fixed_gib": float(fixed),
+            "per_sample_gib": float(per_sample),
+            "batch": int((budget_gib - fixed) // per_sample) if per_sample > 0 else None,
+        }
+    return out
 
 
 def fit_exponents(runs: list[dict]) -> dict:
@@ -508,6 +551,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=None, help="timed calls after the first (default 5)")
     parser.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"), help="default: the preset's")
     parser.add_argument("--train-batch", type=int, default=TRAIN_BATCH)
+    parser.add_argument(
+        "--strict-check", action="store_true", help="require the twin within 1e-4 m whatever the noise floor"
+    )
     parser.add_argument("--scaling", action="store_true", help="JAX only: cost over sizes and plane counts")
     parser.add_argument("--json", help="write the figures here")
     # Internal: one worker process.
@@ -519,7 +565,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--state", help=argparse.SUPPRESS)
     parser.add_argument("--depth-out", help=argparse.SUPPRESS)
     parser.add_argument("--out", help=argparse.SUPPRESS)
-    parser.add_argument("--train-grid", type=json.loads, default=None, help=argparse.SUPPRESS)
+    parser.add_argument(
+        "--train-grid", type=json.loads, help="--scaling: JSON [[[W, H], planes, remat], ...] (default: all)"
+    )
+    parser.add_argument("--infer-grid", type=json.loads, help="--scaling: JSON [[[W, H], planes], ...]")
     args = parser.parse_args(argv)
     if args.quick:
         args.preset = "paper"
@@ -534,14 +583,12 @@ def main(argv: list[str] | None = None) -> int:
             json.dump(res, f)
         return 0
     if args.scaling:
+        # Default: the full grid, every size and plane count (the train step with remat off and on).
+        full = [((w, h), d) for w, h in [(160, 128), (320, 240), (640, 480)] for d in (24, 45, 90)]
+        if args.infer_grid is None:
+            args.infer_grid = full
         if args.train_grid is None:
-            # Full grid: every size and plane count, remat off and on.
-            args.train_grid = [
-                ((w, h), d, r)
-                for w, h in [(160, 120), (320, 240), (640, 480)]
-                for d in (24, 45, 90)
-                for r in (False, True)
-            ]
+            args.train_grid = [(s, d, r) for s, d in full for r in (False, True)]
         result = scaling(args)
     else:
         result = compare(args)

@@ -585,15 +585,22 @@ def calibrated_model(cfg: ModelConfig, seed: int = 0) -> nnx.Module:
 
 
 def output_diffs(model: nnx.Module, batch: Mapping[str, np.ndarray]) -> dict[str, float]:
-    """{"<output>_max_abs_diff": ...} between the eval-mode Flax `model` and its twin on `batch`."""
+    """{"<output>_max_abs_diff": ...} between the eval-mode Flax `model` and its twin on `batch`, and
+    "depth_noise_floor_m": the twin's depth with oneDNN convolutions against torch's native ones, the
+    float32 rounding noise of the network itself (a faithful port cannot be expected to beat it)."""
     want = nnx.jit(lambda net, b: net(b))(model, batch)
     twin = from_flax(model).eval()
+    tb = torch_batch(batch)
     with torch.inference_mode():
-        got = twin(torch_batch(batch))
-    return {
+        got = twin(tb)
+        with torch.backends.mkldnn.flags(enabled=False):
+            native = twin(tb)["depth"]
+    diffs = {
         f"{k}_max_abs_diff": float(np.max(np.abs(np.asarray(want[k], np.float32) - got[k].numpy())))
         for k in got
     }
+    diffs["depth_noise_floor_m"] = float((got["depth"] - native).abs().max())
+    return diffs
 
 
 def check_twin(cfg: ModelConfig, seed: int = 0) -> dict[str, float]:
