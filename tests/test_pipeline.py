@@ -9,7 +9,8 @@ import pickle
 import numpy as np
 import pytest
 
-from tdc_jax.data.pipeline import ARRAY_KEYS, Augment, flip_sample, make_dataset
+from tdc_jax.data.pipeline import Augment, flip_sample, make_dataset
+from tdc_jax.data.schema import ARRAY_KEYS
 
 H, W = 6, 8
 
