@@ -407,7 +407,7 @@ def print_table(result: dict) -> None:
 def scaling(args) -> dict:
     """Inference (remat only acts in the backward pass) at the sizes and plane counts of `infer_grid`,
     the train step (batch 1) at those of `train_grid`, with remat on or off. Writes the JSON (if --json)
-    after every run, so a cut-short grid keeps what it measured."""
+    after every run, so a cut-short grid keeps what it measured (and --resume goes on from it)."""
     runs = []
     grid = [("infer", s, d, False) for s, d in args.infer_grid]
     grid += [("train", s, d, r) for s, d, r in args.train_grid]
@@ -421,7 +421,14 @@ def scaling(args) -> dict:
         "infer_batch_size": INFER_BATCH,
         "command": " ".join(sys.argv),
     }
+    if args.resume and args.json and os.path.exists(args.json):
+        with open(args.json) as f:
+            runs = json.load(f)["runs"]
+        result["resumed_from"] = f"{len(runs)} runs of an earlier invocation"
+    done = {(r["what"], r["width"], r["height"], r["planes"], r["remat"]) for r in runs}
     for what, (w, h), d, remat in grid:
+        if (what, w, h, d, remat) in done:
+            continue
         extra = ["--what", what, "--planes", str(d)] + (["--remat"] if remat else [])
         sub = argparse.Namespace(**{**vars(args), "image_size": [w, h], "train_batch": 1})
         print(f"== {what} {w}x{h} D={d} remat={remat}", flush=True)
@@ -567,6 +574,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", help=argparse.SUPPRESS)
     parser.add_argument(
         "--train-grid", type=json.loads, help="--scaling: JSON [[[W, H], planes, remat], ...] (default: all)"
+    )
+    parser.add_argument(
+        "--resume", action="store_true", help="--scaling: keep the runs in --json, measure only the rest"
     )
     parser.add_argument("--infer-grid", type=json.loads, help="--scaling: JSON [[[W, H], planes], ...]")
     args = parser.parse_args(argv)
