@@ -24,10 +24,10 @@ choice, `experiments/study.py`). Variants (the paper's ablations, Tables 3 and 4
 Expected result of the full study: experiments/results/study.md. Its size was set from measurements on
 the 2-core project machine while 3-4 others shared it (load 5-20): the small preset at 128x96, batch 4,
 trains at 0.5-1.0 steps/s (first step, i.e. compile, 40-120 s per variant); the render took 7.3 min. At
-1 step/s the 13 runs (2 tuning runs, one of them also the `full` seed-0 run, + 11) take about 60 min and
-the whole study about 75; on the shared machine the first run took 14.5 min (0.2-0.45 steps/s), i.e.
-about 3 hours for the study. The full variant's first run (lr 1e-3, seed 0): test RMSE fused 0.080,
-multi-view 0.095, single-view 0.091, fill 0.163.
+1 step/s the 13 runs (2 tuning runs, one of them also the `full` seed-0 run, + 11) take about 60 min.
+Measured (shared machine, load 4-10): the study took 62.7 min after the 7.3-min render (runs 2-7 min
+each; the first, at load 10, 14.5 min); it chose lr 2e-3 and gave, on the 40 test views, fused RMSE
+0.070 +- 0.005 m against fill 0.163 (0.43x), multi-view 0.076, single-view 0.089.
 """
 
 # No `from __future__ import annotations`: load_config may run this file by its path, outside sys.modules,
