@@ -106,6 +106,24 @@ def test_evaluate_cli_errors(run_dir, tmp_path, capsys):
     args = ["evaluate", "--workdir", str(run_dir), "--dataset", "clearpose", "--out", str(tmp_path / "c")]
     assert main(args) == 2
     assert "needs a root directory" in capsys.readouterr().err
+    # Nothing to score is an error, not a table of NaN (issue 12 #10).
+    for bad in ("0", "-1"):
+        assert (
+            main(["evaluate", "--workdir", str(run_dir), "--max-batches", bad, "--out", str(tmp_path / "m")])
+            == 2
+        )
+        assert "--max-batches must be >= 1" in capsys.readouterr().err
+    args = [
+        "evaluate",
+        "--workdir",
+        str(run_dir),
+        "--category",
+        "heavy_occlusion",
+        "--out",
+        str(tmp_path / "k"),
+    ]
+    assert main(args) == 2
+    assert "selects ClearPose scenes" in capsys.readouterr().err
 
 
 def _write_user_frame(d, depth_scale=1000.0):

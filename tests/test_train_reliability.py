@@ -232,6 +232,14 @@ def test_train_data_option_from_the_command_line(smoke_set, tmp_path, monkeypatc
     assert "the training set has" in err and "fewer than batch_size=1000" in err
 
 
+def test_a_workdir_that_is_a_file_is_refused(tmp_path, capsys):
+    afile = tmp_path / "run"
+    afile.write_text("not a run")
+    assert main(["train", "--config", "smoke", "--workdir", str(afile), "--no-progress"]) == 2
+    assert "exists and is not a directory" in capsys.readouterr().err
+    assert afile.read_text() == "not a run"
+
+
 def test_ctrl_c_while_jax_starts_stops_the_run(smoke_set, tmp_path):
     # A Ctrl-C during JAX's start-up used to be swallowed by a callback of JAX's, and the run trained to
     # its end. The signal is sent the moment jaxlib is loaded (`tdc-jax train` records signals from its
