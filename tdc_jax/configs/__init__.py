@@ -8,6 +8,8 @@ Its docstring gives the command that runs it and the result to expect (big_visio
     demo         the README's main job on the built-in synthetic set
     transcg      the paper's TransCG recipe
     clearpose    the paper's ClearPose recipe; variants no_injection, no_injection_unet, no_refinement
+    study        the reproduction study's recipe (experiments/study.py); variants full, no_injection,
+                 no_injection_unet, no_refinement (and quick-/test- scales)
 
 Shared cadence fields (logging, checkpoints, validation) live in `common`.
 """
