@@ -278,10 +278,6 @@ class TransCG:
     def __len__(self) -> int:
         return len(self._items)
 
-    def sample_path(self, index: int) -> Path:
-        sid, p = self._items[index]
-        return self.root / f"scene{sid}" / str(p)
-
     def __getitem__(self, index: int) -> dict[str, Any]:
         if not -len(self) <= index < len(self):
             raise IndexError(f"TransCG index {index} out of range for {len(self)} samples")
