@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import warnings
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -290,7 +291,9 @@ def evaluate_run(
 ) -> dict[str, Any]:
     """Load run `workdir` (checkpoint `step`, default latest), score it on a test set and write
     out_dir/metrics.json and out_dir/images/. category "all" scores each ClearPose test category
-    (images under out_dir/images/<category>/) and their mean. Returns what metrics.json holds.
+    (images under out_dir/images/<category>/) and their mean (the paper's Tables 3 and 4 average the
+    six); categories with no sample on disk are named in a warning and in "categories_missing", and left
+    out of the mean. Returns what metrics.json holds.
     Raises NothingScoredError when no image had a scored pixel."""
     from tdc_jax.data import sources
     from tdc_jax.data.clearpose import TEST_CATEGORIES
@@ -316,6 +319,18 @@ def evaluate_run(
         )
         for c in categories
     }
+    missing = [c for c, source in built.items() if len(source) == 0]
+    if category == "all":  # a partial download: score what is there, and say which categories are not
+        if len(missing) == len(built):
+            raise NothingScoredError(
+                f"none of the ClearPose test categories {categories} has a sample on disk"
+            )
+        if missing:
+            warnings.warn(
+                f"ClearPose test categories without samples on disk, left out of the mean: {missing}",
+                stacklevel=2,
+            )
+        built = {c: s for c, s in built.items() if len(s)}
     model, _, _ = inference.load_run(workdir, step)
     batch_size = batch_size or config.eval_batch_size
     out_dir = Path(out_dir)
@@ -346,6 +361,7 @@ def evaluate_run(
     }
     if category == "all":
         report["categories"] = per_category
+        report["categories_missing"] = missing
         report["mean"] = mean_over(list(per_category.values()))
         report["num_samples"] = sum(r["num_samples"] for r in per_category.values())
     else:
