@@ -26,8 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from flax import nnx
 from _timing import median_seconds  # experiments/_timing.py, beside this script
+from flax import nnx
 
 from tdc_jax.losses import LossWeights
 from tdc_jax.model import ModelConfig, TDCNet, example_batch
