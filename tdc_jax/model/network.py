@@ -29,7 +29,6 @@ from tdc_jax.model.mask_head import MaskHead
 from tdc_jax.model.single_view import SingleViewUNet
 
 FEATURE_SCALE = 4  # the SPP features (and the cost volume) are at 1/4 of the input resolution
-INPUT_KEYS = MODEL_INPUT_KEYS  # + "mask" unless predicted (see __call__)
 
 
 class TDCNet(nnx.Module):
@@ -66,7 +65,7 @@ class TDCNet(nnx.Module):
           sigmoid(mask_logits) > 0.5 when predicted_mask is set or the batch has no mask.
         """
         cfg = self.config
-        missing = [k for k in INPUT_KEYS if k not in batch]
+        missing = [k for k in MODEL_INPUT_KEYS if k not in batch]  # + "mask" unless predicted
         if missing:
             raise ValueError(f"TDCNet: batch lacks keys {missing} (has {sorted(batch)})")
         use_prediction = predicted_mask or "mask" not in batch

@@ -16,10 +16,10 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from tdc_jax.data.sources import DATASETS
 from tdc_jax.losses import LossWeights
 from tdc_jax.model import ModelConfig
 
-DATASETS = ("synthetic", "transcg", "clearpose")
 LR_SCHEDULES = ("constant", "cosine")
 
 

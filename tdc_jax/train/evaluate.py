@@ -124,17 +124,22 @@ class _Scoring:
         if self.mask_head:
             masked = inference.forward_split(self.graphdef, self.state, padded, True)
             preds.update({f"{k}{PRED_MASK}": masked[k] for k in inference.PRED_KEYS})
-            # The host fill waits for the predicted mask; the device runs the next batch meanwhile.
-            mask_pred = np.asarray(jax.device_get(masked["mask_input"]))
-            preds[f"fill{PRED_MASK}"] = nearest_fill(padded["depth_raw"], mask_pred)
         scores = _score(preds, padded["depth_gt"], padded["mask"])
-        return batch, arrays, n, maps, masked, scores
+        return batch, padded, n, maps, masked, scores
 
     def consume(
         self, batch: Mapping[str, Any], arrays: dict, n: int, maps: Any, masked: Any, scores: Any
     ) -> None:
-        """Host side of one batch: accumulate its metrics and counts, write its first images."""
+        """Host side of one batch (`arrays` padded to the compiled batch, `n` real images): accumulate its
+        metrics and counts, write its first images. The fill from the predicted mask is made here, once
+        the next batch runs on the device, so dispatching never waits for the mask."""
         scores = jax.device_get(scores)
+        if masked is not None:
+            pred_mask = np.asarray(jax.device_get(masked["mask_input"]))  # the mask the network was fed
+            fill = nearest_fill(arrays["depth_raw"], pred_mask)
+            scores.update(
+                jax.device_get(_score({f"fill{PRED_MASK}": fill}, arrays["depth_gt"], arrays["mask"]))
+            )
         for name in self.rows:
             self.accs[name].update({k: np.asarray(v)[:n] for k, v in scores[name].items()})
         mask = arrays["mask"][:n].astype(bool)
@@ -142,9 +147,8 @@ class _Scoring:
         self.counts["outside"] += outside
         self.counts["scored"] += scored
         if masked is not None:
-            pred_mask = np.asarray(jax.device_get(masked["mask_prob"]))[:n] > 0.5
-            self.counts["intersection"] += int((pred_mask & mask).sum())
-            self.counts["union"] += int((pred_mask | mask).sum())
+            self.counts["intersection"] += int((pred_mask[:n] & mask).sum())
+            self.counts["union"] += int((pred_mask[:n] | mask).sum())
         k = min(n, self.images.wanted)
         if k:
             host = {key: np.asarray(v)[:k] for key, v in jax.device_get(maps).items()}
