@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tdc_jax.train.checkpoint import Checkpointer, CorruptCheckpointError
+from tdc_jax.train.checkpoint import Checkpointer, CheckpointSaveError, CorruptCheckpointError
 from tdc_jax.train.config import TrainConfig
 from tdc_jax.train.state import TrainState
 
@@ -225,6 +225,33 @@ def test_error_pickles_with_its_fields():
     error = pickle.loads(pickle.dumps(CorruptCheckpointError("/run/checkpoints/8", "bad checksum")))
     assert (error.where, error.problem) == ("/run/checkpoints/8", "bad checksum")
     assert str(error) == "corrupt checkpoint /run/checkpoints/8: bad checksum"
+
+
+def test_save_error_pickles_with_its_fields():
+    error = pickle.loads(pickle.dumps(CheckpointSaveError("/run/checkpoints", 8, "out of disk space")))
+    assert (error.directory, error.step, error.problem) == ("/run/checkpoints", 8, "out of disk space")
+    assert str(error) == "cannot save checkpoint 8 in /run/checkpoints: out of disk space"
+    assert isinstance(error, OSError)  # the CLI's "cannot write" handling covers it
+
+
+def test_out_of_space_filter_drops_only_out_of_space_errors():
+    import errno
+    import logging
+
+    from tdc_jax.train.checkpoint import _OutOfSpaceFilter
+
+    def record(level: int, message: str, error: BaseException | None = None) -> logging.LogRecord:
+        exc_info = (type(error), error, None) if error is not None else None
+        return logging.LogRecord("absl", level, __file__, 1, message, (), exc_info)
+
+    keep = _OutOfSpaceFilter().filter
+    tensorstore = "RESOURCE_EXHAUSTED: Failed writing: No space left on device [os_error_code='28']"
+    assert not keep(record(logging.ERROR, f"_SignalingThread.run() raised an exception: {tensorstore}"))
+    assert not keep(record(logging.ERROR, "raised", OSError(errno.ENOSPC, "No space left on device")))
+    assert not keep(record(logging.ERROR, "raised", OSError(errno.EDQUOT, "quota")))
+    assert keep(record(logging.ERROR, "raised", OSError(errno.EACCES, "Permission denied")))
+    assert keep(record(logging.ERROR, "something else failed"))
+    assert keep(record(logging.WARNING, tensorstore))  # below ERROR: not ours to judge
 
 
 def test_late_reads_into_a_closed_loop_are_not_printed(monkeypatch):

@@ -264,3 +264,79 @@ def test_ctrl_c_while_jax_starts_stops_the_run(smoke_set, tmp_path):
     assert "stopped by SIGINT" in output, output[-3000:]
     assert not any((workdir / "checkpoints").glob("[0-9]*")), "a checkpoint was written after Ctrl-C"
     print(f"SIGINT after {sent_after:.2f} s; the run exited after {seconds:.1f} s")
+
+
+def _checkpoint_files(run: Path, step: int) -> list[Path]:
+    return [p for p in (run / "checkpoints" / str(step)).rglob("*") if p.is_file()]
+
+
+def _one_clear_line(stderr: str, step: int, cause: str) -> None:
+    # Orbax's own warnings (e.g. "Waiting for previous save ... took 1.6 seconds" on a loaded machine) may
+    # stand beside it; no traceback and no other error line may.
+    lines = [line for line in stderr.splitlines() if line.strip() and not line.startswith("WARNING:")]
+    assert len(lines) == 1 and "Traceback" not in stderr, stderr[-3000:]
+    assert lines[0].startswith(f"error: cannot save checkpoint {step} in "), lines[0]
+    assert cause in lines[0], lines[0]
+
+
+def test_file_size_limit_during_a_checkpoint_is_one_clear_line(finished_run, smoke_set, tmp_path):
+    # Portable stand-in for a full disk (no privileges needed): a file-size limit below the checkpoint's
+    # largest file makes its writes fail with EFBIG, through the same path as ENOSPC.
+    # The limit is set by a small launcher that then execs the trainer (no fork of this JAX process);
+    # SIGXFSZ is ignored so that the write fails instead of killing the process.
+    limit = max(p.stat().st_size for p in _checkpoint_files(finished_run, 2)) // 2
+    launcher = (
+        "import os, resource, signal, sys; signal.signal(signal.SIGXFSZ, signal.SIG_IGN); "
+        f"resource.setrlimit(resource.RLIMIT_FSIZE, ({limit}, {limit})); "
+        "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])"
+    )
+    workdir = tmp_path / "run"
+    cmd = [sys.executable, "-c", launcher, "-m", "tdc_jax", *_train_args(workdir, smoke_set)]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 2, done.stderr[-3000:]
+    _one_clear_line(done.stderr, 2, "a file grew past the file-size limit")
+    assert "no earlier checkpoint exists" in done.stderr
+    assert not list((workdir / "checkpoints").iterdir()), "the partial checkpoint was left behind"
+
+
+def _can_mount_tmpfs() -> bool:
+    probe = "mount -t tmpfs -o size=1m tmpfs /mnt && touch /mnt/x"
+    try:
+        return subprocess.run(["unshare", "-rm", "sh", "-c", probe], capture_output=True).returncode == 0
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not _can_mount_tmpfs(), reason="needs `unshare -rm` to mount a small tmpfs")
+def test_disk_full_during_training_is_one_clear_line_and_resumes_after_making_room(
+    finished_run, smoke_set, tmp_path
+):
+    # A real ENOSPC: a tmpfs in a private mount namespace, filled with ballast so that one checkpoint
+    # fits and the second does not (each file takes whole pages there). Then the ballast is deleted and
+    # the same command resumes from the checkpoint that was intact.
+    page = 4096
+    checkpoint = sum(-(-p.stat().st_size // page) * page for p in _checkpoint_files(finished_run, 2))
+    room = int(1.5 * checkpoint) + 64 * 1024  # one checkpoint + config.json, metrics.jsonl, run.lock
+    size = 64 * 2**20
+    workdir = "/mnt/run"
+    train = " ".join(
+        [sys.executable, "-m", "tdc_jax", *_train_args(Path(workdir), smoke_set, "--steps", "4")]
+    )
+    script = f"""
+        mount -t tmpfs -o size={size} tmpfs /mnt
+        head -c {size - room} /dev/zero > /mnt/ballast
+        {train} > {tmp_path}/out1 2> {tmp_path}/err1; echo $? > {tmp_path}/rc1
+        ls /mnt/run/checkpoints > {tmp_path}/kept1
+        rm /mnt/ballast
+        {train} > {tmp_path}/out2 2> {tmp_path}/err2; echo $? > {tmp_path}/rc2
+        ls /mnt/run/checkpoints > {tmp_path}/kept2
+    """
+    subprocess.run(["unshare", "-rm", "sh", "-c", script], cwd=ROOT, check=True, timeout=900)
+    read = {name: (tmp_path / name).read_text() for name in ("rc1", "err1", "kept1", "rc2", "out2", "kept2")}
+    assert read["rc1"].strip() == "2", read["err1"][-3000:]
+    _one_clear_line(read["err1"], 4, "out of disk space")
+    assert "checkpoints up to step 2 are intact" in read["err1"]
+    assert read["kept1"].split() == ["2"], read["kept1"]  # step 2 kept, no partial step 4 left
+    assert read["rc2"].strip() == "0", read["out2"][-3000:]
+    assert f"resuming {workdir} from step 2" in read["out2"]
+    assert read["kept2"].split() == ["2", "4"], read["kept2"]

@@ -20,16 +20,24 @@ the last good checkpoint for one made from a corrupted state. The iterator is mo
 verified, from the same checkpoint. A checkpoint of another tree structure or shapes than requested is a
 ValueError (a caller's mistake), not corruption. Restore and read_config silence Orbax's logging for the
 call; see `_install_orphaned_read_filter` for what a failed read would otherwise print later.
+
+A failed save (a full disk or quota, a file-size limit, a permission change) is a `CheckpointSaveError`
+naming the step, the directory and the cause (with the free space and a checkpoint's size when space ran
+out); the partial temporary checkpoint is removed, and the earlier checkpoints are intact. Orbax's save
+threads log each array write that failed for lack of space (hundreds of lines): a writer drops exactly
+those records (`_OutOfSpaceFilter`), since the error says it once.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import hashlib
 import json
 import logging
 import os
 import re
+import shutil
 import sys
 import time
 import traceback
@@ -54,6 +62,34 @@ _ORBAX_DIR = Path(ocp.__file__).parent
 # Orbax's words for a readable checkpoint of another tree structure or shape than the requested one: a
 # caller's mistake, not corruption (no fallback to an older checkpoint, nothing moved aside).
 _MISMATCH_SIGNS = ("Structure mismatch", "is not compatible with the stored shape")
+
+
+# A write that failed for want of space: errno -> what to tell the user. tensorstore reports these as
+# ValueErrors that quote the OS's text and the code; both are matched.
+_OUT_OF_SPACE = {
+    errno.ENOSPC: "out of disk space",
+    errno.EDQUOT: "disk quota exceeded",
+    errno.EFBIG: "a file grew past the file-size limit (ulimit -f)",
+}
+_OUT_OF_SPACE_SIGNS = {
+    sign: code for code in _OUT_OF_SPACE for sign in (os.strerror(code), f"os_error_code='{code}'")
+}
+
+
+class CheckpointSaveError(OSError):
+    """Checkpoint `step` could not be written to `directory`: `problem` says why and what is left."""
+
+    def __init__(self, directory: str | Path, step: int, problem: str):
+        self.directory = str(directory)
+        self.step = step
+        self.problem = problem
+        super().__init__(f"cannot save checkpoint {step} in {directory}: {problem}")
+
+    def __str__(self) -> str:  # OSError would print its args tuple
+        return f"cannot save checkpoint {self.step} in {self.directory}: {self.problem}"
+
+    def __reduce__(self):
+        return type(self), (self.directory, self.step, self.problem)
 
 
 class CorruptCheckpointError(RuntimeError):
@@ -173,6 +209,43 @@ def _summary(error: BaseException, limit: int = 300) -> str:
     return f"{type(cause).__name__}: {text[:limit]}{'...' if len(text) > limit else ''}"
 
 
+def _out_of_space(error: BaseException | None) -> int | None:
+    """The errno (a key of _OUT_OF_SPACE) when `error` or anything in its cause chain is a write that
+    failed for want of space, else None."""
+    while error is not None:
+        if isinstance(error, OSError) and error.errno in _OUT_OF_SPACE:
+            return error.errno
+        for sign, code in _OUT_OF_SPACE_SIGNS.items():
+            if sign in str(error):
+                return code
+        error = error.__cause__ or error.__context__
+    return None
+
+
+class _OutOfSpaceFilter(logging.Filter):
+    """Drops the error records of Orbax's save threads (absl) and of the asyncio futures they leave
+    unretrieved that report a write failed for want of space: one per array, each with a traceback. The
+    failure reaches the trainer as a CheckpointSaveError, which says it once. Every other record passes."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno < logging.ERROR:
+            return True
+        if any(sign in record.getMessage() for sign in _OUT_OF_SPACE_SIGNS):
+            return False
+        return _out_of_space(record.exc_info[1] if record.exc_info else None) is None
+
+
+def _install_out_of_space_filter() -> None:
+    for name in _NOISY_LOGGERS:
+        logger = logging.getLogger(name)
+        if not any(isinstance(f, _OutOfSpaceFilter) for f in logger.filters):
+            logger.addFilter(_OutOfSpaceFilter())
+
+
+def _tree_bytes(directory: Path) -> int:
+    return sum(p.stat().st_size for p in directory.rglob("*") if p.is_file())
+
+
 class Checkpointer:
     """A CheckpointManager over `directory` keeping the `keep` most recent steps.
 
@@ -187,6 +260,10 @@ class Checkpointer:
             raise FileNotFoundError(f"checkpoint directory {self.directory} does not exist")
         self._writer = create
         self._said_unverified = False
+        self._pending_step: int | None = None  # the save in flight, whose failure `wait` reports
+        if create:
+            _install_out_of_space_filter()
+            _install_orphaned_read_filter()
         # Readers: no directory creation, no clean-up of temporary checkpoints (Orbax's read_only mode
         # would do the same but logs warnings on every open).
         options = ocp.CheckpointManagerOptions(
@@ -217,17 +294,21 @@ class Checkpointer:
 
     def save(self, step: int, state: TrainState, iterator: Any, config: TrainConfig) -> None:
         """Start saving `state`, its SHA-256, the iterator position and `config` as checkpoint `step`
-        (asynchronous; the checksum is computed before this returns)."""
-        self._manager.save(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(state),
-                data=grain.checkpoint.CheckpointSave(iterator),
-                config=ocp.args.JsonSave(config.to_dict()),
-                **{INTEGRITY_ITEM: ocp.args.JsonSave({"state_sha256": state_sha256(state)})},
-            ),
-            force=True,
-        )
+        (asynchronous; the checksum is computed before this returns). CheckpointSaveError when this
+        save, or the one still in flight, fails."""
+        self.wait()
+        self._pending_step = step
+        with self._reporting_save_failure():
+            self._manager.save(
+                step,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardSave(state),
+                    data=grain.checkpoint.CheckpointSave(iterator),
+                    config=ocp.args.JsonSave(config.to_dict()),
+                    **{INTEGRITY_ITEM: ocp.args.JsonSave({"state_sha256": state_sha256(state)})},
+                ),
+                force=True,
+            )
 
     def restore(self, step: int, abstract_state: TrainState, iterator: Any | None = None) -> TrainState:
         """Restore checkpoint `step` into the shapes/shardings of `abstract_state` and verify it against
@@ -296,11 +377,46 @@ class Checkpointer:
         return step, self.read_config(step)
 
     def wait(self) -> None:
-        """Block until pending asynchronous saves are on disk."""
-        self._manager.wait_until_finished()
+        """Block until pending asynchronous saves are on disk; CheckpointSaveError when one failed (said
+        once: a later wait has nothing pending)."""
+        with self._reporting_save_failure():
+            self._manager.wait_until_finished()
+        self._pending_step = None
 
     def close(self) -> None:
-        self._manager.close()
+        try:
+            self.wait()
+        finally:
+            self._manager.close()
+
+    @contextlib.contextmanager
+    def _reporting_save_failure(self) -> Iterator[None]:
+        """Turn a failure of the save of `_pending_step` into one CheckpointSaveError; remove its partial
+        temporary directory (the run lock makes it ours) so that the space it took is free again."""
+        try:
+            yield
+        except Exception as error:  # noqa: BLE001 -- Orbax and tensorstore raise many kinds
+            step, self._pending_step = self._pending_step, None
+            if step is None:
+                raise
+            _install_orphaned_read_filter()  # the failed save's other writes end in a closed loop too
+            if jax.process_index() == 0:
+                for partial in self.directory.glob(f"{step}.orbax-checkpoint-tmp*"):
+                    shutil.rmtree(partial, ignore_errors=True)
+            raise CheckpointSaveError(self.directory, step, self._save_problem(error)) from None
+
+    def _save_problem(self, error: BaseException) -> str:
+        good = [int(p.name) for p in self.directory.iterdir() if p.name.isdigit()]  # finalized, on disk
+        kept = f"checkpoints up to step {max(good)} are intact" if good else "no earlier checkpoint exists"
+        code = _out_of_space(error)
+        if code is None:
+            return f"{_summary(error)}; {kept}"
+        free_mib = shutil.disk_usage(self.directory).free / 2**20
+        size = f"; a checkpoint takes {_tree_bytes(self.step_dir(max(good))) / 2**20:.1f} MiB" if good else ""
+        return (
+            f"{_OUT_OF_SPACE[code]} ({free_mib:.1f} MiB free there{size}). The partial checkpoint was "
+            f"removed and {kept}; make room, then rerun the same command to resume"
+        )
 
     def _restore(
         self, step: int, abstract_state: TrainState, iterator: Any | None, warn: Callable[[str], None]

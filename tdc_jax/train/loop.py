@@ -172,11 +172,12 @@ class Run:
     lock: IO[str] | None
 
     def close(self) -> None:
-        self.ckpt.wait()
-        self.ckpt.close()
-        self.log.close()
-        if self.lock is not None:
-            self.lock.close()
+        """Wait for the last checkpoint (its failure is raised) and release everything, in any case."""
+        with contextlib.ExitStack() as closing:  # runs the callbacks last-in first-out
+            if self.lock is not None:
+                closing.callback(self.lock.close)
+            closing.callback(self.log.close)
+            closing.callback(self.ckpt.close)
 
 
 def _resumable_step(ckpt: Checkpointer, config: TrainConfig, workdir: Path, intended: Collection[str]) -> int:
@@ -389,6 +390,7 @@ def run_steps(run: Run, *, progress: bool) -> tuple[int, str | None]:
 
 def finish(run: Run, step: int, *, progress: bool) -> dict[str, Any]:
     """Final validation (with images), the loss curve and summary.json (process 0)."""
+    run.ckpt.wait()  # the final checkpoint is on disk (or its failure raised) before anything says finished
     config = run.config
     summary: dict[str, Any] = {
         "step": step,

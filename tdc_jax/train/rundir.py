@@ -22,11 +22,13 @@ Rules:
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import json
 import math
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
@@ -138,17 +140,26 @@ class MetricsLog:
         if not self.enabled:
             return
         self.records.append(record)
-        self._file.write(json.dumps(record) + "\n")
-        self._file.flush()
+        with self._naming_the_file():
+            self._file.write(json.dumps(record) + "\n")
+            self._file.flush()
         if self._tb is not None:
             for k, v in record.items():
                 if k != "step" and isinstance(v, int | float):
                     self._tb.add_scalar(k if "/" in k else f"train/{k}", v, record["step"])
 
+    @contextlib.contextmanager
+    def _naming_the_file(self) -> Iterator[None]:
+        try:
+            yield
+        except OSError as e:  # e.g. a full disk: the bare error names no file
+            raise OSError(f"could not write {self.path}: {e.strerror or e}") from e
+
     def close(self) -> None:
         if self._file is not None:
-            self._file.close()
-            self._file = None
+            file, self._file = self._file, None
+            with self._naming_the_file():
+                file.close()
         if self._tb is not None:
             self._tb.close()
             self._tb = None
