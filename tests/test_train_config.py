@@ -78,6 +78,12 @@ def test_overrides_are_typed_and_dotted():
         ("steps=0", "steps=0: must be >= 1"),
         ("model.image_size=(30, 24)", "multiples of"),
         ("data.dataset=transcg", "needs data.root"),
+        # Red-team pass of 2026-12-15: each was a vague message, a late error or silently ignored.
+        ("model.image_size=(32, 24, 3)", "multiples of"),
+        ("model.image_size=(32.5, 24)", "expected a tuple of integers"),
+        ("seed=-1", "seed=-1: must be in"),
+        ("seed=4294967296", "seed=4294967296: must be in"),
+        ("model.num_source_views=2", "has one source view per sample"),
         ("model.num_planes=8.5", "expected an integer"),
         ("model.image_size=32", "expected a tuple"),
         ("lr_schedule=linear", "lr_schedule"),
@@ -118,3 +124,24 @@ def test_from_dict_rejects_unknown_fields():
     with pytest.raises(ValueError, match="TrainConfig.data: unknown fields"):
         TrainConfig.from_dict({**d, "data": {**d["data"], "bogus": 2}})
     assert DataConfig().dataset == "synthetic"
+
+
+@pytest.mark.parametrize(
+    "source, message",
+    [
+        ("def get_config(:\n", r"bad\.py: line 1: SyntaxError"),
+        (
+            "import no_such_module_x\n",
+            r"bad\.py: line 1: ModuleNotFoundError: No module named 'no_such_module_x'",
+        ),
+        (
+            "def get_config():\n    raise RuntimeError('boom')\n",
+            r"bad\.py: get_config\(\) failed: line 2: RuntimeError: boom",
+        ),
+    ],
+)
+def test_a_config_file_that_fails_is_one_error_naming_the_file_and_line(tmp_path, source, message):
+    bad = tmp_path / "bad.py"
+    bad.write_text(source)
+    with pytest.raises(ValueError, match=message):
+        load_config(str(bad))

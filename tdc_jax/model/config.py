@@ -77,12 +77,19 @@ class ModelConfig:
     def __post_init__(self) -> None:
         # JSON round trips give lists: store tuples so the config stays hashable (it is a jit static).
         for name in ("image_size", "feat_widths", "feat_blocks", "spp_pools", "cost_widths"):
-            object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
+            values = getattr(self, name)
+            try:
+                ints = tuple(int(v) for v in values)
+            except (TypeError, ValueError):
+                ints = None
+            if ints is None or any(isinstance(v, bool) or v != i for v, i in zip(values, ints, strict=True)):
+                raise ValueError(f"ModelConfig.{name}={values!r}: expected a tuple of integers")
+            object.__setattr__(self, name, ints)
         if self.sv_levels < 1:
             raise ValueError(f"ModelConfig.sv_levels={self.sv_levels}: need at least 1")
-        w, h = self.image_size
         step = self.downsampling
-        if len(self.image_size) != 2 or w <= 0 or h <= 0 or w % step or h % step:
+        w, h = self.image_size if len(self.image_size) == 2 else (0, 0)
+        if w <= 0 or h <= 0 or w % step or h % step:
             raise ValueError(
                 f"ModelConfig.image_size={self.image_size}: (W, H) must be positive multiples of {step} "
                 f"(2**max(sv_levels={self.sv_levels}, 2))"

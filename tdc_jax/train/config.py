@@ -134,6 +134,13 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name}={getattr(self, name)}: must be >= 0")
         if self.eval_batches is not None and self.eval_batches < 0:
             raise ValueError(f"TrainConfig.eval_batches={self.eval_batches}: must be >= 0 or None")
+        if not 0 <= self.seed < 2**32:
+            raise ValueError(f"TrainConfig.seed={self.seed}: must be in [0, 2**32) (the data order's seed)")
+        if self.data.dataset != "clearpose" and self.model.num_source_views != 1:
+            raise ValueError(
+                f"model.num_source_views={self.model.num_source_views}: data.dataset={self.data.dataset!r} "
+                "has one source view per sample (TransCG's camera 2); more source views need ClearPose"
+            )
 
     def replace(self, **changes: Any) -> TrainConfig:
         return dataclasses.replace(self, **changes)
@@ -197,12 +204,27 @@ def _config_module(name_or_path: str) -> tuple[Any, str | None]:
         if spec is None or spec.loader is None:
             raise ValueError(f"config file {path}: cannot be imported as a Python module")
         module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
+        try:
+            spec.loader.exec_module(module)
+        except Exception as e:  # noqa: BLE001 -- the user's file: any error, named in one line
+            raise ValueError(f"config file {path}: {_error_in(e, path)}") from e
         return module, None
     name, _, variant = name_or_path.partition(":")
     if name not in config_names():
         raise FileNotFoundError(f"no config named {name!r}; known configs: {config_names()}")
     return importlib.import_module(f"tdc_jax.configs.{name}"), variant or None
+
+
+def _error_in(error: BaseException, path: str | Path | None) -> str:
+    """`error` in one line, with the line of `path` it was raised at (a syntax error's own line)."""
+    if isinstance(error, SyntaxError):
+        where = "" if error.filename == str(path) else f"{error.filename} "
+        return f"{where}line {error.lineno}: SyntaxError: {error.msg}"
+    import traceback
+
+    lines = [f.lineno for f in traceback.extract_tb(error.__traceback__) if path and f.filename == str(path)]
+    where = f"line {lines[-1]}: " if lines else ""
+    return f"{where}{type(error).__name__}: {error}"
 
 
 def _parse_value(text: str, current: Any, key: str) -> Any:
@@ -280,7 +302,14 @@ def load_config(name_or_path: str, overrides: Sequence[str] = ()) -> TrainConfig
     get_config = getattr(module, "get_config", None)
     if not callable(get_config):
         raise ValueError(f"config {name_or_path}: defines no get_config() function")
-    config = get_config(variant) if variant is not None else get_config()
+    try:
+        config = get_config(variant) if variant is not None else get_config()
+    except ValueError:
+        raise  # our configs' own refusals (an unknown variant) already say what is wrong
+    except Exception as e:  # noqa: BLE001 -- a config file's get_config() may raise anything
+        raise ValueError(
+            f"config {name_or_path}: get_config() failed: {_error_in(e, module.__file__)}"
+        ) from e
     if not isinstance(config, TrainConfig):
         raise ValueError(
             f"config {name_or_path}: get_config() returned {type(config).__name__}, not TrainConfig"
