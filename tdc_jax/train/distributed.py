@@ -29,11 +29,18 @@ def initialize(
     cross-process collectives go through gloo. Must run before anything touches a JAX device.
     """
     coordinator_address = coordinator_address or os.environ.get(ENV_COORDINATOR)
-    if num_processes is None and os.environ.get(ENV_NUM_PROCESSES):
-        num_processes = int(os.environ[ENV_NUM_PROCESSES])
-    if process_id is None and os.environ.get(ENV_PROCESS_ID):
-        process_id = int(os.environ[ENV_PROCESS_ID])
-    if num_processes is None or num_processes <= 1:
+    if num_processes is None:
+        num_processes = _env_int(ENV_NUM_PROCESSES)
+    if process_id is None:
+        process_id = _env_int(ENV_PROCESS_ID)
+    if num_processes is not None and num_processes < 1:
+        raise ValueError(f"num_processes={num_processes}: must be >= 1")
+    if num_processes is None and (coordinator_address is not None or process_id is not None):
+        raise ValueError(
+            "a coordinator address or process_id without num_processes: give the process count too "
+            f"(or ${ENV_NUM_PROCESSES}), or none of them for one process"
+        )
+    if num_processes is None or num_processes == 1:
         return
     if coordinator_address is None or process_id is None:
         raise ValueError(
@@ -47,6 +54,16 @@ def initialize(
     jax.distributed.initialize(
         coordinator_address=coordinator_address, num_processes=num_processes, process_id=process_id
     )
+
+
+def _env_int(name: str) -> int | None:
+    text = os.environ.get(name)
+    if not text:
+        return None
+    try:
+        return int(text)
+    except ValueError:
+        raise ValueError(f"${name}={text!r}: expected an integer") from None
 
 
 def is_main_process() -> bool:
