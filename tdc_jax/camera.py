@@ -45,20 +45,34 @@ def _matrix_from_json(obj: Any, p: Path, what: str) -> Any:
     return _matrix_from_json(obj[keys[0]], p, what)
 
 
+def _holds_bool(obj: Any) -> bool:
+    """Whether a JSON value holds true/false anywhere (numpy would read them as 1 and 0)."""
+    if isinstance(obj, bool):
+        return True
+    if isinstance(obj, dict):
+        return any(_holds_bool(v) for v in obj.values())
+    return isinstance(obj, list) and any(_holds_bool(v) for v in obj)
+
+
 def load_matrix(path: str | Path, what: str) -> np.ndarray:
     """A numeric matrix from .npy, .json (see `_matrix_from_json`) or text (.txt whitespace, .csv commas)."""
     p = io.require_file(path, f"{what} file")
     suffix = p.suffix.lower()
     try:
         if suffix == ".npy":
-            arr = np.load(p, allow_pickle=False)
+            arr = io.load_npy(p)
         elif suffix == ".json":
             try:
                 obj = json.loads(p.read_text())
-            except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
                 raise io.DatasetError(p, f"invalid JSON ({e})") from e
-            arr = np.asarray(_matrix_from_json(obj, p, what))
+            matrix = _matrix_from_json(obj, p, what)
+            if _holds_bool(matrix):
+                raise io.DatasetError(p, f"{what} must hold numbers, got {json.dumps(matrix)[:200]}")
+            arr = np.asarray(matrix)
         elif suffix in (".txt", ".csv"):
+            if not p.read_text().strip():
+                raise io.DatasetError(p, f"the {what} file is empty")
             arr = np.loadtxt(p, delimiter="," if suffix == ".csv" else None, dtype=np.float64, ndmin=2)
         else:
             raise io.DatasetError(
@@ -66,7 +80,7 @@ def load_matrix(path: str | Path, what: str) -> np.ndarray:
             )
     except io.DatasetError:
         raise
-    except (ValueError, OSError, EOFError, TypeError) as e:
+    except (ValueError, OSError, EOFError, TypeError, RecursionError) as e:
         raise io.DatasetError(p, f"could not read the {what} matrix ({e})") from e
     if arr.dtype.kind not in "iuf":
         raise io.DatasetError(p, f"{what} must hold numbers, got values of type {arr.dtype}")
@@ -104,27 +118,32 @@ def depth_to_metres(depth: np.ndarray, depth_scale: float, name: str) -> np.ndar
     return np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
 
 
+def read_depth_raw(path: str | Path) -> np.ndarray:
+    """Raw depth file as stored: a 16-bit PNG (uint16 units) or a .npy (integer units, or float metres)."""
+    p = io.require_file(path, "raw depth file")
+    return io.load_npy(p) if p.suffix.lower() == ".npy" else io.read_depth16(p)
+
+
 def read_depth(path: str | Path, depth_scale: float) -> np.ndarray:
     """Raw depth file -> float32 (H, W) metres: a 16-bit PNG or an integer .npy divided by `depth_scale`,
     a float .npy taken as metres (see `depth_to_metres`)."""
     check_depth_scale(depth_scale)
-    p = io.require_file(path, "raw depth file")
-    if p.suffix.lower() == ".npy":
-        try:
-            arr = np.load(p, allow_pickle=False)
-        except (ValueError, OSError, EOFError) as e:
-            raise io.DatasetError(p, f"not a readable .npy array ({e})") from e
-    else:
-        arr = io.read_depth16(p)
-    return depth_to_metres(arr, depth_scale, str(p))
+    return depth_to_metres(read_depth_raw(path), depth_scale, str(path))
 
 
 def check_depth_range(
-    depth: np.ndarray, d_min: float, d_max: float, depth_scale: float, name: str
+    depth: np.ndarray,
+    d_min: float,
+    d_max: float,
+    depth_scale: float,
+    name: str,
+    *,
+    given_in_metres: bool = False,
 ) -> list[str]:
     """Refuse raw depth (metres) that is all zero or has no pixel in the model's plane range [d_min, d_max]
     (the network would see only holes: wrong units, or a wrong --depth-scale); the message gives the
-    depth's range and the units-per-metre that would fit. A warning when under 20% of it is in range."""
+    depth's range and the units-per-metre that would fit. A warning when under 20% of it is in range.
+    given_in_metres: the depth was floating point, read as metres (`depth_scale` did not apply to it)."""
     valid = depth[depth > 0]
     if valid.size == 0:
         raise io.DatasetError(name, "the raw depth is all zero (no pixel has a measurement)")
@@ -132,23 +151,35 @@ def check_depth_range(
     if inside >= MIN_IN_RANGE_FRACTION:
         return []
     lo, med, hi = (float(v) for v in np.percentile(valid, [1, 50, 99]))
-    # Raw units are metres * depth_scale; scale s puts the median in range for med*scale/s in [d_min, d_max].
-    units = valid.astype(np.float64) * depth_scale
+    # Raw units are metres * depth_scale (the values themselves for float depth, read as metres); scale s
+    # puts the median in range for units / s in [d_min, d_max].
+    scale = 1.0 if given_in_metres else depth_scale
+    units = valid.astype(np.float64) * scale
     share = {s: float(((units / s >= d_min) & (units / s <= d_max)).mean()) for s in COMMON_DEPTH_SCALES}
     best = max(share, key=share.get)
-    fit = (
-        f"{best:g} units per metre would put {share[best]:.0%} in range"
-        if share[best] > inside
-        else f"a scale between {med * depth_scale / d_max:.4g} and {med * depth_scale / d_min:.4g} units per "
-        "metre would put its median in range"
-    )
+    if given_in_metres:
+        fit = (
+            f"divided by {best:g} it would put {share[best]:.0%} in range"
+            if share[best] > inside
+            else f"divided by {med / d_max:.4g} to {med / d_min:.4g} its median would be in range"
+        )
+        units_text = "read as metres (floating-point depth; --depth-scale applies to integer depth only)"
+        fix = "convert it to metres, or save it as integers and set --depth-scale"
+    else:
+        fit = (
+            f"{best:g} units per metre would put {share[best]:.0%} in range"
+            if share[best] > inside
+            else f"a scale between {med * depth_scale / d_max:.4g} and {med * depth_scale / d_min:.4g} units "
+            "per metre would put its median in range"
+        )
+        units_text, fix = f"at {depth_scale:g} units per metre", "set --depth-scale"
     what = (
-        f"the raw depth lies between {lo:.3g} and {hi:.3g} m (1st to 99th percentile; median {med:.3g} m) at "
-        f"{depth_scale:g} units per metre, and {inside:.0%} of it lies in the model's plane range "
-        f"[{d_min:g}, {d_max:g}] m; {fit}"
+        f"the raw depth lies between {lo:.3g} and {hi:.3g} m (1st to 99th percentile; median {med:.3g} m) "
+        f"{units_text}, and {inside:.0%} of it lies in the model's plane range [{d_min:g}, {d_max:g}] m; "
+        f"{fit}"
     )
     if inside == 0.0:
-        raise io.DatasetError(name, f"no raw depth pixel is usable: {what} (set --depth-scale)")
+        raise io.DatasetError(name, f"no raw depth pixel is usable: {what} ({fix})")
     return [f"{name}: {what}"]
 
 
@@ -186,6 +217,7 @@ __all__ = [
     "depth_to_metres",
     "load_matrix",
     "read_depth",
+    "read_depth_raw",
     "read_intrinsics",
     "read_pose",
 ]

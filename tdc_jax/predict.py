@@ -204,7 +204,9 @@ def check_inputs(
         _check_size(mask, hw, nm("mask"), nm("rgb"))
     K = io.validate_intrinsics(K, nm("K"))
     notes += camera.check_intrinsics_fit(K, hw, nm("K"))
-    notes += camera.check_depth_range(raw, *depth_range, depth_scale, nm("depth"))
+    notes += camera.check_depth_range(
+        raw, *depth_range, depth_scale, nm("depth"), given_in_metres=np.asarray(depth).dtype.kind == "f"
+    )
 
     srcs = [_rgb(s, nm(f"source[{i}]")) for i, s in enumerate(_as_list(source_rgb, 3))]
     v = len(srcs)
@@ -442,7 +444,8 @@ def read_inputs(
     source_depth_scale: float | None = None,
 ) -> dict[str, Any]:
     """Read every file (errors name the file) into `complete`'s keyword arguments, with `names` set to
-    the file paths so its checks name them too. Depths are read in metres (`camera.read_depth`)."""
+    the file paths so its checks name them too. Depths are passed as stored (integer units, or float
+    metres: `camera.read_depth_raw`), so that `check_inputs` knows which the file held."""
     camera.check_depth_scale(depth_scale)
     src_scale = camera.check_depth_scale(
         depth_scale if source_depth_scale is None else source_depth_scale, "--source-depth-scale"
@@ -463,7 +466,7 @@ def read_inputs(
     names = {"rgb": str(rgb), "depth": str(depth), "K": str(intrinsics)}
     kw: dict[str, Any] = {
         "rgb": io.read_rgb(rgb),
-        "depth": camera.read_depth(depth, depth_scale),
+        "depth": camera.read_depth_raw(depth),
         "K": camera.read_intrinsics(intrinsics),
         "depth_scale": depth_scale,
         "source_depth_scale": src_scale,
@@ -475,7 +478,7 @@ def read_inputs(
         kw["source_rgb"] = [io.read_rgb(s) for s in sources]
         names.update({f"source[{i}]": str(s) for i, s in enumerate(sources)})
     if source_depths:
-        kw["source_depth"] = [camera.read_depth(p, src_scale) for p in source_depths]
+        kw["source_depth"] = [camera.read_depth_raw(p) for p in source_depths]
         names.update({f"source_depth[{i}]": str(p) for i, p in enumerate(source_depths)})
     if source_intrinsics:
         kw["source_K"] = [camera.read_intrinsics(p) for p in source_intrinsics]

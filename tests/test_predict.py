@@ -255,3 +255,50 @@ def test_cli_refuses_before_any_model_work(tmp_path, scene_dir, capsys):
     assert "--frames replaces" in capsys.readouterr().err
     assert main([*args, "--ply-stride", "0"]) == 2
     assert "--ply-stride must be >= 1, got 0" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Red-team pass of 2026-12-15: messages that misled or named no file, a JSON true read as 1
+
+
+def test_float_depth_in_millimetres_gets_a_hint_that_works(tmp_path, scene_dir):
+    """A float .npy is read as metres whatever --depth-scale says: the refusal must say so and give the
+    divisor, not a --depth-scale that would change nothing."""
+    mm = cv2.imread(str(scene_dir / "depth.png"), cv2.IMREAD_UNCHANGED)
+    np.save(tmp_path / "d_mm.npy", mm.astype(np.float32))
+    for scale in (1000.0, 1.0):
+        kw = pred.read_inputs(
+            scene_dir / "rgb.png", tmp_path / "d_mm.npy", scene_dir / "K.json", depth_scale=scale
+        )
+        with pytest.raises(
+            DatasetError,
+            match=r"d_mm\.npy: no raw depth pixel is usable.*read as metres \(floating-point depth; "
+            r"--depth-scale applies to integer depth only\).*divided by 1000 it would put 100% in range",
+        ):
+            pred.check_inputs(**kw, depth_range=RANGE)
+    # The same numbers as integers are millimetres at the default scale, and usable.
+    np.save(tmp_path / "d_int.npy", mm.astype(np.int32))
+    kw = pred.read_inputs(scene_dir / "rgb.png", tmp_path / "d_int.npy", scene_dir / "K.json")
+    x = pred.check_inputs(**kw, depth_range=RANGE)
+    np.testing.assert_allclose(x.raw, np.where(mm > 0, mm / 1000.0, 0.0), rtol=1e-6)
+
+
+def test_malformed_matrix_files_are_one_error_naming_the_file(tmp_path):
+    cases = {
+        "bool.json": ("[[true, 0, 32], [0, 60, 24], [0, 0, 1]]", "intrinsics must hold numbers"),
+        "deep.json": ('{"K": ' * 5000 + "1" + "}" * 5000, "invalid JSON"),
+        "empty.txt": ("", "the intrinsics file is empty"),
+        "garbage.npy": ("garbage\n", r"not a \.npy file \(no NUMPY header"),
+    }
+    for name, (text, message) in cases.items():
+        (tmp_path / name).write_text(text)
+        with pytest.raises(DatasetError, match=f"{name}: {message}"):
+            camera.read_intrinsics(tmp_path / name)
+    with pytest.raises(FileNotFoundError, match=f"intrinsics file not found: {tmp_path} is a directory"):
+        camera.read_intrinsics(tmp_path)
+    with pytest.raises(DatasetError, match=r"garbage\.npy: not a \.npy file"):
+        camera.read_depth(tmp_path / "garbage.npy", 1000.0)
+    # A RealSense dump may hold booleans in other fields: only the matrix is checked.
+    dump = {"fx": 60.0, "fy": 58.0, "ppx": 31.5, "ppy": 23.5, "width": 64, "height": 48, "flip": True}
+    (tmp_path / "rs.json").write_text(json.dumps(dump))
+    np.testing.assert_allclose(camera.read_intrinsics(tmp_path / "rs.json"), K)

@@ -23,6 +23,7 @@ PathLike = str | os.PathLike
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # The IEND chunk (length 0, type, CRC) closes every complete PNG: its absence means the file was cut short.
 _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
+_NPY_MAGIC = b"\x93NUMPY"
 
 
 class DatasetError(ValueError):
@@ -42,9 +43,24 @@ class DatasetError(ValueError):
 def require_file(path: PathLike, what: str = "file") -> Path:
     """Return `path` as a Path, or raise FileNotFoundError naming it (and what it should have been)."""
     p = Path(path)
+    if p.is_dir():
+        raise FileNotFoundError(f"{what} not found: {p} is a directory")
     if not p.is_file():
         raise FileNotFoundError(f"{what} not found: {p}")
     return p
+
+
+def load_npy(path: PathLike) -> np.ndarray:
+    """A numeric `.npy` file's array (no pickles), or DatasetError naming the file."""
+    p = Path(path)
+    with p.open("rb") as f:
+        magic = f.read(len(_NPY_MAGIC))
+    if magic != _NPY_MAGIC:
+        raise DatasetError(p, "not a .npy file (no NUMPY header; save it with numpy.save)")
+    try:
+        return np.load(p, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        raise DatasetError(p, f"not a readable .npy array ({e})") from e
 
 
 def _decode_png(path: PathLike) -> np.ndarray:
@@ -101,7 +117,7 @@ def read_json(path: PathLike, what: str = "metadata file") -> dict[str, Any]:
     p = require_file(path, what)
     try:
         obj = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
         raise DatasetError(p, f"invalid JSON ({e})") from e
     if not isinstance(obj, dict):
         raise DatasetError(p, f"expected a JSON object, got {type(obj).__name__}")
@@ -144,10 +160,7 @@ def validate_rigid(T: np.ndarray, source: PathLike) -> np.ndarray:
 def read_npy_matrix(path: PathLike, kind: str) -> np.ndarray:
     """`.npy` calibration file -> validated float64 matrix; kind is "intrinsics" (3x3) or "rigid" (4x4)."""
     p = require_file(path, f"{kind} calibration file")
-    try:
-        arr = np.load(p, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as e:
-        raise DatasetError(p, f"not a readable .npy array ({e})") from e
+    arr = load_npy(p)
     return validate_intrinsics(arr, p) if kind == "intrinsics" else validate_rigid(arr, p)
 
 
