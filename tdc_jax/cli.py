@@ -73,6 +73,8 @@ def _train(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"error: {e} (flags: --coordinator, --num-processes, --process-id)", file=sys.stderr)
         return 2
+    import jax
+
     from tdc_jax.train.checkpoint import CorruptCheckpointError
     from tdc_jax.train.config import load_config
     from tdc_jax.train.loop import NonFiniteLossError, train
@@ -105,6 +107,12 @@ def _train(args: argparse.Namespace) -> int:
     except (ValueError, OSError, RunLockedError, CorruptCheckpointError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except jax.errors.JaxRuntimeError as e:
+        if "RESOURCE_EXHAUSTED" not in str(e):
+            raise
+        print(f"error: out of memory ({str(e).splitlines()[0]}); the checkpoints in {args.workdir} are kept. "
+              "Lower --batch-size or model.image_size, or set model.remat=true", file=sys.stderr)
+        return 1
     return 130 if summary.get("interrupted") else 0
 
 
@@ -179,8 +187,13 @@ def _add_check_data(sub: argparse._SubParsersAction) -> None:
 def _check_data(args: argparse.Namespace) -> int:
     from tdc_jax.data.check import check_dataset
 
+    lo, hi = args.depth_range
+    if not 0.0 <= lo < hi:
+        print(f"error: --depth-range MIN MAX must satisfy 0 <= MIN < MAX (metres), got {lo:g} {hi:g}",
+              file=sys.stderr)
+        return 2
     report = check_dataset(args.root, args.format, progress=not args.no_progress, threads=args.threads,
-                           depth_range=tuple(args.depth_range))
+                           depth_range=(lo, hi))
     for line in report.problems + report.notes:
         print(line)
     print(report.summary())
@@ -225,7 +238,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from tdc_jax.train.checkpoint import Checkpointer
+    from tdc_jax.train.checkpoint import Checkpointer, CorruptCheckpointError
     from tdc_jax.train.evaluate import evaluate_run, format_metrics_table, format_result
 
     dataset = args.dataset or ("transcg" if args.data else None)
@@ -234,6 +247,8 @@ def _evaluate(args: argparse.Namespace) -> int:
             raise ValueError(f"--batch-size must be >= 1, got {args.batch_size}")
         if args.max_batches is not None and args.max_batches < 1:
             raise ValueError(f"--max-batches must be >= 1, got {args.max_batches}")
+        if args.max_images < 0:
+            raise ValueError(f"--max-images must be >= 0, got {args.max_images}")
         checkpointer = Checkpointer.of_run(args.workdir)
         try:
             step, config = checkpointer.step_and_config(args.step)
@@ -252,6 +267,9 @@ def _evaluate(args: argparse.Namespace) -> int:
         )
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except CorruptCheckpointError as e:
+        print(f"error: {e}; evaluate another checkpoint with --step", file=sys.stderr)
         return 2
     print(f"{report['config']} step {report['step']} on {report['dataset']} {report['split']}"
           f"{' ' + report['category'] if report['category'] else ''} ({report['num_samples']} samples, "
@@ -315,6 +333,7 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
 
 def _predict(args: argparse.Namespace) -> int:
     from tdc_jax import predict as pred
+    from tdc_jax.train.checkpoint import CorruptCheckpointError
 
     out = Path(args.out)
     common = {"intrinsics": args.intrinsics, "depth_scale": args.depth_scale,
@@ -356,6 +375,9 @@ def _predict(args: argparse.Namespace) -> int:
         model, config, step = load_run(args.workdir, step)
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
+        return 2
+    except CorruptCheckpointError as e:
+        print(f"error: {e}; use another checkpoint with --step", file=sys.stderr)
         return 2
     from tqdm import tqdm
 
@@ -401,7 +423,12 @@ def main(argv: list[str] | None = None) -> int:
     if handler is None:
         parser.print_help()
         return 2
-    return int(handler(args) or 0)
+    try:
+        return int(handler(args) or 0)
+    except KeyboardInterrupt:  # train stops on its own signal handler; the others end here
+        again = "; rerun the same command to resume" if args.command == "render" else ""
+        print(f"\ninterrupted: tdc-jax {args.command} stopped{again}", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

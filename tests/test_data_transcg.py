@@ -455,3 +455,48 @@ def test_public_names_import_lazily():
         """
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+# Red-team pass of 2026-12-15.
+
+
+def test_check_data_on_a_missing_root_says_so_in_one_line(tmp_path, capsys):
+    from tdc_jax.cli import main
+
+    for root in (tmp_path / "absent", Path(shutil.copy(__file__, tmp_path / "a_file.py"))):
+        assert main(["check-data", str(root), "--no-progress"]) == 1
+        lines = capsys.readouterr().out.splitlines()
+        summary = f"transcg dataset {root}: 0 perspectives, 0 files: 1 problem(s)"
+        assert lines == [f"TransCG root directory not found: {root}", summary]
+
+
+@pytest.mark.parametrize("lo, hi", [("1.5", "0.3"), ("nan", "nan"), ("-1", "2")])
+def test_check_data_refuses_a_bad_depth_range_in_one_line(transcg_root, capsys, lo, hi):
+    from tdc_jax.cli import main
+
+    assert main(["check-data", str(transcg_root), "--depth-range", lo, hi, "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert (
+        err.startswith("error: --depth-range MIN MAX must satisfy 0 <= MIN < MAX")
+        and len(err.splitlines()) == 1
+    )
+
+
+def test_a_directory_where_a_file_belongs_and_a_non_npy_calibration_are_named(fresh_root):
+    png = fresh_root / "scene1" / "0" / "depth1.png"
+    png.unlink()
+    png.mkdir()
+    npy = fresh_root / "camera_intrinsics" / "1-camIntrinsics-D435.npy"
+    npy.write_text("garbage\n")
+    problems = _check(fresh_root).problems
+    assert f"PNG file not found: {png} is a directory" in problems
+    assert f"{npy}: not a .npy file (no NUMPY header; save it with numpy.save)" in problems
+
+
+def test_missing_extrinsic_hint_names_the_option_of_each_command(fresh_root):
+    (fresh_root / "T_camera2_camera1.npy").unlink()
+    with pytest.raises(FileNotFoundError) as e:
+        TransCG(fresh_root, "train")
+    assert "tdc-jax evaluate --extrinsic" in str(
+        e.value
+    ) and "tdc-jax train --set data.extrinsic_path=" in str(e.value)

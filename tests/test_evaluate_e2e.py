@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 
 import cv2
 import grain
@@ -285,3 +286,40 @@ def test_predict_frames_folder(run_dir, tmp_path, capsys):
         assert info["pose_estimates"][0]["inliers"] >= 30
         np.testing.assert_allclose(info["T_src_ref"][0], T_true, atol=0.01)
         assert _png(out / k / "depth.png").shape == (96, 128)
+
+
+def test_a_corrupt_checkpoint_is_one_line_for_evaluate_and_predict(run_dir, tmp_path, capsys):
+    """Red-team pass of 2026-12-15: both printed CorruptCheckpointError's traceback."""
+    import shutil
+
+    run = Path(shutil.copytree(run_dir, tmp_path / "run"))
+    (run / "checkpoints" / str(STEP) / "config" / "metadata").write_text("")  # an emptied config item
+    frame = write_scene(tmp_path / "frame", two_view_scene(48, 64))
+    commands = {
+        "evaluate": ["evaluate", "--workdir", str(run), "--out", str(tmp_path / "e"), "--no-progress"],
+        "predict": [*predict_cli_args(run, frame, tmp_path / "p"), "--no-progress"],
+    }
+    for args in commands.values():
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: corrupt checkpoint {run / 'checkpoints' / str(STEP) / 'config'}")
+        assert "Traceback" not in err and len(err.splitlines()) == 1
+    # Flipped bytes in the state: the checksum names the checkpoint; nothing is written.
+    shutil.rmtree(run)
+    shutil.copytree(run_dir, run)
+    big = max((run / "checkpoints" / str(STEP) / "state").rglob("*"), key=lambda p: p.stat().st_size)
+    data = bytearray(big.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    big.write_bytes(bytes(data))
+    assert main(commands["evaluate"]) == 2
+    err = capsys.readouterr().err
+    assert f"corrupt checkpoint {run / 'checkpoints'}" in err and "--step" in err and "Traceback" not in err
+    assert not (tmp_path / "e" / "metrics.json").exists()
+
+
+def test_evaluate_refuses_a_negative_max_images(run_dir, tmp_path, capsys):
+    """It printed "wrote .../images" for a folder it never wrote."""
+    out = tmp_path / "e"
+    assert main(["evaluate", "--workdir", str(run_dir), "--max-images", "-1", "--out", str(out)]) == 2
+    assert capsys.readouterr().err == "error: --max-images must be >= 0, got -1\n"
+    assert not out.exists()

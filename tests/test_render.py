@@ -178,3 +178,21 @@ def test_never_writes_into_a_directory_it_did_not_create(tmp_path):
     afile.write_text("x")
     with pytest.raises(FileExistsError, match="is not a directory"):
         render.render_dataset(afile, 1, image_size=(32, 24), spp=1)
+
+
+def test_cli_refuses_a_negative_seed_and_reports_ctrl_c_in_one_line(tmp_path, capsys, monkeypatch):
+    from tdc_jax.cli import main
+
+    assert (
+        main(["render", "--out", str(tmp_path / "s"), "--seed", "-1", "--scenes", "1", "--no-progress"]) == 2
+    )
+    assert capsys.readouterr().err == "error: seed must be an integer >= 0, got -1\n"
+    assert not (tmp_path / "s").exists()
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(render, "render_dataset", interrupted)
+    assert main(["render", "--out", str(tmp_path / "s"), "--scenes", "1", "--no-progress"]) == 130
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "tdc-jax render stopped; rerun the same command to resume" in err

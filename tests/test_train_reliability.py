@@ -340,3 +340,24 @@ def test_disk_full_during_training_is_one_clear_line_and_resumes_after_making_ro
     assert read["rc2"].strip() == "0", read["out2"][-3000:]
     assert f"resuming {workdir} from step 2" in read["out2"]
     assert read["kept2"].split() == ["2", "4"], read["kept2"]
+
+
+def test_out_of_memory_is_one_line_naming_what_to_lower(tmp_path, capsys, monkeypatch):
+    """Red-team pass of 2026-12-15: the clearpose recipe on a small machine ended in XLA's traceback."""
+    import jax
+
+    from tdc_jax.train import loop
+
+    def out_of_memory(*args, **kwargs):
+        raise jax.errors.JaxRuntimeError(
+            "RESOURCE_EXHAUSTED: Out of memory allocating 26324959088 bytes.\nmore"
+        )
+
+    monkeypatch.setattr(loop, "train", out_of_memory)
+    assert main(["train", "--config", "smoke", "--workdir", str(tmp_path / "run"), "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert err.startswith(
+        "error: out of memory (RESOURCE_EXHAUSTED: Out of memory allocating 26324959088 bytes.)"
+    )
+    assert "Lower --batch-size or model.image_size" in err

@@ -166,6 +166,9 @@ def check_transcg(
     root = Path(root)
     depth_range = io.validate_depth_range(depth_range)
     report = Report(root, "transcg")
+    if not root.is_dir():
+        report.problems.append(f"TransCG root directory not found: {root}")
+        return report
     meta_path = root / "metadata.json"
     meta = _attempt(report, io.read_json, meta_path, "TransCG root metadata.json")
     Ks = {}

@@ -549,6 +549,8 @@ def _open_render_dir(root: Path, config: dict[str, Any]) -> Path:
         if int(v) != v or v < lo:
             raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
         config[name] = int(v)
+    if int(config["seed"]) != config["seed"] or config["seed"] < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {config['seed']!r}")
     if not 0.0 <= config["test_fraction"] < 1.0:
         raise ValueError(f"test_fraction must be in [0, 1), got {config['test_fraction']}")
     cfg_path = root / "render_config.json"

@@ -122,8 +122,8 @@ def find_extrinsic(root: Path, extrinsic_path: PathLike | None = None) -> Path:
     raise FileNotFoundError(
         "the D435->L515 extrinsic T_camera2_camera1.npy was not found (looked at "
         + ", ".join(str(p) for p in candidates)
-        + "); TransCG's download may keep it elsewhere: pass its path with --extrinsic "
-        "(extrinsic_path= in Python)"
+        + "); TransCG's download may keep it elsewhere: pass its path (tdc-jax evaluate --extrinsic, "
+        "tdc-jax train --set data.extrinsic_path=..., extrinsic_path= in Python)"
     )
 
 
