@@ -39,20 +39,32 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         "(raise --steps to continue it, or --overwrite to start afresh).",
     )
     p.add_argument("--workdir", required=True, help="run directory (checkpoints, metrics.jsonl, images)")
-    p.add_argument("--config", default="demo",
-                   help="NAME[:VARIANT] of an installed config (demo, smoke, transcg, clearpose[:no_injection"
-                   "|:no_injection_unet|:no_refinement]) or a path to a .py file, which is executed "
-                   "(default: demo)")
+    p.add_argument(
+        "--config",
+        default="demo",
+        help="NAME[:VARIANT] of an installed config (demo, smoke, transcg, clearpose[:no_injection"
+        "|:no_injection_unet|:no_refinement]) or a path to a .py file, which is executed "
+        "(default: demo)",
+    )
     p.add_argument("--data", help="dataset root directory (default: the built-in synthetic set)")
-    p.add_argument("--dataset", choices=("transcg", "clearpose", "synthetic"),
-                   help="layout of --data (default: transcg when --data is given)")
+    p.add_argument(
+        "--dataset",
+        choices=("transcg", "clearpose", "synthetic"),
+        help="layout of --data (default: transcg when --data is given)",
+    )
     p.add_argument("--steps", type=int, help="number of optimizer steps (overrides the config)")
     p.add_argument("--batch-size", type=int, help="global batch size (overrides the config)")
     p.add_argument("--checkpoint-every", type=int, help="steps between checkpoints")
     p.add_argument("--log-every", type=int, help="steps between metrics.jsonl records")
     p.add_argument("--eval-every", type=int, help="steps between validations (0 = only at the end)")
-    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override, repeatable (e.g. --set model.num_planes=8 --set seed=1)")
+    p.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config override, repeatable (e.g. --set model.num_planes=8 --set seed=1)",
+    )
     p.add_argument("--overwrite", action="store_true", help="delete earlier run artefacts first")
     p.add_argument("--no-progress", action="store_true", help="no progress bar (e.g. for log files)")
     p.add_argument("--coordinator", help="multi-host: coordinator host:port (or $TDC_COORDINATOR)")
@@ -110,8 +122,11 @@ def _train(args: argparse.Namespace) -> int:
     except jax.errors.JaxRuntimeError as e:
         if "RESOURCE_EXHAUSTED" not in str(e):
             raise
-        print(f"error: out of memory ({str(e).splitlines()[0]}); the checkpoints in {args.workdir} are kept. "
-              "Lower --batch-size or model.image_size, or set model.remat=true", file=sys.stderr)
+        print(
+            f"error: out of memory ({str(e).splitlines()[0]}); the checkpoints in {args.workdir} are kept. "
+            "Lower --batch-size or model.image_size, or set model.remat=true",
+            file=sys.stderr,
+        )
         return 1
     return 130 if summary.get("interrupted") else 0
 
@@ -154,15 +169,22 @@ def _render(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     try:
         root = render_dataset(
-            args.out, args.scenes, image_size=args.size, spp=args.spp, seed=args.seed,
-            perspectives_per_scene=args.perspectives, test_fraction=args.test_fraction,
+            args.out,
+            args.scenes,
+            image_size=args.size,
+            spp=args.spp,
+            seed=args.seed,
+            perspectives_per_scene=args.perspectives,
+            test_fraction=args.test_fraction,
             progress=not args.no_progress,
         )
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    print(f"rendered {args.scenes} scenes x {args.perspectives} perspectives into {root} "
-          f"in {time.perf_counter() - t0:.1f} s; contact sheet: {root / 'contact_sheet.png'}")
+    print(
+        f"rendered {args.scenes} scenes x {args.perspectives} perspectives into {root} "
+        f"in {time.perf_counter() - t0:.1f} s; contact sheet: {root / 'contact_sheet.png'}"
+    )
     return 0
 
 
@@ -176,9 +198,14 @@ def _add_check_data(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("root", help="dataset root directory")
     p.add_argument("--format", choices=("transcg", "clearpose"), default="transcg", help="dataset layout")
-    p.add_argument("--depth-range", type=float, nargs=2, metavar=("MIN", "MAX"), default=(0.3, 1.5),
-                   help="the model's plane range in metres, to report ground truth it cannot reach "
-                   "(default: 0.3 1.5)")
+    p.add_argument(
+        "--depth-range",
+        type=float,
+        nargs=2,
+        metavar=("MIN", "MAX"),
+        default=(0.3, 1.5),
+        help="the model's plane range in metres, to report ground truth it cannot reach (default: 0.3 1.5)",
+    )
     p.add_argument("--threads", type=int, help="parallel readers (default: one per CPU core)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(handler=_check_data)
@@ -189,11 +216,14 @@ def _check_data(args: argparse.Namespace) -> int:
 
     lo, hi = args.depth_range
     if not 0.0 <= lo < hi:
-        print(f"error: --depth-range MIN MAX must satisfy 0 <= MIN < MAX (metres), got {lo:g} {hi:g}",
-              file=sys.stderr)
+        print(
+            f"error: --depth-range MIN MAX must satisfy 0 <= MIN < MAX (metres), got {lo:g} {hi:g}",
+            file=sys.stderr,
+        )
         return 2
-    report = check_dataset(args.root, args.format, progress=not args.no_progress, threads=args.threads,
-                           depth_range=(lo, hi))
+    report = check_dataset(
+        args.root, args.format, progress=not args.no_progress, threads=args.threads, depth_range=(lo, hi)
+    )
     for line in report.problems + report.notes:
         print(line)
     print(report.summary())
@@ -205,8 +235,9 @@ def _refuse_existing_out(out: Path, overwrite: bool) -> None:
     if out.exists() and not out.is_dir():
         raise FileExistsError(f"--out {out} exists and is not a directory")
     if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise FileExistsError(f"--out {out} already exists and is not empty; pass --overwrite to replace "
-                              "its files")
+        raise FileExistsError(
+            f"--out {out} already exists and is not empty; pass --overwrite to replace its files"
+        )
 
 
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
@@ -221,12 +252,19 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workdir", required=True, help="training run directory (holds checkpoints/)")
     p.add_argument("--step", type=int, help="checkpoint step (default: the latest)")
     p.add_argument("--data", help="dataset root directory (default: the run's own data)")
-    p.add_argument("--dataset", choices=("transcg", "clearpose", "synthetic"),
-                   help="layout of --data (default: transcg when --data is given, else the run's dataset)")
-    p.add_argument("--split", default="test", help="split to score (default: test; ClearPose also "
-                   "set1_test, ...)")
-    p.add_argument("--category", help="ClearPose test category (e.g. heavy_occlusion), or 'all': each of the "
-                   "six and their mean (default: every test scene at once)")
+    p.add_argument(
+        "--dataset",
+        choices=("transcg", "clearpose", "synthetic"),
+        help="layout of --data (default: transcg when --data is given, else the run's dataset)",
+    )
+    p.add_argument(
+        "--split", default="test", help="split to score (default: test; ClearPose also set1_test, ...)"
+    )
+    p.add_argument(
+        "--category",
+        help="ClearPose test category (e.g. heavy_occlusion), or 'all': each of the "
+        "six and their mean (default: every test scene at once)",
+    )
     p.add_argument("--extrinsic", help="TransCG T_camera2_camera1.npy when not at its standard place")
     p.add_argument("--out", help="output directory (default: WORKDIR/eval/<dataset>-<split>-step<N>)")
     p.add_argument("--batch-size", type=int, help="batch size (default: the run's eval_batch_size)")
@@ -261,9 +299,18 @@ def _evaluate(args: argparse.Namespace) -> int:
             out = Path(args.workdir) / "eval" / f"{name}-step{step}"
         _refuse_existing_out(out, args.overwrite)
         report = evaluate_run(
-            args.workdir, out, step=step, dataset=dataset, root=args.data, split=args.split,
-            category=args.category, extrinsic_path=args.extrinsic, batch_size=args.batch_size,
-            max_batches=args.max_batches, max_images=args.max_images, progress=not args.no_progress,
+            args.workdir,
+            out,
+            step=step,
+            dataset=dataset,
+            root=args.data,
+            split=args.split,
+            category=args.category,
+            extrinsic_path=args.extrinsic,
+            batch_size=args.batch_size,
+            max_batches=args.max_batches,
+            max_images=args.max_images,
+            progress=not args.no_progress,
         )
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
@@ -271,9 +318,11 @@ def _evaluate(args: argparse.Namespace) -> int:
     except CorruptCheckpointError as e:
         print(f"error: {e}; evaluate another checkpoint with --step", file=sys.stderr)
         return 2
-    print(f"{report['config']} step {report['step']} on {report['dataset']} {report['split']}"
-          f"{' ' + report['category'] if report['category'] else ''} ({report['num_samples']} samples, "
-          f"{report['root']}):")
+    print(
+        f"{report['config']} step {report['step']} on {report['dataset']} {report['split']}"
+        f"{' ' + report['category'] if report['category'] else ''} ({report['num_samples']} samples, "
+        f"{report['root']}):"
+    )
     if "categories" in report:
         for name, result in report["categories"].items():
             print(f"\n{name} ({result['num_samples']} samples):\n{format_result(result)}")
@@ -303,26 +352,50 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--step", type=int, help="checkpoint step (default: the latest)")
     p.add_argument("--rgb", help="reference colour image (PNG)")
     p.add_argument("--depth", help="reference raw depth: 16-bit PNG (--depth-scale) or .npy")
-    p.add_argument("--intrinsics", required=True,
-                   help="3x3 intrinsics at the image's size: .npy, .txt, .json ([[..]], {fx,fy,cx,cy}, or a "
-                   "RealSense dump with fx fy ppx ppy)")
+    p.add_argument(
+        "--intrinsics",
+        required=True,
+        help="3x3 intrinsics at the image's size: .npy, .txt, .json ([[..]], {fx,fy,cx,cy}, or a "
+        "RealSense dump with fx fy ppx ppy)",
+    )
     p.add_argument("--mask", help="transparent-object mask PNG (non-zero = transparent; default: predicted)")
     p.add_argument("--source", action="append", default=[], help="source colour image (PNG), repeatable")
-    p.add_argument("--source-depth", action="append", default=[],
-                   help="raw depth of each --source, to estimate its pose (instead of --pose)")
-    p.add_argument("--source-intrinsics", action="append", default=[],
-                   help="intrinsics of the source views: once (shared) or once per --source (default: "
-                   "--intrinsics; required for a source of another size)")
-    p.add_argument("--pose", action="append", default=[],
-                   help="T_src_ref 4x4 (or 3x4) per --source, in the order of --source (.npy/.json/.txt)")
+    p.add_argument(
+        "--source-depth",
+        action="append",
+        default=[],
+        help="raw depth of each --source, to estimate its pose (instead of --pose)",
+    )
+    p.add_argument(
+        "--source-intrinsics",
+        action="append",
+        default=[],
+        help="intrinsics of the source views: once (shared) or once per --source (default: "
+        "--intrinsics; required for a source of another size)",
+    )
+    p.add_argument(
+        "--pose",
+        action="append",
+        default=[],
+        help="T_src_ref 4x4 (or 3x4) per --source, in the order of --source (.npy/.json/.txt)",
+    )
     p.add_argument("--frames", help="folder of NNNNNN-color.png / NNNNNN-depth.png frames (instead of --rgb)")
     p.add_argument("--gap", type=int, default=1, help="with --frames: pair frame i with frame i+GAP")
-    p.add_argument("--depth-scale", type=float, default=1000.0,
-                   help="depth units per metre (default: 1000 = millimetres; TransCG L515: 4000)")
-    p.add_argument("--source-depth-scale", type=float, help="units per metre of --source-depth "
-                   "(default: --depth-scale)")
-    p.add_argument("--no-keep-raw", dest="keep_raw", action="store_false",
-                   help="deliver the network's full depth map, not the raw depth outside the mask")
+    p.add_argument(
+        "--depth-scale",
+        type=float,
+        default=1000.0,
+        help="depth units per metre (default: 1000 = millimetres; TransCG L515: 4000)",
+    )
+    p.add_argument(
+        "--source-depth-scale", type=float, help="units per metre of --source-depth (default: --depth-scale)"
+    )
+    p.add_argument(
+        "--no-keep-raw",
+        dest="keep_raw",
+        action="store_false",
+        help="deliver the network's full depth map, not the raw depth outside the mask",
+    )
     p.add_argument("--ply-stride", type=int, default=1, help="points.ply: every N-th pixel in x and y")
     p.add_argument("--min-inliers", type=int, default=30, help="fewest PnP inliers for an estimated pose")
     p.add_argument("--out", required=True, help="output directory (with --frames: one folder per frame)")
@@ -336,26 +409,46 @@ def _predict(args: argparse.Namespace) -> int:
     from tdc_jax.train.checkpoint import CorruptCheckpointError
 
     out = Path(args.out)
-    common = {"intrinsics": args.intrinsics, "depth_scale": args.depth_scale,
-              "source_depth_scale": args.source_depth_scale, "source_intrinsics": args.source_intrinsics}
+    common = {
+        "intrinsics": args.intrinsics,
+        "depth_scale": args.depth_scale,
+        "source_depth_scale": args.source_depth_scale,
+        "source_intrinsics": args.source_intrinsics,
+    }
     try:
-        for flag, value, least in (("--ply-stride", args.ply_stride, 1),
-                                   ("--min-inliers", args.min_inliers, 6)):
+        for flag, value, least in (
+            ("--ply-stride", args.ply_stride, 1),
+            ("--min-inliers", args.min_inliers, 6),
+        ):
             if value < least:
                 raise ValueError(f"{flag} must be >= {least}, got {value}")
         if args.frames is not None:
             if args.rgb or args.depth or args.mask or args.source or args.source_depth or args.pose:
                 raise ValueError("--frames replaces --rgb, --depth, --mask, --source, --source-depth, --pose")
             jobs = [
-                (out / color.name.split("-")[0], {"rgb": color, "depth": depth, "sources": [src],
-                                                   "source_depths": [src_depth], **common})
+                (
+                    out / color.name.split("-")[0],
+                    {"rgb": color, "depth": depth, "sources": [src], "source_depths": [src_depth], **common},
+                )
                 for color, depth, src, src_depth in pred.frame_pairs(args.frames, args.gap)
             ]
         elif args.rgb is None or args.depth is None:
             raise ValueError("give --rgb and --depth (or --frames DIR)")
         else:
-            jobs = [(out, {"rgb": args.rgb, "depth": args.depth, "mask": args.mask, "sources": args.source,
-                           "source_depths": args.source_depth, "poses": args.pose, **common})]
+            jobs = [
+                (
+                    out,
+                    {
+                        "rgb": args.rgb,
+                        "depth": args.depth,
+                        "mask": args.mask,
+                        "sources": args.source,
+                        "source_depths": args.source_depth,
+                        "poses": args.pose,
+                        **common,
+                    },
+                )
+            ]
         inputs = [args.intrinsics, *args.source_intrinsics]
         for _, job in jobs:
             inputs += [job["rgb"], job["depth"], *job["sources"], *job["source_depths"]]
@@ -387,10 +480,19 @@ def _predict(args: argparse.Namespace) -> int:
     for i, (folder, job) in enumerate(bar):
         try:
             kw = first if i == 0 else pred.read_inputs(**job)
-            result = pred.complete(model, **kw, keep_raw=args.keep_raw, ply_stride=args.ply_stride,
-                                   min_inliers=args.min_inliers, warn=False)
-            inputs = {k: [str(p) for p in v] if isinstance(v, list) else str(v)
-                      for k, v in job.items() if v is not None and (k not in common or k == "intrinsics")}
+            result = pred.complete(
+                model,
+                **kw,
+                keep_raw=args.keep_raw,
+                ply_stride=args.ply_stride,
+                min_inliers=args.min_inliers,
+                warn=False,
+            )
+            inputs = {
+                k: [str(p) for p in v] if isinstance(v, list) else str(v)
+                for k, v in job.items()
+                if v is not None and (k not in common or k == "intrinsics")
+            }
             pred.write_outputs(folder, result, {**run, "inputs": inputs})
         except (ValueError, FileNotFoundError, OSError) as e:
             if len(jobs) == 1:
@@ -402,17 +504,21 @@ def _predict(args: argparse.Namespace) -> int:
         for line in result.info["warnings"]:
             tqdm.write(f"warning: {line}", file=sys.stderr)
     if len(jobs) > 1:
-        print(f"completed {len(jobs) - len(failed)} of {len(jobs)} frames with {config.name} step {step} "
-              f"into {out}/NNNNNN/" + (f"; failed: {', '.join(failed)}" if failed else ""))
+        print(
+            f"completed {len(jobs) - len(failed)} of {len(jobs)} frames with {config.name} step {step} "
+            f"into {out}/NNNNNN/" + (f"; failed: {', '.join(failed)}" if failed else "")
+        )
         return 1 if failed else 0
     info = result.info
     w, h = info["image_size"]
     poses = "" if info["views"] == "single" else f", {info['pose_source']} pose"
     inliers = [e["inliers"] for e in info["pose_estimates"] if e]
-    print(f"completed depth {w}x{h} ({info['views']}-view, {info['mask_source']} mask{poses}"
-          f"{f', PnP inliers {inliers}' if inliers else ''}) with {config.name} step {step}; wrote "
-          f"{out}/depth.png ({info['depth_units_per_metre']:g} units/m), depth.npy (m), points.ply "
-          f"({info['num_points']} points)")
+    print(
+        f"completed depth {w}x{h} ({info['views']}-view, {info['mask_source']} mask{poses}"
+        f"{f', PnP inliers {inliers}' if inliers else ''}) with {config.name} step {step}; wrote "
+        f"{out}/depth.png ({info['depth_units_per_metre']:g} units/m), depth.npy (m), points.ply "
+        f"({info['num_points']} points)"
+    )
     return 0
 
 
