@@ -1,6 +1,6 @@
 """TDCNet in JAX against its PyTorch twin (experiments/torch_twin.py), same weights, same work.
 
-    python experiments/bench.py --quick --json experiments/results/bench_quick.json   # paper, few repeats
+    python experiments/bench.py --quick --json experiments/results/bench_quick.json  # 1 repeat, no bf16 train
     python experiments/bench.py --preset small --json /tmp/bench_small.json
     python experiments/bench.py --scaling --json experiments/results/scaling.json      # JAX only
 
@@ -355,11 +355,13 @@ def compare(args) -> dict:
         del model
         raw, depths = {}, {}
         for dtype in ("float32", "bfloat16"):
+            # --quick: the bfloat16 train steps (two more compiles and slow steps) are left out.
+            what = ["--what", "infer"] if args.quick and dtype == "bfloat16" else []
             for side in ("jax", "torch"):
                 name = f"{side}_{dtype}"
                 print(f"== {name}", flush=True)
                 depth_out = os.path.join(tmp, f"{name}.npy")
-                raw[name] = run_worker(side, dtype, args, state=state, depth_out=depth_out)
+                raw[name] = run_worker(side, dtype, args, state=state, depth_out=depth_out, extra=what)
                 depths[name] = np.load(depth_out)
     result["raw"] = raw
 
@@ -373,10 +375,12 @@ def compare(args) -> dict:
         "torch_bfloat16_vs_float32": diff("torch_bfloat16", "torch_float32"),
     }
     for suffix, dtype in (("", "float32"), ("_bf16", "bfloat16")):
+        jax_raw, torch_raw = raw[f"jax_{dtype}"], raw[f"torch_{dtype}"]
+        timed = "train_step_s" in jax_raw  # not for bfloat16 under --quick
         result[f"train_step_ratio{suffix}"] = (
-            raw[f"jax_{dtype}"]["train_step_s"] / raw[f"torch_{dtype}"]["train_step_s"]
+            jax_raw["train_step_s"] / torch_raw["train_step_s"] if timed else None
         )
-        result[f"infer_ratio{suffix}"] = raw[f"jax_{dtype}"]["infer_s"] / raw[f"torch_{dtype}"]["infer_s"]
+        result[f"infer_ratio{suffix}"] = jax_raw["infer_s"] / torch_raw["infer_s"]
     result["load_average_end"] = os.getloadavg()
     return result
 
@@ -390,14 +394,20 @@ def print_table(result: dict) -> None:
     )
     print(f"{'':<16}{'train step s':>13}{'infer s':>10}{'first train s':>15}{'first infer s':>15}", end="")
     print(f"{'peak GiB':>10}")
+
+    def cell(value, width: int, digits: int) -> str:
+        return f"{'-':>{width}}" if value is None else f"{value:>{width}.{digits}f}"
+
     for name, r in result["raw"].items():
         print(
-            f"{name:<16}{r['train_step_s']:>13.3f}{r['infer_s']:>10.3f}{r['train_first_call_s']:>15.1f}"
-            f"{r['infer_first_call_s']:>15.1f}{r['peak_rss_gib']:>10.2f}"
+            f"{name:<16}{cell(r.get('train_step_s'), 13, 3)}{r['infer_s']:>10.3f}"
+            f"{cell(r.get('train_first_call_s'), 15, 1)}{r['infer_first_call_s']:>15.1f}"
+            f"{r['peak_rss_gib']:>10.2f}"
         )
     print(
-        f"JAX / PyTorch: train {result['train_step_ratio']:.2f} infer {result['infer_ratio']:.2f} (float32); "
-        f"train {result['train_step_ratio_bf16']:.2f} infer {result['infer_ratio_bf16']:.2f} (bfloat16)"
+        f"JAX / PyTorch: train {cell(result['train_step_ratio'], 0, 2)} infer {result['infer_ratio']:.2f} "
+        f"(float32); train {cell(result['train_step_ratio_bf16'], 0, 2)} infer "
+        f"{result['infer_ratio_bf16']:.2f} (bfloat16; '-': not timed, --quick)"
     )
 
 
@@ -554,7 +564,9 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--preset", default="paper", choices=["paper", "small", "tiny"])
-    parser.add_argument("--quick", action="store_true", help="the paper preset, 2 repeats")
+    parser.add_argument(
+        "--quick", action="store_true", help="the paper preset, 1 repeat, no bfloat16 train step"
+    )
     parser.add_argument("--repeats", type=int, default=None, help="timed calls after the first (default 5)")
     parser.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"), help="default: the preset's")
     parser.add_argument("--train-batch", type=int, default=TRAIN_BATCH)
@@ -583,7 +595,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.quick:
         args.preset = "paper"
     if args.repeats is None:
-        args.repeats = 2 if args.quick else 5
+        args.repeats = 1 if args.quick else 5
     if args.repeats < 1:
         parser.error(f"--repeats={args.repeats}: need at least 1")
 

@@ -94,8 +94,22 @@ def test_upsample_bilinear_matches_image_resize_and_preserves_sums():
 def test_avg_pool_factor():
     x = jnp.arange(16.0).reshape(1, 4, 4, 1)
     np.testing.assert_array_equal(avg_pool_factor(x, 2)[0, :, :, 0], [[2.5, 4.5], [10.5, 12.5]])
-    with pytest.raises(ValueError, match="divisible"):
-        avg_pool_factor(jnp.ones((1, 5, 4, 1)), 2)
+
+
+@pytest.mark.parametrize("hw, window", [((15, 20), 4), ((15, 20), 8), ((15, 20), 15), ((7, 5), 3)])
+def test_avg_pool_factor_is_avg_pool_same_without_padding_counted(hw, window):
+    # The SPP branches' pooling: the same values and gradient as nnx.avg_pool (SAME, count_include_pad
+    # False), also where the map is not a multiple of the window (SPP at 1/4 of 320x240: 60x80, window 32).
+    x = jax.random.normal(jax.random.key(0), (2, *hw, 3))
+    cot = jax.random.normal(jax.random.key(1), avg_pool_factor(x, window).shape)
+
+    def reference(x):
+        return nnx.avg_pool(x, (window, window), (window, window), padding="SAME", count_include_pad=False)
+
+    np.testing.assert_allclose(avg_pool_factor(x, window), reference(x), rtol=1e-6, atol=1e-6)
+    grad = jax.grad(lambda x: jnp.sum(avg_pool_factor(x, window) * cot))(x)
+    grad_ref = jax.grad(lambda x: jnp.sum(reference(x) * cot))(x)
+    np.testing.assert_allclose(grad, grad_ref, rtol=1e-6, atol=1e-7)
 
 
 def _centre_tap(conv: nnx.Conv) -> None:
@@ -151,3 +165,26 @@ def test_single_view_strided_convs_sit_on_the_depth_pyramid_pixels():
     down.eval()
     x = jnp.asarray(np.random.default_rng(1).uniform(0.1, 1.0, (1, 8, 12, 1)), jnp.float32)
     np.testing.assert_allclose(down(x), x[:, ::2, ::2], rtol=1e-4)
+
+
+@pytest.mark.parametrize("strides, hw", [(1, (6, 8)), (2, (6, 8)), (2, (7, 5))])
+@pytest.mark.parametrize("use_bias", [False, True])
+def test_pointwise_conv_is_nnx_conv(strides, hw, use_bias):
+    # conv2d's 1x1 layer (a dot) against the nnx.Conv it replaces: same initial parameters from the same
+    # Rngs, same output and gradients, with either padding (a 1x1 kernel pads nothing).
+    from tdc_jax.model.layers import PointwiseConv, conv2d, he_normal
+
+    x = jax.random.normal(jax.random.key(0), (2, *hw, 5))
+    ours = conv2d(5, 7, 1, strides, use_bias=use_bias, rngs=nnx.Rngs(3))
+    assert isinstance(ours, PointwiseConv)
+    for i, padding in enumerate(("SAME", ((0, 0), (0, 0)))):
+        ref = nnx.Conv(5, 7, (1, 1), strides, padding=padding, use_bias=use_bias, kernel_init=he_normal,
+                       rngs=nnx.Rngs(3))  # fmt: skip
+        if i == 0:
+            assert jax.tree.all(jax.tree.map(np.array_equal, nnx.state(ours), nnx.state(ref)))
+        if use_bias:
+            ref.bias[...] = ours.bias[...] = jax.random.normal(jax.random.key(1), (7,))
+        np.testing.assert_allclose(ours(x), ref(x), rtol=1e-6, atol=1e-6)
+        grad = jax.grad(lambda m, x: jnp.sum(m(x) ** 2), argnums=(0, 1))
+        for a, b in zip(jax.tree.leaves(grad(ours, x)), jax.tree.leaves(grad(ref, x)), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)

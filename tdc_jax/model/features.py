@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from tdc_jax.model.layers import ConvBN, conv2d, maybe_remat
+from tdc_jax.model.layers import ConvBN, avg_pool_factor, conv2d, maybe_remat
 
 # ImageNet statistics: PSMNet's input standardisation.
 RGB_MEAN = jnp.array([0.485, 0.456, 0.406], jnp.float32)
@@ -102,6 +102,6 @@ class SPPFeatures(nnx.Module):
         pyramid = []
         for pool, conv in zip(self.pools, self.branches, strict=True):
             p = min(pool, h, w)  # a window larger than the map would pool beyond it
-            y = conv(nnx.avg_pool(skip, (p, p), (p, p), padding="SAME", count_include_pad=False))
+            y = conv(avg_pool_factor(skip, p))
             pyramid.append(jax.image.resize(y, (b_, h, w, y.shape[-1]), "bilinear").astype(self.dtype))
         return self.out(self.fuse(jnp.concatenate([raw, skip, *pyramid], axis=-1)))

@@ -87,6 +87,33 @@ def he_normal(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32) ->
     return jnp.asarray(np.random.default_rng(seed).standard_normal(tuple(shape)) * std, dtype)
 
 
+class PointwiseConv(nnx.Module):
+    """A 1x1 convolution as a matrix product over the channels (NHWC), with `nnx.Conv`'s parameters
+    (`kernel` (1, 1, Cin, Cout), optional `bias`), drawn in its order. With `strides` s it reads input
+    pixel s*i, as a 1x1 conv does with either padding.
+
+    Why not nnx.Conv: XLA's CPU gradient of a 1x1 convolution runs 3-5x slower than the same dot's
+    (the weight gradient especially); DFNet's bottleneck layers and SPP's branches are 1x1.
+    """
+
+    def __init__(
+        self, in_features: int, out_features: int, strides: int, *, use_bias: bool, dtype: Any, rngs: nnx.Rngs
+    ):
+        self.kernel = nnx.Param(he_normal(rngs.params(), (1, 1, in_features, out_features), jnp.float32))
+        self.bias = nnx.Param(jnp.zeros((out_features,), jnp.float32)) if use_bias else None
+        if use_bias:
+            rngs.params()  # nnx.Conv draws a key for its (zero) bias: keep the streams in step
+        self.strides = strides
+        self.dtype = dtype
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        s = self.strides
+        x = x[:, ::s, ::s] if s != 1 else x
+        kernel = self.kernel[...][0, 0].astype(self.dtype)
+        y = lax.dot_general(x.astype(self.dtype), kernel, (((x.ndim - 1,), (0,)), ((), ())))
+        return y if self.bias is None else y + self.bias[...].astype(self.dtype)
+
+
 def conv2d(
     in_features: int,
     out_features: int,
@@ -98,8 +125,8 @@ def conv2d(
     use_bias: bool = False,
     dtype: Any = jnp.float32,
     rngs: nnx.Rngs,
-) -> nnx.Conv:
-    """`nnx.Conv` with the He-normal host init and float32 parameters.
+) -> nnx.Conv | PointwiseConv:
+    """`nnx.Conv` with the He-normal host init and float32 parameters (a `PointwiseConv` for 1x1).
 
     padding: "same" (TF/XLA "SAME": with stride 2 on an even size it pads only the far side, so output i
     is centred on input 2i + 1 for a 3x3 kernel) or "symmetric" (dilation * (k - 1) / 2 on both sides, like
@@ -107,6 +134,8 @@ def conv2d(
     """
     if padding not in ("same", "symmetric"):
         raise ValueError(f"padding must be 'same' or 'symmetric', got {padding!r}")
+    if kernel_size == 1:
+        return PointwiseConv(in_features, out_features, strides, use_bias=use_bias, dtype=dtype, rngs=rngs)
     pad = dilation * (kernel_size - 1) // 2
     return nnx.Conv(
         in_features,
@@ -264,19 +293,39 @@ def upsample_bilinear(x: jax.Array, factor: int, axes: Sequence[int] = (1, 2)) -
 
 
 def avg_pool_factor(x: jax.Array, factor: int, axes: Sequence[int] = (1, 2)) -> jax.Array:
-    """Mean over non-overlapping `factor`-sized windows along `axes` (sizes must be divisible)."""
-    shape = list(x.shape)
+    """Mean over non-overlapping `factor`-sized windows along `axes` (stride = window).
+
+    A size that is not a multiple of `factor` is padded as XLA's "SAME" does (the far side gets the odd
+    pixel) and each window averages only the pixels inside the map: `nnx.avg_pool(x, window, window,
+    padding="SAME", count_include_pad=False)`, as a reshape and a sum. Why not avg_pool: XLA's CPU
+    gradient of a large-window reduce_window is quadratic in the window (SPP's 32x32 windows took a
+    quarter of the paper train step); this one's gradient is a broadcast.
+    """
+    pads = [same_padding(n, factor, factor)[1] if i in axes else (0, 0) for i, n in enumerate(x.shape)]
+    padded = any(lo or hi for lo, hi in pads)
+    if padded:
+        x = jnp.pad(x, pads)
     new_shape: list[int] = []
-    mean_axes = []
-    for i, n in enumerate(shape):
+    sum_axes = []
+    for i, n in enumerate(x.shape):
         if i in axes:
-            if n % factor:
-                raise ValueError(f"avg_pool_factor: axis {i} of size {n} is not divisible by {factor}")
             new_shape += [n // factor, factor]
-            mean_axes.append(len(new_shape) - 1)
+            sum_axes.append(len(new_shape) - 1)
         else:
             new_shape.append(n)
-    return x.reshape(new_shape).mean(axis=tuple(mean_axes))
+    # Sums in float32 whatever the compute dtype: a bfloat16 sum of a 32x32 window would lose digits.
+    if not padded:
+        return x.reshape(new_shape).mean(axis=tuple(sum_axes), dtype=jnp.float32).astype(x.dtype)
+    total = x.reshape(new_shape).sum(axis=tuple(sum_axes), dtype=jnp.float32)
+    # Pixels inside the map per window, per pooled axis (1 for the others): a separable count.
+    count = np.ones((), np.float32)
+    for i, (n, (lo, hi)) in enumerate(zip(x.shape, pads, strict=True)):
+        shape = [1] * x.ndim
+        if i in axes:
+            inside = np.pad(np.ones(n - lo - hi, np.float32), (lo, hi)).reshape(-1, factor).sum(-1)
+            shape[i] = inside.size
+            count = count * inside.reshape(shape)
+    return (total / count).astype(x.dtype)
 
 
 def maybe_remat(fn: Callable[..., Any], enabled: bool) -> Callable[..., Any]:
