@@ -123,8 +123,8 @@ def _train(args: argparse.Namespace) -> int:
         if "RESOURCE_EXHAUSTED" not in str(e):
             raise
         print(
-            f"error: out of memory ({str(e).splitlines()[0]}); the checkpoints in {args.workdir} are kept. "
-            "Lower --batch-size or model.image_size, or set model.remat=true",
+            f"error: out of memory ({str(e).splitlines()[0]}): lower --batch-size or model.image_size, or "
+            f"set model.remat=true (checkpoints already in {args.workdir} are kept)",
             file=sys.stderr,
         )
         return 1

@@ -140,8 +140,13 @@ def test_from_dict_rejects_unknown_fields():
         ),
     ],
 )
-def test_a_config_file_that_fails_is_one_error_naming_the_file_and_line(tmp_path, source, message):
+def test_a_config_file_that_fails_is_one_error_naming_the_file_and_line(
+    tmp_path, monkeypatch, source, message
+):
     bad = tmp_path / "bad.py"
     bad.write_text(source)
     with pytest.raises(ValueError, match=message):
         load_config(str(bad))
+    monkeypatch.chdir(tmp_path)  # a relative path: the line is still found, the file named once
+    with pytest.raises(ValueError, match=message.replace(r"bad\.py", r"^config( file)? bad\.py")):
+        load_config("bad.py")

@@ -360,4 +360,4 @@ def test_out_of_memory_is_one_line_naming_what_to_lower(tmp_path, capsys, monkey
     assert err.startswith(
         "error: out of memory (RESOURCE_EXHAUSTED: Out of memory allocating 26324959088 bytes.)"
     )
-    assert "Lower --batch-size or model.image_size" in err
+    assert "lower --batch-size or model.image_size" in err

@@ -216,13 +216,17 @@ def _config_module(name_or_path: str) -> tuple[Any, str | None]:
 
 
 def _error_in(error: BaseException, path: str | Path | None) -> str:
-    """`error` in one line, with the line of `path` it was raised at (a syntax error's own line)."""
-    if isinstance(error, SyntaxError):
-        where = "" if error.filename == str(path) else f"{error.filename} "
-        return f"{where}line {error.lineno}: SyntaxError: {error.msg}"
+    """`error` in one line, with the line of the file `path` it was raised at (a syntax error's own line,
+    and its file when that is another one)."""
     import traceback
 
-    lines = [f.lineno for f in traceback.extract_tb(error.__traceback__) if path and f.filename == str(path)]
+    def same(filename: str | None) -> bool:
+        return bool(path and filename) and Path(filename).resolve() == Path(path).resolve()
+
+    if isinstance(error, SyntaxError):
+        where = "" if same(error.filename) else f"{error.filename} "
+        return f"{where}line {error.lineno}: SyntaxError: {error.msg}"
+    lines = [f.lineno for f in traceback.extract_tb(error.__traceback__) if same(f.filename)]
     where = f"line {lines[-1]}: " if lines else ""
     return f"{where}{type(error).__name__}: {error}"
 
