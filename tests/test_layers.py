@@ -165,26 +165,3 @@ def test_single_view_strided_convs_sit_on_the_depth_pyramid_pixels():
     down.eval()
     x = jnp.asarray(np.random.default_rng(1).uniform(0.1, 1.0, (1, 8, 12, 1)), jnp.float32)
     np.testing.assert_allclose(down(x), x[:, ::2, ::2], rtol=1e-4)
-
-
-@pytest.mark.parametrize("strides, hw", [(1, (6, 8)), (2, (6, 8)), (2, (7, 5))])
-@pytest.mark.parametrize("use_bias", [False, True])
-def test_pointwise_conv_is_nnx_conv(strides, hw, use_bias):
-    # conv2d's 1x1 layer (a dot) against the nnx.Conv it replaces: same initial parameters from the same
-    # Rngs, same output and gradients, with either padding (a 1x1 kernel pads nothing).
-    from tdc_jax.model.layers import PointwiseConv, conv2d, he_normal
-
-    x = jax.random.normal(jax.random.key(0), (2, *hw, 5))
-    ours = conv2d(5, 7, 1, strides, use_bias=use_bias, rngs=nnx.Rngs(3))
-    assert isinstance(ours, PointwiseConv)
-    for i, padding in enumerate(("SAME", ((0, 0), (0, 0)))):
-        ref = nnx.Conv(5, 7, (1, 1), strides, padding=padding, use_bias=use_bias, kernel_init=he_normal,
-                       rngs=nnx.Rngs(3))  # fmt: skip
-        if i == 0:
-            assert jax.tree.all(jax.tree.map(np.array_equal, nnx.state(ours), nnx.state(ref)))
-        if use_bias:
-            ref.bias[...] = ours.bias[...] = jax.random.normal(jax.random.key(1), (7,))
-        np.testing.assert_allclose(ours(x), ref(x), rtol=1e-6, atol=1e-6)
-        grad = jax.grad(lambda m, x: jnp.sum(m(x) ** 2), argnums=(0, 1))
-        for a, b in zip(jax.tree.leaves(grad(ours, x)), jax.tree.leaves(grad(ref, x)), strict=True):
-            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)

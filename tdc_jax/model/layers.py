@@ -87,33 +87,6 @@ def he_normal(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32) ->
     return jnp.asarray(np.random.default_rng(seed).standard_normal(tuple(shape)) * std, dtype)
 
 
-class PointwiseConv(nnx.Module):
-    """A 1x1 convolution as a matrix product over the channels (NHWC), with `nnx.Conv`'s parameters
-    (`kernel` (1, 1, Cin, Cout), optional `bias`), drawn in its order. With `strides` s it reads input
-    pixel s*i, as a 1x1 conv does with either padding.
-
-    Why not nnx.Conv: XLA's CPU gradient of a 1x1 convolution runs 3-5x slower than the same dot's
-    (the weight gradient especially); DFNet's bottleneck layers and SPP's branches are 1x1.
-    """
-
-    def __init__(
-        self, in_features: int, out_features: int, strides: int, *, use_bias: bool, dtype: Any, rngs: nnx.Rngs
-    ):
-        self.kernel = nnx.Param(he_normal(rngs.params(), (1, 1, in_features, out_features), jnp.float32))
-        self.bias = nnx.Param(jnp.zeros((out_features,), jnp.float32)) if use_bias else None
-        if use_bias:
-            rngs.params()  # nnx.Conv draws a key for its (zero) bias: keep the streams in step
-        self.strides = strides
-        self.dtype = dtype
-
-    def __call__(self, x: jax.Array) -> jax.Array:
-        s = self.strides
-        x = x[:, ::s, ::s] if s != 1 else x
-        kernel = self.kernel[...][0, 0].astype(self.dtype)
-        y = lax.dot_general(x.astype(self.dtype), kernel, (((x.ndim - 1,), (0,)), ((), ())))
-        return y if self.bias is None else y + self.bias[...].astype(self.dtype)
-
-
 def conv2d(
     in_features: int,
     out_features: int,
@@ -125,8 +98,8 @@ def conv2d(
     use_bias: bool = False,
     dtype: Any = jnp.float32,
     rngs: nnx.Rngs,
-) -> nnx.Conv | PointwiseConv:
-    """`nnx.Conv` with the He-normal host init and float32 parameters (a `PointwiseConv` for 1x1).
+) -> nnx.Conv:
+    """`nnx.Conv` with the He-normal host init and float32 parameters.
 
     padding: "same" (TF/XLA "SAME": with stride 2 on an even size it pads only the far side, so output i
     is centred on input 2i + 1 for a 3x3 kernel) or "symmetric" (dilation * (k - 1) / 2 on both sides, like
@@ -134,8 +107,6 @@ def conv2d(
     """
     if padding not in ("same", "symmetric"):
         raise ValueError(f"padding must be 'same' or 'symmetric', got {padding!r}")
-    if kernel_size == 1:
-        return PointwiseConv(in_features, out_features, strides, use_bias=use_bias, dtype=dtype, rngs=rngs)
     pad = dilation * (kernel_size - 1) // 2
     return nnx.Conv(
         in_features,
