@@ -159,6 +159,34 @@ def test_garbled_config_names_the_file(ckpt_dir):
         Checkpointer(ckpt_dir, create=False).read_config(8)
 
 
+def test_an_unreadable_config_item_makes_the_checkpoint_corrupt_and_falls_back(tmp_path):
+    # A resume needs the checkpoint's config: with a good state but a garbled config, the newest
+    # checkpoint is set aside like any corrupt one, and the older one (whose config reads) is used.
+    directory = tmp_path / "checkpoints"
+    save_steps(directory, [4, 8], keep=2)
+    (directory / "8" / "config" / "metadata").write_text("")
+    warnings = []
+    step, state = Checkpointer(directory).restore_latest(ABSTRACT, warn=warnings.append)
+    assert step == 4
+    assert_bitwise_equal(state, tiny_state(4))
+    assert str(directory / "8" / "config" / "metadata") in warnings[0]
+    assert any(p.name.startswith("corrupt-8-") for p in directory.iterdir())
+    assert Checkpointer(directory, create=False).read_config().name == TrainConfig().name
+
+
+def test_ctrl_c_during_a_read_is_not_called_corruption(ckpt_dir, monkeypatch):
+    # tensorstore / asyncio hand a KeyboardInterrupt on as the cause of their own error: a good
+    # checkpoint must not be reported as corrupt (or set aside) because the user pressed Ctrl-C.
+    ckpt = Checkpointer(ckpt_dir, create=False)
+
+    def interrupted(*args, **kwargs):
+        raise RuntimeError("read cancelled") from KeyboardInterrupt()
+
+    monkeypatch.setattr(ckpt._manager, "restore", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        ckpt.restore(8, ABSTRACT)
+
+
 def test_corrupt_checkpoint_is_moved_aside_and_the_run_continues_from_the_good_one(tmp_path):
     directory = tmp_path / "checkpoints"
     save_steps(directory, [4, 8], keep=2)

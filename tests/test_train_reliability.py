@@ -175,6 +175,40 @@ def test_a_training_set_without_transparent_pixels_is_refused_before_compiling(s
     assert not workdir.exists()  # refused before the run directory was even made
 
 
+def test_a_training_set_without_raw_depth_in_range_is_refused_before_compiling(smoke_set, tmp_path, capsys):
+    # All-zero raw depth, or depth in other units (clipped to 0 outside the plane range by the readers).
+    data = _copy_of(smoke_set, tmp_path / "no_depth")
+    raws = sorted(data.glob("scene*/*/depth*.png"))
+    raws = [p for p in raws if "-gt" not in p.name]
+    assert raws
+    for path in raws:
+        cv2.imwrite(str(path), np.zeros_like(cv2.imread(str(path), cv2.IMREAD_UNCHANGED)))
+    workdir = tmp_path / "run"
+    assert main(["train", "--config", "smoke", "--workdir", str(workdir), "--data", str(data)]) == 2
+    assert "has raw depth inside the plane range" in capsys.readouterr().err
+    assert not workdir.exists()
+
+
+def test_a_dangling_symlink_workdir_is_named(tmp_path, capsys):
+    link = tmp_path / "run"
+    link.symlink_to(tmp_path / "nowhere" / "run")
+    assert main(["train", "--config", "smoke", "--workdir", str(link), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"is a symbolic link to {tmp_path / 'nowhere' / 'run'}, which does not exist" in err
+
+
+@pytest.mark.parametrize("content", ["[1, 2]", "{not json"])
+def test_an_unreadable_summary_of_a_finished_run_is_named_and_rewritten(
+    finished_run, smoke_set, tmp_path, capsys, content
+):
+    workdir = Path(shutil.copytree(finished_run, tmp_path / "run"))
+    (workdir / "summary.json").write_text(content)
+    assert main(_train_args(workdir, smoke_set)) == 0
+    assert f"{workdir / 'summary.json'} " in capsys.readouterr().err
+    summary = json.loads((workdir / "summary.json").read_text())
+    assert summary["step"] == 2 and "val" in summary
+
+
 @pytest.mark.parametrize(
     "split, error",
     [

@@ -55,6 +55,7 @@ from tdc_jax.train.state import TrainState
 
 CHECKPOINT_DIR = "checkpoints"
 INTEGRITY_ITEM = "integrity"
+CONFIG_ITEM = "config"
 CORRUPT_PREFIX = "corrupt-"
 # The loggers that Orbax (through absl) and the asyncio loops it runs report a failed read on.
 _NOISY_LOGGERS = ("absl", "asyncio")
@@ -304,7 +305,7 @@ class Checkpointer:
                 args=ocp.args.Composite(
                     state=ocp.args.StandardSave(state),
                     data=grain.checkpoint.CheckpointSave(iterator),
-                    config=ocp.args.JsonSave(config.to_dict()),
+                    **{CONFIG_ITEM: ocp.args.JsonSave(config.to_dict())},
                     **{INTEGRITY_ITEM: ocp.args.JsonSave({"state_sha256": state_sha256(state)})},
                 ),
                 force=True,
@@ -352,9 +353,9 @@ class Checkpointer:
         """The TrainConfig stored with checkpoint `step` (default: the latest); CorruptCheckpointError
         naming the file when it is unreadable."""
         step = self.resolve_step(step)
-        saved = self._read(step, config=ocp.args.JsonRestore()).config
+        saved = self._read(step, **{CONFIG_ITEM: ocp.args.JsonRestore()})[CONFIG_ITEM]
         if not isinstance(saved, dict):
-            where = self.step_dir(step) / "config"
+            where = self.step_dir(step) / CONFIG_ITEM
             raise CorruptCheckpointError(where, f"the config item holds a {type(saved).__name__}, not a dict")
         return TrainConfig.from_dict(saved)
 
@@ -426,6 +427,7 @@ class Checkpointer:
         if verified:
             items[INTEGRITY_ITEM] = ocp.args.JsonRestore()
         restored = self._read(step, **items)
+        self.read_config(step)  # a resume needs the config: unreadable, the checkpoint is corrupt too
         if verified:
             expected = restored[INTEGRITY_ITEM].get("state_sha256")
             actual = state_sha256(restored.state)
@@ -451,6 +453,8 @@ class Checkpointer:
             try:
                 return self._manager.restore(step, args=ocp.args.Composite(**items))
             except Exception as error:  # noqa: BLE001 -- Orbax, tensorstore and json raise many kinds
+                if isinstance(_root_cause(error), KeyboardInterrupt):  # Ctrl-C during the read: not corrupt
+                    raise KeyboardInterrupt from None
                 if any(sign in str(_root_cause(error)) for sign in _MISMATCH_SIGNS):
                     raise ValueError(
                         f"checkpoint {step_dir} does not fit the requested state (another model or code "

@@ -116,10 +116,17 @@ def _check_sources(config: TrainConfig, train_source: Any, val_source: Any) -> N
             "set eval_batches=0 to train without validation"
         )
     probe = np.unique(np.linspace(0, len(train_source) - 1, MASK_PROBE_SAMPLES).astype(int))
-    if not any(np.asarray(train_source[int(i)]["mask"]).any() for i in probe):
+    samples = [train_source[int(i)] for i in probe]
+    if not any(np.asarray(s["mask"]).any() for s in samples):
         raise ValueError(
             f"none of {len(probe)} training samples spread over the set has a transparent pixel with valid "
             "ground truth: the loss would be 0. Check the masks (tdc-jax check-data)."
+        )
+    if not any((np.asarray(s["depth_raw"]) > 0).any() for s in samples):
+        raise ValueError(
+            f"none of {len(probe)} training samples spread over the set has raw depth inside the plane range "
+            f"[{config.model.depth_min}, {config.model.depth_max}] m (depth in other units, or all zero?): "
+            "the network would see no depth. Check the data (tdc-jax check-data --depth-range)."
         )
 
 
@@ -192,6 +199,24 @@ def _resumable_step(ckpt: Checkpointer, config: TrainConfig, workdir: Path, inte
     return latest
 
 
+def _finished_summary(workdir: Path) -> dict[str, Any] | None:
+    """summary.json of a finished run; None without one. An unreadable one is named in a warning and
+    treated as missing: the run then validates again and rewrites it."""
+    path = workdir / "summary.json"
+    if not path.exists():
+        return None
+    try:
+        summary = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        summary, problem = None, f"is unreadable ({e})"
+    else:
+        problem = f"holds a {type(summary).__name__}, not a run summary"
+    if isinstance(summary, dict):
+        return summary
+    _warn(f"{path} {problem}; validating the finished run again to rewrite it")
+    return None
+
+
 def _restore_or_init(
     ckpt: Checkpointer, latest: int, config: TrainConfig, tx: Any, repl: Any, iterator: Any, **check: Any
 ) -> tuple[int, TrainState]:
@@ -241,8 +266,8 @@ def open_run(
         ckpt = Checkpointer(workdir / CHECKPOINT_DIR, keep=config.keep_checkpoints)
         opened.callback(ckpt.close)
         latest = _resumable_step(ckpt, config, workdir, intended)
-        if latest >= steps and (workdir / "summary.json").exists():  # finished: report it, restore nothing
-            summary = json.loads((workdir / "summary.json").read_text())
+        summary = _finished_summary(workdir) if latest >= steps else None
+        if summary is not None:  # finished: report it, restore nothing
             _say(
                 f"{workdir} already holds a finished run ({latest} steps; config asks for {steps}). Pass a "
                 "larger --steps to train on, or --overwrite to start afresh.\n"

@@ -60,6 +60,9 @@ def has_checkpoints(workdir: Path) -> bool:
 
 def check_workdir(workdir: Path, overwrite: bool) -> None:
     """Refuse a directory that is not a run directory (nothing is changed here)."""
+    if workdir.is_symlink() and not workdir.exists():
+        target = os.readlink(workdir)
+        raise FileNotFoundError(f"--workdir {workdir} is a symbolic link to {target}, which does not exist")
     if workdir.exists() and not workdir.is_dir():
         raise FileExistsError(f"--workdir {workdir} exists and is not a directory")
     if not workdir.exists() or (has_checkpoints(workdir) and not overwrite):
