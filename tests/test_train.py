@@ -275,7 +275,8 @@ def test_ctrl_c_saves_a_checkpoint_and_resumes_exactly(reference, tmp_path):
 
 
 class _NaNInputs:
-    """A source whose samples carry NaN colour and raw depth (the data checks bypassed)."""
+    """A source whose samples carry NaN colour and NaN raw depth in every other row (the data checks
+    bypassed; the other rows keep raw depth, which the start-up probe asks for)."""
 
     def __init__(self, source):
         self.source = source
@@ -286,7 +287,9 @@ class _NaNInputs:
     def __getitem__(self, index: int) -> dict:
         sample = dict(self.source[index])
         sample["rgb_ref"] = np.full_like(sample["rgb_ref"], np.nan)
-        sample["depth_raw"] = np.full_like(sample["depth_raw"], np.nan)
+        depth = np.array(sample["depth_raw"])
+        depth[::2] = np.nan
+        sample["depth_raw"] = depth
         return sample
 
 

@@ -163,30 +163,24 @@ def _copy_of(smoke_set: Path, where: Path) -> Path:
     return Path(shutil.copytree(smoke_set, where))
 
 
-def test_a_training_set_without_transparent_pixels_is_refused_before_compiling(smoke_set, tmp_path, capsys):
-    data = _copy_of(smoke_set, tmp_path / "no_masks")
-    masks = sorted(data.glob("scene*/*/depth*-gt-mask.png"))
-    assert masks
-    for path in masks:
+@pytest.mark.parametrize(
+    "pngs, error",
+    [
+        pytest.param("depth*-gt-mask.png", "has a transparent pixel with valid ground truth", id="no-mask"),
+        # All-zero raw depth, or depth in other units (the readers clip it to 0 outside the plane range).
+        pytest.param("depth[12].png", "has raw depth inside the plane range", id="no-raw-depth"),
+    ],
+)
+def test_a_set_that_cannot_train_is_refused_before_compiling(smoke_set, tmp_path, capsys, pngs, error):
+    data = _copy_of(smoke_set, tmp_path / "zeroed")
+    zeroed = sorted(data.glob(f"scene*/*/{pngs}"))
+    assert zeroed
+    for path in zeroed:
         cv2.imwrite(str(path), np.zeros_like(cv2.imread(str(path), cv2.IMREAD_UNCHANGED)))
     workdir = tmp_path / "run"
     assert main(["train", "--config", "smoke", "--workdir", str(workdir), "--data", str(data)]) == 2
-    assert "has a transparent pixel with valid ground truth: the loss would be 0" in capsys.readouterr().err
+    assert error in capsys.readouterr().err
     assert not workdir.exists()  # refused before the run directory was even made
-
-
-def test_a_training_set_without_raw_depth_in_range_is_refused_before_compiling(smoke_set, tmp_path, capsys):
-    # All-zero raw depth, or depth in other units (clipped to 0 outside the plane range by the readers).
-    data = _copy_of(smoke_set, tmp_path / "no_depth")
-    raws = sorted(data.glob("scene*/*/depth*.png"))
-    raws = [p for p in raws if "-gt" not in p.name]
-    assert raws
-    for path in raws:
-        cv2.imwrite(str(path), np.zeros_like(cv2.imread(str(path), cv2.IMREAD_UNCHANGED)))
-    workdir = tmp_path / "run"
-    assert main(["train", "--config", "smoke", "--workdir", str(workdir), "--data", str(data)]) == 2
-    assert "has raw depth inside the plane range" in capsys.readouterr().err
-    assert not workdir.exists()
 
 
 def test_a_dangling_symlink_workdir_is_named(tmp_path, capsys):

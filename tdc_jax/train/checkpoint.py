@@ -41,6 +41,7 @@ import shutil
 import sys
 import time
 import traceback
+import warnings
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -401,6 +402,8 @@ class Checkpointer:
             if step is None:
                 raise
             _install_orphaned_read_filter()  # the failed save's other writes end in a closed loop too
+            # ...and its unstarted writes are destroyed at exit, each a "never awaited" RuntimeWarning.
+            warnings.filterwarnings("ignore", r"coroutine '.*' was never awaited", RuntimeWarning)
             if jax.process_index() == 0:
                 for partial in self.directory.glob(f"{step}.orbax-checkpoint-tmp*"):
                     shutil.rmtree(partial, ignore_errors=True)
