@@ -20,6 +20,11 @@ import cv2
 import numpy as np
 
 
+def cannot_write(path: str | os.PathLike, error: OSError) -> OSError:
+    """The OSError to raise (from `error`) when writing `path` failed: the bare one often names no file."""
+    return OSError(f"could not write {path}: {error.strerror or error}")
+
+
 def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     """Write `data` to `path` atomically (temp file, fsync, rename); the temp file is removed on failure."""
     path = Path(path)
@@ -27,7 +32,7 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     except OSError as e:
-        raise OSError(f"could not write {path}: {e.strerror or e}") from e
+        raise cannot_write(path, e) from e
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
@@ -38,7 +43,7 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
         if os.path.exists(tmp):
             os.unlink(tmp)
         if isinstance(e, OSError):
-            raise OSError(f"could not write {path}: {e.strerror or e}") from e
+            raise cannot_write(path, e) from e
         raise
     return path
 
@@ -101,4 +106,4 @@ def write_png(path: str | os.PathLike, img: np.ndarray) -> Path:
     return write_bytes(path, buf.tobytes())
 
 
-__all__ = ["json_safe", "write_bytes", "write_json", "write_npy", "write_png", "write_text"]
+__all__ = ["cannot_write", "json_safe", "write_bytes", "write_json", "write_npy", "write_png", "write_text"]

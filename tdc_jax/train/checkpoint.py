@@ -87,9 +87,6 @@ class CheckpointSaveError(OSError):
         self.problem = problem
         super().__init__(f"cannot save checkpoint {step} in {directory}: {problem}")
 
-    def __str__(self) -> str:  # OSError would print its args tuple
-        return f"cannot save checkpoint {self.step} in {self.directory}: {self.problem}"
-
     def __reduce__(self):
         return type(self), (self.directory, self.step, self.problem)
 
@@ -354,7 +351,10 @@ class Checkpointer:
         """The TrainConfig stored with checkpoint `step` (default: the latest); CorruptCheckpointError
         naming the file when it is unreadable."""
         step = self.resolve_step(step)
-        saved = self._read(step, **{CONFIG_ITEM: ocp.args.JsonRestore()})[CONFIG_ITEM]
+        return self._config_of(step, self._read(step, **{CONFIG_ITEM: ocp.args.JsonRestore()}))
+
+    def _config_of(self, step: int, restored: Any) -> TrainConfig:
+        saved = restored[CONFIG_ITEM]
         if not isinstance(saved, dict):
             where = self.step_dir(step) / CONFIG_ITEM
             raise CorruptCheckpointError(where, f"the config item holds a {type(saved).__name__}, not a dict")
@@ -426,11 +426,16 @@ class Checkpointer:
         self, step: int, abstract_state: TrainState, iterator: Any | None, warn: Callable[[str], None]
     ) -> TrainState:
         verified = (self.step_dir(step) / INTEGRITY_ITEM).is_dir()
-        items: dict[str, Any] = {"state": ocp.args.StandardRestore(abstract_state)}
+        # The config comes with the state in one read: a resume needs it, so unreadable it makes the
+        # checkpoint corrupt too.
+        items: dict[str, Any] = {
+            "state": ocp.args.StandardRestore(abstract_state),
+            CONFIG_ITEM: ocp.args.JsonRestore(),
+        }
         if verified:
             items[INTEGRITY_ITEM] = ocp.args.JsonRestore()
         restored = self._read(step, **items)
-        self.read_config(step)  # a resume needs the config: unreadable, the checkpoint is corrupt too
+        self._config_of(step, restored)
         if verified:
             expected = restored[INTEGRITY_ITEM].get("state_sha256")
             actual = state_sha256(restored.state)

@@ -155,8 +155,8 @@ class MetricsLog:
     def _naming_the_file(self) -> Iterator[None]:
         try:
             yield
-        except OSError as e:  # e.g. a full disk: the bare error names no file
-            raise OSError(f"could not write {self.path}: {e.strerror or e}") from e
+        except OSError as e:  # e.g. a full disk
+            raise files.cannot_write(self.path, e) from e
 
     def close(self) -> None:
         if self._file is not None:
