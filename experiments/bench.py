@@ -19,6 +19,13 @@ side and dtype runs in its own subprocess, so peak memory (the RSS high-water ma
 PyTorch runs with torch.set_num_threads(2), the thread count of XLA's CPU client on this 2-core machine.
 Ratios are JAX time / PyTorch time (below 1: JAX is faster).
 
+The roofline: each worker also times a 2048^3 matmul in its own library and dtype (float32; bfloat16
+inputs with float32 accumulation, the form that reaches AMX in both), and the JAX worker counts the GFLOP of
+its compiled programs (XLA's cost analysis). The same count serves both sides (same work), so `roofline`
+gives each side's GFLOP/s, and the rate a side would need to reach a ratio of 0.5 (half PyTorch's time),
+as a fraction of the fastest matmul measured in the run: above 1, no schedule of this work on this machine
+reaches the goal without doing less of it.
+
 --scaling: JAX only; time and peak memory of inference (batch 1) and of the train step (batch 1) over
 image sizes and plane counts, remat on and off; fits time ~ (pixels x planes)^a and writes a log-log plot
 beside the JSON.
@@ -66,6 +73,29 @@ def timed(fn, repeats: int) -> tuple[float, list[float]]:
         fn()
         times.append(time.perf_counter() - start)
     return times[0], times[1:]
+
+
+MATMUL_N = 2048
+
+
+def jax_matmul_gflops(dtype: str, repeats: int = 5) -> float:
+    """GFLOP/s of an N^3 matmul in XLA: float32, or bfloat16 inputs accumulated in float32."""
+    import jax
+    import jax.numpy as jnp
+
+    x = jax.random.normal(jax.random.key(0), (MATMUL_N, MATMUL_N), jnp.float32).astype(dtype)
+    mm = jax.jit(lambda a, b: jax.lax.dot(a, b, preferred_element_type=jnp.float32))
+    _, times = timed(lambda: mm(x, x).block_until_ready(), repeats)
+    return 2 * MATMUL_N**3 / statistics.median(times) / 1e9
+
+
+def torch_matmul_gflops(dtype: str, repeats: int = 5) -> float:
+    """GFLOP/s of an N^3 matmul in PyTorch, float32 or bfloat16 (oneDNN accumulates in float32)."""
+    import torch
+
+    x = torch.randn(MATMUL_N, MATMUL_N).to(getattr(torch, dtype))
+    _, times = timed(lambda: torch.mm(x, x), repeats)
+    return 2 * MATMUL_N**3 / statistics.median(times) / 1e9
 
 
 def machine() -> dict:
@@ -150,6 +180,7 @@ def jax_worker(args) -> dict:
 
     from tdc_jax.losses import LossWeights
     from tdc_jax.model import TDCNet, example_batch
+    from tdc_jax.model.flops import gflop
     from tdc_jax.train.state import TrainState
     from tdc_jax.train.step import make_train_step
 
@@ -158,7 +189,7 @@ def jax_worker(args) -> dict:
     net = TDCNet(cfg, rngs=nnx.Rngs(0))
     if args.state:
         _load_state(net, args.state)
-    res = {"rss_after_setup_gib": rss_gib()}
+    res = {"rss_after_setup_gib": rss_gib(), "matmul_gflops": jax_matmul_gflops(args.dtype)}
     if "infer" in args.what:
         net.eval()
         graphdef, state = nnx.split(net)
@@ -167,6 +198,7 @@ def jax_worker(args) -> dict:
         t = time.perf_counter()
         compiled = fwd.lower(state, batch1).compile()
         res["infer_compile_s"] = time.perf_counter() - t
+        res["infer_gflop"] = gflop(compiled)
         res.update({f"infer_{k}": v for k, v in _memory_analysis(compiled).items()})
         box = []
         first, times = timed(lambda: box.append(jax.block_until_ready(compiled(state, batch1))), args.repeats)
@@ -190,6 +222,7 @@ def jax_worker(args) -> dict:
         t = time.perf_counter()
         compiled = step_fn.lower(state, batch, rng).compile()
         res["train_compile_s"] = time.perf_counter() - t
+        res["train_gflop"] = gflop(compiled)
         res.update({f"train_{k}": v for k, v in _memory_analysis(compiled).items()})
         box = [state]
         losses = []
@@ -229,7 +262,11 @@ def torch_worker(args) -> dict:
             return torch.autocast("cpu", dtype=torch.bfloat16)
         return contextlib.nullcontext()
 
-    res = {"rss_after_setup_gib": rss_gib(), "torch_threads": torch.get_num_threads()}
+    res = {
+        "rss_after_setup_gib": rss_gib(),
+        "torch_threads": torch.get_num_threads(),
+        "matmul_gflops": torch_matmul_gflops(args.dtype),
+    }
     if "infer" in args.what:
         twin.eval()
         batch1 = torch_twin.torch_batch(example_batch(INFER_BATCH, 1, cfg.image_size, seed=1))
@@ -381,8 +418,39 @@ def compare(args) -> dict:
             jax_raw["train_step_s"] / torch_raw["train_step_s"] if timed else None
         )
         result[f"infer_ratio{suffix}"] = jax_raw["infer_s"] / torch_raw["infer_s"]
+    result["roofline"] = roofline(raw)
     result["load_average_end"] = os.getloadavg()
     return result
+
+
+def roofline(raw: dict) -> dict:
+    """GFLOP/s of each timed call, and what the 0.5x goal would ask of this machine (see the docstring)."""
+    gflop = {"train": raw["jax_float32"]["train_gflop"], "infer": raw["jax_float32"]["infer_gflop"]}
+    keys = {"train": "train_step_s", "infer": "infer_s"}
+    out = {
+        "gflop": gflop,
+        "gflop_source": "XLA cost analysis of the compiled JAX float32 programs (same work on both sides)",
+        "matmul_n": MATMUL_N,
+        "matmul_gflops": {name: r["matmul_gflops"] for name, r in raw.items()},
+        "achieved_gflops": {
+            name: {what: gflop[what] / r[key] for what, key in keys.items() if key in r}
+            for name, r in raw.items()
+        },
+    }
+    for dtype in ("float32", "bfloat16"):
+        ceiling = max(raw[f"{side}_{dtype}"]["matmul_gflops"] for side in ("jax", "torch"))
+        for what, key in keys.items():
+            torch_s = raw[f"torch_{dtype}"].get(key)
+            if torch_s is None:
+                continue
+            needed = gflop[what] / (0.5 * torch_s)
+            out[f"goal_{what}_{dtype}"] = {
+                "seconds": 0.5 * torch_s,
+                "gflops_needed": needed,
+                "fastest_matmul_gflops": ceiling,
+                "fraction_of_fastest_matmul": needed / ceiling,
+            }
+    return out
 
 
 def print_table(result: dict) -> None:
@@ -409,6 +477,19 @@ def print_table(result: dict) -> None:
         f"(float32); train {cell(result['train_step_ratio_bf16'], 0, 2)} infer "
         f"{result['infer_ratio_bf16']:.2f} (bfloat16; '-': not timed, --quick)"
     )
+    roof = result["roofline"]
+    print(
+        f"GFLOP (XLA): train step {roof['gflop']['train']:.4g}, inference {roof['gflop']['infer']:.4g}; "
+        "matmul GFLOP/s: " + ", ".join(f"{k} {v:.0f}" for k, v in roof["matmul_gflops"].items())
+    )
+    for name, rates in roof["achieved_gflops"].items():
+        print(f"  {name}: " + ", ".join(f"{what} {v:.0f} GFLOP/s" for what, v in rates.items()))
+    for key, goal in roof.items():
+        if key.startswith("goal_"):
+            print(
+                f"  {key}: {goal['seconds']:.3f} s needs {goal['gflops_needed']:.0f} GFLOP/s = "
+                f"{goal['fraction_of_fastest_matmul']:.2f} x the fastest matmul"
+            )
 
 
 # ---- how cost grows ------------------------------------------------------------------------------
@@ -435,6 +516,10 @@ def scaling(args) -> dict:
         with open(args.json) as f:
             runs = json.load(f)["runs"]
         result["resumed_from"] = f"{len(runs)} runs of an earlier invocation"
+    from tdc_jax.model import ModelConfig
+
+    step = ModelConfig.preset(args.preset).downsampling  # the network pads other sizes up to it
+    runs = [r for r in runs if "error" not in r]  # a resumed grid retries the points that failed
     done = {(r["what"], r["width"], r["height"], r["planes"], r["remat"]) for r in runs}
     for what, (w, h), d, remat in grid:
         if (what, w, h, d, remat) in done:
@@ -442,7 +527,10 @@ def scaling(args) -> dict:
         extra = ["--what", what, "--planes", str(d)] + (["--remat"] if remat else [])
         sub = argparse.Namespace(**{**vars(args), "image_size": [w, h], "train_batch": 1})
         print(f"== {what} {w}x{h} D={d} remat={remat}", flush=True)
-        res = run_worker("jax", "float32", sub, extra=extra)
+        try:
+            res = run_worker("jax", "float32", sub, extra=extra)
+        except subprocess.CalledProcessError as e:  # e.g. out of memory: recorded, the grid goes on
+            res = {"error": f"worker exited with status {e.returncode}"}
         runs.append(
             {
                 "what": what,
@@ -450,14 +538,16 @@ def scaling(args) -> dict:
                 "height": h,
                 "planes": d,
                 "remat": remat,
+                "network_size": [-(-w // step) * step, -(-h // step) * step],
                 "load_average": os.getloadavg(),
                 **res,
             }
         )
         print({k: v for k, v in res.items() if not k.endswith("times_s")}, flush=True)
         result["runs"] = runs
-        result["fits"] = fit_exponents(runs)
-        result["batch_in_24_gib_at_640x480_remat"] = batch_estimate(runs)
+        measured = [r for r in runs if "error" not in r]
+        result["fits"] = fit_exponents(measured)
+        result["batch_in_24_gib_at_640x480_remat"] = batch_estimate(measured)
         result["load_average_end"] = os.getloadavg()
         if args.json:
             with open(args.json, "w") as f:
@@ -532,7 +622,7 @@ def plot_scaling(result: dict, path: str) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for what, key, marker in (("infer", "infer_s", "o"), ("train", "train_step_s", "s")):
         for remat in (False, True):
-            rs = [r for r in result["runs"] if r["what"] == what and r["remat"] == remat]
+            rs = [r for r in result["runs"] if r["what"] == what and r["remat"] == remat and "error" not in r]
             if not rs:
                 continue
             x = [r["width"] * r["height"] * r["planes"] for r in rs]
@@ -604,9 +694,11 @@ def main(argv: list[str] | None = None) -> int:
         with open(args.out, "w") as f:
             json.dump(res, f)
         return 0
+    if args.json:
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
     if args.scaling:
         # Default: the full grid, every size and plane count (the train step with remat off and on).
-        full = [((w, h), d) for w, h in [(160, 128), (320, 240), (640, 480)] for d in (24, 45, 90)]
+        full = [((w, h), d) for w, h in [(160, 120), (320, 240), (640, 480)] for d in (24, 45, 90)]
         if args.infer_grid is None:
             args.infer_grid = full
         if args.train_grid is None:
@@ -615,7 +707,6 @@ def main(argv: list[str] | None = None) -> int:
     else:
         result = compare(args)
     if args.json:
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
         with open(args.json, "w") as f:
             json.dump(result, f, indent=2)
     if "refused" in result:

@@ -31,15 +31,9 @@ from flax import nnx
 
 from tdc_jax.losses import LossWeights
 from tdc_jax.model import ModelConfig, TDCNet, example_batch
+from tdc_jax.model.flops import gflop
 from tdc_jax.train.state import TrainState
 from tdc_jax.train.step import make_train_step
-
-
-def _flops(compiled) -> float:
-    cost = compiled.cost_analysis()
-    if isinstance(cost, list | tuple):  # older jax returned one dict per computation
-        cost = cost[0] if cost else {}
-    return float((cost or {}).get("flops", float("nan")))
 
 
 def peak_rss_gib() -> float:
@@ -65,7 +59,7 @@ def bench(cfg: ModelConfig, batch_size: int, repeats: int, train: bool) -> dict[
         t = time.perf_counter()
         compiled = step_fn.lower(state, batch, rng).compile()
         res["train_compile_s"] = time.perf_counter() - t
-        res["train_gflop"] = _flops(compiled) / 1e9
+        res["train_gflop"] = gflop(compiled)
         box = [state]
 
         def run_step():
@@ -83,7 +77,7 @@ def bench(cfg: ModelConfig, batch_size: int, repeats: int, train: bool) -> dict[
     t = time.perf_counter()
     compiled = fwd.lower(state, batch1).compile()
     res["infer_compile_s"] = time.perf_counter() - t
-    res["infer_gflop"] = _flops(compiled) / 1e9
+    res["infer_gflop"] = gflop(compiled)
     res["infer_s"] = median_seconds(lambda: jax.block_until_ready(compiled(state, batch1)), repeats)
     res["infer_gflops_per_s"] = res["infer_gflop"] / res["infer_s"]
     res["peak_rss_gib"] = peak_rss_gib()

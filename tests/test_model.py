@@ -302,11 +302,45 @@ def test_config_presets_validation_and_json_round_trip():
     with pytest.raises(ValueError, match="unknown fields"):
         ModelConfig.preset("small", planes=3)
     with pytest.raises(ValueError, match="image_size"):
-        ModelConfig.preset("paper", image_size=(328, 240))  # a multiple of 8, not of 16
+        ModelConfig.preset("paper", image_size=(320, -240))
+    assert ModelConfig.preset("paper", image_size=(160, 120)).image_size == (160, 120)  # padded inside
     with pytest.raises(ValueError, match="dtype"):
         ModelConfig.preset("small", dtype="float16")
     with pytest.raises(ValueError, match="depth range"):
         ModelConfig.preset("small", depth_min=2.0)
+
+
+def test_a_size_off_the_downsampling_grid_is_padded_bottom_right_and_cropped_back():
+    # 30x22 is not a multiple of tiny's downsampling (4): the network pads to 32x24 at the bottom and
+    # right, where the intrinsics stay valid, and crops every output back.
+    w, h = W - 2, H - 2
+    net = TDCNet(TINY.replace(image_size=(w, h)), rngs=nnx.Rngs(0))
+    net.eval()
+    forward = nnx.jit(lambda m, b: m(b))
+    batch = example_batch(1, 1, (w, h), seed=3)
+    out = jax.device_get(forward(net, batch))
+    for key in ("depth", "depth_single", "depth_multi", "conf_multi", "mask_logits", "mask_input"):
+        assert out[key].shape == (1, h, w), key
+    np.testing.assert_allclose(out["prob_multi"].sum(axis=1), 1.0, atol=1e-5)
+    assert all(np.isfinite(v).all() for v in out.values())
+
+    def pad(x, hw_axis, mode):
+        widths = [(0, 0)] * x.ndim
+        widths[hw_axis], widths[hw_axis + 1] = (0, H - h), (0, W - w)
+        return np.pad(x, widths, mode=mode)
+
+    padded = {
+        **batch,
+        "rgb_ref": pad(batch["rgb_ref"], 1, "edge"),
+        "rgb_src": pad(batch["rgb_src"], 2, "edge"),
+        "depth_raw": pad(batch["depth_raw"], 1, "constant"),
+        "mask": pad(batch["mask"], 1, "constant"),
+    }
+    by_hand = jax.device_get(forward(net, padded))
+    for key, val in out.items():
+        np.testing.assert_allclose(val, by_hand[key][..., :h, :w], atol=1e-5, err_msg=key)
+    # The padding changes what the border pixels see, so the outputs are not those of a crop of the
+    # 32x24 input: the test above pins where the padding goes, not that it is invisible.
 
 
 def test_missing_batch_keys_are_named():

@@ -76,10 +76,10 @@ def test_overrides_are_typed_and_dotted():
         ("data.augment=1", "expected true or false"),
         ("model=3", "is a group"),
         ("steps=0", "steps=0: must be >= 1"),
-        ("model.image_size=(30, 24)", "multiples of"),
+        ("model.image_size=(0, 24)", "both positive"),
         ("data.dataset=transcg", "needs data.root"),
         # Red-team pass of 2026-12-15: each was a vague message, a late error or silently ignored.
-        ("model.image_size=(32, 24, 3)", "multiples of"),
+        ("model.image_size=(32, 24, 3)", "expected (W, H)"),
         ("model.image_size=(32.5, 24)", "expected a tuple of integers"),
         ("seed=-1", "seed=-1: must be in"),
         ("seed=4294967296", "seed=4294967296: must be in"),

@@ -21,8 +21,9 @@ class ModelConfig:
     """Everything that fixes the network's structure and numerics (JSON-able via `to_dict`).
 
     Attributes:
-      image_size: (W, H) of the input images; both must be multiples of `downsampling`
-        = 2**max(sv_levels, 2) (the single-view U-Net's depth, and the 1/4 cost volume).
+      image_size: (W, H) of the input images, any positive size; the network pads a size that is not
+        a multiple of `downsampling` = 2**max(sv_levels, 2) (the single-view U-Net's depth, and the 1/4
+        cost volume) at the bottom and right, and crops its outputs back.
       num_planes: number D of fronto-parallel depth hypotheses.
       depth_min, depth_max: metres, range of the planes in the reference camera.
       num_source_views: V, the number of source images the data provides; the network itself accepts any
@@ -87,13 +88,8 @@ class ModelConfig:
             object.__setattr__(self, name, ints)
         if self.sv_levels < 1:
             raise ValueError(f"ModelConfig.sv_levels={self.sv_levels}: need at least 1")
-        step = self.downsampling
-        w, h = self.image_size if len(self.image_size) == 2 else (0, 0)
-        if w <= 0 or h <= 0 or w % step or h % step:
-            raise ValueError(
-                f"ModelConfig.image_size={self.image_size}: (W, H) must be positive multiples of {step} "
-                f"(2**max(sv_levels={self.sv_levels}, 2))"
-            )
+        if len(self.image_size) != 2 or min(self.image_size) <= 0:
+            raise ValueError(f"ModelConfig.image_size={self.image_size}: expected (W, H), both positive")
         if self.num_planes < 2:
             raise ValueError(f"ModelConfig.num_planes={self.num_planes}: need at least 2 planes")
         if not 0 < self.depth_min < self.depth_max:
@@ -131,7 +127,7 @@ class ModelConfig:
 
     @property
     def downsampling(self) -> int:
-        """The network's total downsampling: image sizes must be multiples of it."""
+        """The network's total downsampling: other image sizes are padded to a multiple of it."""
         return 2 ** max(self.sv_levels, 2)
 
     @property
@@ -172,7 +168,7 @@ class ModelConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
     # Same modules, about 1/15 of the paper's FLOPs per pixel: for the built-in demo, notebooks and tests on
-    # a CPU. Works at 64x48 and any other multiple of 8 (e.g. 128x96).
+    # a CPU. At 64x48 by default; any size works (multiples of 8, e.g. 128x96, need no padding).
     "small": dict(
         image_size=(64, 48),
         num_planes=16,

@@ -42,7 +42,12 @@ def forward_gflop(config: ModelConfig, part: str = "network", *, compiled: bool 
         return model(batch)
 
     lowered = jax.jit(forward).lower(state, batch)
-    cost = (lowered.compile() if compiled else lowered).cost_analysis()
+    return gflop(lowered.compile() if compiled else lowered)
+
+
+def gflop(program) -> float:
+    """GFLOP of a lowered or compiled JAX program by XLA's cost analysis (NaN where it gives none)."""
+    cost = program.cost_analysis()
     if isinstance(cost, list | tuple):  # older jax returned one dict per computation
         cost = cost[0] if cost else {}
-    return float(cost["flops"]) / 1e9
+    return float((cost or {}).get("flops", float("nan"))) / 1e9

@@ -78,13 +78,39 @@ class TDCNet(nnx.Module):
         rgb_ref = jnp.asarray(batch["rgb_ref"], jnp.float32)
         rgb_src = jnp.asarray(batch["rgb_src"], jnp.float32)
         b, h, w, _ = rgb_ref.shape
-        step = cfg.downsampling
-        if h % step or w % step:
-            raise ValueError(f"TDCNet: image size (W, H)=({w}, {h}) must be multiples of {step}")
         if rgb_src.ndim != 5 or rgb_src.shape[0] != b or rgb_src.shape[2:] != rgb_ref.shape[1:]:
             raise ValueError(
                 f"TDCNet: rgb_src must be (B, V, H, W, 3) = ({b}, V, {h}, {w}, 3), got {rgb_src.shape}"
             )
+        depth_raw = jnp.asarray(batch["depth_raw"], jnp.float32)
+        given_mask = None if use_prediction else jnp.asarray(batch["mask"]).astype(bool)
+        # A size that is not a multiple of the downsampling is padded at the bottom and right (so the
+        # intrinsics still hold): images by edge replication, depth with holes, mask with background.
+        # Every output is cropped back to (H, W).
+        pad_h, pad_w = -h % cfg.downsampling, -w % cfg.downsampling
+        if pad_h or pad_w:
+
+            def pad(x, hw_axis, mode="constant"):
+                widths = [(0, 0)] * x.ndim
+                widths[hw_axis], widths[hw_axis + 1] = (0, pad_h), (0, pad_w)
+                return jnp.pad(x, widths, mode=mode)
+
+            rgb_ref, rgb_src = pad(rgb_ref, 1, "edge"), pad(rgb_src, 2, "edge")
+            depth_raw = pad(depth_raw, 1)
+            given_mask = None if given_mask is None else pad(given_mask, 1)
+        cameras = tuple(jnp.asarray(batch[k], jnp.float32) for k in ("K_ref", "K_src", "T_src_ref"))
+        outputs = self._forward(rgb_ref, rgb_src, depth_raw, given_mask, *cameras)
+        if pad_h or pad_w:
+            outputs = {k: x[..., :h, :w] for k, x in outputs.items()}
+        return outputs
+
+    def _forward(
+        self, rgb_ref, rgb_src, depth_raw, given_mask, K_ref, K_src, T_src_ref
+    ) -> dict[str, jax.Array]:
+        """`__call__` on inputs whose H and W are multiples of `config.downsampling` (given_mask None:
+        use the mask head's prediction)."""
+        cfg = self.config
+        b, h, w, _ = rgb_ref.shape
         v = rgb_src.shape[1]
         depths = geometry.depth_hypotheses(cfg.depth_min, cfg.depth_max, cfg.num_planes)
 
@@ -93,15 +119,14 @@ class TDCNet(nnx.Module):
             jnp.concatenate([rgb_ref[:, None], rgb_src], axis=1).reshape(b * (v + 1), h, w, 3)
         )
         feats = feats.reshape(b, v + 1, *feats.shape[1:])
-        depth_raw = jnp.asarray(batch["depth_raw"], jnp.float32)
         outputs = {}
         if self.mask_head is not None:
             outputs["mask_logits"] = self.mask_head(feats[:, 0], depth_raw, FEATURE_SCALE)
-        if use_prediction:
+        if given_mask is None:
             # sigmoid(logit) > 0.5, with no gradient into the head through the thresholded input.
             mask = jax.nn.sigmoid(jax.lax.stop_gradient(outputs["mask_logits"])) > 0.5
         else:
-            mask = jnp.asarray(batch["mask"]).astype(bool)
+            mask = given_mask
         outputs["mask_input"] = mask
 
         # Single view: logits (B,H,W,D) -> probability volume (B,D,H,W), softmax in float32.
@@ -110,11 +135,8 @@ class TDCNet(nnx.Module):
         depth_single = geometry.soft_argmin(prob_single, depths)
 
         s = 1.0 / FEATURE_SCALE
-        K_ref = geometry.scale_intrinsics(jnp.asarray(batch["K_ref"], jnp.float32), s, s)
-        K_src = geometry.scale_intrinsics(jnp.asarray(batch["K_src"], jnp.float32), s, s)
-        cost = build_cost_volume(
-            feats[:, 0], feats[:, 1:], K_ref, K_src, jnp.asarray(batch["T_src_ref"], jnp.float32), depths
-        )
+        K_ref, K_src = geometry.scale_intrinsics(K_ref, s, s), geometry.scale_intrinsics(K_src, s, s)
+        cost = build_cost_volume(feats[:, 0], feats[:, 1:], K_ref, K_src, T_src_ref, depths)
         # Area-averaging keeps prob_single a distribution at the cost volume's size.
         p_small = avg_pool_factor(prob_single, FEATURE_SCALE, axes=(2, 3)) if cfg.injection else None
         logits_m = self.cost(cost, p_small)

@@ -104,7 +104,7 @@ class DenseStage(nnx.Module):
 class SingleViewUNet(nnx.Module):
     """(rgb (B,H,W,3) in [0,1], depth_raw (B,H,W) metres, mask (B,H,W)) -> plane logits (B,H,W,D) float32.
 
-    H and W must be multiples of 2**sv_levels.
+    H and W must be multiples of 2**sv_levels (TDCNet pads other sizes before calling it).
     """
 
     def __init__(self, config, *, rngs: nnx.Rngs):
