@@ -519,7 +519,7 @@ def scaling(args) -> dict:
     from tdc_jax.model import ModelConfig
 
     step = ModelConfig.preset(args.preset).downsampling  # the network pads other sizes up to it
-    runs = [r for r in runs if "error" not in r]  # a resumed grid retries the points that failed
+    failed = []  # points whose worker failed: kept apart from `runs`, and retried by --resume
     done = {(r["what"], r["width"], r["height"], r["planes"], r["remat"]) for r in runs}
     for what, (w, h), d, remat in grid:
         if (what, w, h, d, remat) in done:
@@ -527,27 +527,19 @@ def scaling(args) -> dict:
         extra = ["--what", what, "--planes", str(d)] + (["--remat"] if remat else [])
         sub = argparse.Namespace(**{**vars(args), "image_size": [w, h], "train_batch": 1})
         print(f"== {what} {w}x{h} D={d} remat={remat}", flush=True)
+        point = {"what": what, "width": w, "height": h, "planes": d, "remat": remat}
         try:
             res = run_worker("jax", "float32", sub, extra=extra)
         except subprocess.CalledProcessError as e:  # e.g. out of memory: recorded, the grid goes on
-            res = {"error": f"worker exited with status {e.returncode}"}
-        runs.append(
-            {
-                "what": what,
-                "width": w,
-                "height": h,
-                "planes": d,
-                "remat": remat,
-                "network_size": [-(-w // step) * step, -(-h // step) * step],
-                "load_average": os.getloadavg(),
-                **res,
-            }
-        )
-        print({k: v for k, v in res.items() if not k.endswith("times_s")}, flush=True)
-        result["runs"] = runs
-        measured = [r for r in runs if "error" not in r]
-        result["fits"] = fit_exponents(measured)
-        result["batch_in_24_gib_at_640x480_remat"] = batch_estimate(measured)
+            failed.append({**point, "error": f"worker exited with status {e.returncode}"})
+            print(failed[-1], flush=True)
+        else:
+            network_size = [-(-w // step) * step, -(-h // step) * step]
+            runs.append({**point, "network_size": network_size, "load_average": os.getloadavg(), **res})
+            print({k: v for k, v in res.items() if not k.endswith("times_s")}, flush=True)
+        result["runs"], result["failed"] = runs, failed
+        result["fits"] = fit_exponents(runs)
+        result["batch_in_24_gib_at_640x480_remat"] = batch_estimate(runs)
         result["load_average_end"] = os.getloadavg()
         if args.json:
             with open(args.json, "w") as f:
@@ -622,7 +614,7 @@ def plot_scaling(result: dict, path: str) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(10, 4))
     for what, key, marker in (("infer", "infer_s", "o"), ("train", "train_step_s", "s")):
         for remat in (False, True):
-            rs = [r for r in result["runs"] if r["what"] == what and r["remat"] == remat and "error" not in r]
+            rs = [r for r in result["runs"] if r["what"] == what and r["remat"] == remat]
             if not rs:
                 continue
             x = [r["width"] * r["height"] * r["planes"] for r in rs]
