@@ -180,7 +180,7 @@ def jax_worker(args) -> dict:
 
     from tdc_jax.losses import LossWeights
     from tdc_jax.model import TDCNet, example_batch
-    from tdc_jax.model.flops import gflop
+    from tdc_jax.model.flops import gflop, work_gflop
     from tdc_jax.train.state import TrainState
     from tdc_jax.train.step import make_train_step
 
@@ -213,16 +213,18 @@ def jax_worker(args) -> dict:
         net.train()
         graphdef, params, rest = nnx.split(net, nnx.Param, ...)
         tx = optax.adam(1e-4)
-        step_fn = jax.jit(
-            make_train_step(graphdef, tx, optax.constant_schedule(1e-4), LossWeights()), donate_argnums=0
-        )
+
+        def make_step():
+            return make_train_step(graphdef, tx, optax.constant_schedule(1e-4), LossWeights())
+
+        step_fn = jax.jit(make_step(), donate_argnums=0)
         state = TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest, opt_state=tx.init(params))
         batch = jax.device_put(example_batch(args.train_batch, 1, cfg.image_size, seed=2))
         rng = jax.random.key(0)
         t = time.perf_counter()
         compiled = step_fn.lower(state, batch, rng).compile()
         res["train_compile_s"] = time.perf_counter() - t
-        res["train_gflop"] = gflop(compiled)
+        res["train_gflop"] = work_gflop(make_step, state, batch, rng)
         res.update({f"train_{k}": v for k, v in _memory_analysis(compiled).items()})
         box = [state]
         losses = []
@@ -429,7 +431,10 @@ def roofline(raw: dict) -> dict:
     keys = {"train": "train_step_s", "infer": "infer_s"}
     out = {
         "gflop": gflop,
-        "gflop_source": "XLA cost analysis of the compiled JAX float32 programs (same work on both sides)",
+        "gflop_source": (
+            "XLA cost analysis of the JAX float32 programs: inference compiled, the train step lowered "
+            "with XLA's own conv weight gradients (flops.work_gflop); the same work on both sides"
+        ),
         "matmul_n": MATMUL_N,
         "matmul_gflops": {name: r["matmul_gflops"] for name, r in raw.items()},
         "achieved_gflops": {

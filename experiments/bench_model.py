@@ -31,7 +31,7 @@ from flax import nnx
 
 from tdc_jax.losses import LossWeights
 from tdc_jax.model import ModelConfig, TDCNet, example_batch
-from tdc_jax.model.flops import gflop
+from tdc_jax.model.flops import gflop, work_gflop
 from tdc_jax.train.state import TrainState
 from tdc_jax.train.step import make_train_step
 
@@ -50,16 +50,17 @@ def bench(cfg: ModelConfig, batch_size: int, repeats: int, train: bool) -> dict[
 
     if train:
         tx = optax.adam(1e-4)
-        step_fn = jax.jit(
-            make_train_step(graphdef, tx, optax.constant_schedule(1e-4), LossWeights()), donate_argnums=0
-        )
+        def make_step():
+            return make_train_step(graphdef, tx, optax.constant_schedule(1e-4), LossWeights())
+
+        step_fn = jax.jit(make_step(), donate_argnums=0)
         state = TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest, opt_state=tx.init(params))
         batch = jax.device_put(example_batch(batch_size, cfg.num_source_views, cfg.image_size))
         rng = jax.random.key(0)
         t = time.perf_counter()
         compiled = step_fn.lower(state, batch, rng).compile()
         res["train_compile_s"] = time.perf_counter() - t
-        res["train_gflop"] = gflop(compiled)
+        res["train_gflop"] = work_gflop(make_step, state, batch, rng)
         box = [state]
 
         def run_step():

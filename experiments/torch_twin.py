@@ -48,7 +48,7 @@ _LEAF_NAMES = {
 
 
 class Conv(nn.Module):
-    """Twin of `nnx.Conv` / `layers.Conv3D`: weight (O, I, k, k[, k]).
+    """Twin of `layers.Conv2D` / `layers.Conv3D`: weight (O, I, k, k[, k]).
 
     padding: "same" (XLA SAME from the input size: (0, 1) for a stride-2 3x3 on an even size) or
     "symmetric" (dilation * (k - 1) / 2 on both sides, torch's own padding).

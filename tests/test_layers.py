@@ -7,6 +7,7 @@ import pytest
 from flax import nnx
 
 from tdc_jax.model.layers import (
+    Conv2D,
     Conv3D,
     avg_pool_factor,
     conv3d,
@@ -112,7 +113,7 @@ def test_avg_pool_factor_is_avg_pool_same_without_padding_counted(hw, window):
     np.testing.assert_allclose(grad, grad_ref, rtol=1e-6, atol=1e-7)
 
 
-def _centre_tap(conv: nnx.Conv) -> None:
+def _centre_tap(conv: Conv2D) -> None:
     """Makes a 1-in, 1-out conv copy its kernel-centre input pixel."""
     k = np.zeros(conv.kernel[...].shape, np.float32)
     k[k.shape[0] // 2, k.shape[1] // 2, 0, 0] = 1.0

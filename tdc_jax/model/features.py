@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from tdc_jax.model.layers import ConvBN, avg_pool_factor, conv2d, maybe_remat
+from tdc_jax.model.layers import Conv2D, ConvBN, avg_pool_factor, maybe_remat
 
 # ImageNet statistics: PSMNet's input standardisation.
 RGB_MEAN = jnp.array([0.485, 0.456, 0.406], jnp.float32)
@@ -85,7 +85,7 @@ class SPPFeatures(nnx.Module):
         branch_c = config.feat_channels
         self.branches = nnx.List([ConvBN(w3, branch_c, 1, dtype=dt, rngs=rngs) for _ in self.pools])
         self.fuse = ConvBN(w1 + w3 + branch_c * len(self.pools), w3, 3, dtype=dt, rngs=rngs)
-        self.out = conv2d(w3, config.feat_channels, 1, dtype=dt, rngs=rngs)
+        self.out = Conv2D(w3, config.feat_channels, 1, dtype=dt, rngs=rngs)
 
     def __call__(self, rgb: jax.Array) -> jax.Array:
         block = maybe_remat(lambda m, h: m(h), self.remat)

@@ -15,6 +15,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from tdc_jax.model import conv
 from tdc_jax.model.config import ModelConfig
 from tdc_jax.model.example_batch import example_batch
 from tdc_jax.model.network import TDCNet
@@ -43,6 +44,18 @@ def forward_gflop(config: ModelConfig, part: str = "network", *, compiled: bool 
 
     lowered = jax.jit(forward).lower(state, batch)
     return gflop(lowered.compile() if compiled else lowered)
+
+
+def work_gflop(make_fn, *args) -> float:
+    """GFLOP of the work of `make_fn()` (a factory of a fresh, unjitted function) on `args`, by XLA's
+    cost analysis of the lowered program traced with XLA's own convolution weight gradients.
+
+    Why: XLA counts a loop's body once, so the CPU's tap-form weight gradients (a scan over the kernel
+    taps, `model/conv.py`) would be undercounted, by 28% for the `paper` train step. A fresh function,
+    because jax.jit reuses a function's earlier trace whatever the mode was then.
+    """
+    with conv.weight_grad("xla"):
+        return gflop(jax.jit(make_fn()).lower(*args))
 
 
 def gflop(program) -> float:

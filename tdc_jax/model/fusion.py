@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from tdc_jax.model.layers import ConvBN, conv2d, upsample_bilinear
+from tdc_jax.model.layers import Conv2D, ConvBN, upsample_bilinear
 
 
 class ConfidenceFusion(nnx.Module):
@@ -24,7 +24,7 @@ class ConfidenceFusion(nnx.Module):
             ConvBN(config.feat_channels + config.num_planes, c, 3, dtype=dt, rngs=rngs),
             ConvBN(c, c, 3, dtype=dt, rngs=rngs),
         )
-        self.logits = conv2d(c, 2, 3, use_bias=True, dtype=dt, rngs=rngs)
+        self.logits = Conv2D(c, 2, 3, use_bias=True, dtype=dt, rngs=rngs)
         self.dtype = dt
 
     def __call__(self, ref_feat: jax.Array, prob_multi: jax.Array, scale: int) -> tuple[jax.Array, jax.Array]:

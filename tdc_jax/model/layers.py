@@ -18,8 +18,9 @@ import numpy as np
 from flax import nnx
 from jax import lax
 
+from tdc_jax.model.conv import conv2d_nhwc
+
 _DN3 = ("NDHWC", "DHWIO", "NDHWC")
-_DN2 = ("NHWC", "HWIO", "NHWC")
 
 
 def _triple(v: int | Sequence[int]) -> tuple[int, int, int]:
@@ -65,9 +66,7 @@ def conv3d(
     out = None
     for i in range(kd):
         xs = lax.slice_in_dim(xp, i, i + (d_out - 1) * sd + 1, stride=sd, axis=1)
-        y = lax.conv_general_dilated(
-            xs.reshape(b * d_out, h, w, c), kernel[i], strides[1:], pads[1:], dimension_numbers=_DN2
-        )
+        y = conv2d_nhwc(xs.reshape(b * d_out, h, w, c), kernel[i], strides[1:], pads[1:])
         out = y if out is None else out + y
     return out.reshape(b, d_out, *out.shape[1:])
 
@@ -87,39 +86,46 @@ def he_normal(key: jax.Array, shape: Sequence[int], dtype: Any = jnp.float32) ->
     return jnp.asarray(np.random.default_rng(seed).standard_normal(tuple(shape)) * std, dtype)
 
 
-def conv2d(
-    in_features: int,
-    out_features: int,
-    kernel_size: int = 3,
-    strides: int = 1,
-    *,
-    dilation: int = 1,
-    padding: str = "same",
-    use_bias: bool = False,
-    dtype: Any = jnp.float32,
-    rngs: nnx.Rngs,
-) -> nnx.Conv:
-    """`nnx.Conv` with the He-normal host init and float32 parameters.
+class Conv2D(nnx.Module):
+    """2D convolution layer over NHWC input (`conv.conv2d_nhwc`: XLA's convolution, with the faster CPU
+    weight gradient), He-normal host init, float32 parameters, computed in `dtype`. Parameters `kernel`
+    (kh, kw, Cin, Cout) and `bias`, as `nnx.Conv` names them.
 
     padding: "same" (TF/XLA "SAME": with stride 2 on an even size it pads only the far side, so output i
     is centred on input 2i + 1 for a 3x3 kernel) or "symmetric" (dilation * (k - 1) / 2 on both sides, like
     PyTorch's padding=1: output i centred on input 2i, the same grid as a 1x1 stride-2 conv).
     """
-    if padding not in ("same", "symmetric"):
-        raise ValueError(f"padding must be 'same' or 'symmetric', got {padding!r}")
-    pad = dilation * (kernel_size - 1) // 2
-    return nnx.Conv(
-        in_features,
-        out_features,
-        (kernel_size, kernel_size),
-        strides,
-        padding="SAME" if padding == "same" else ((pad, pad), (pad, pad)),
-        kernel_dilation=dilation,
-        use_bias=use_bias,
-        dtype=dtype,
-        kernel_init=he_normal,
-        rngs=rngs,
-    )
+
+    def __init__(
+        self,
+        in_features: int,
+        out_features: int,
+        kernel_size: int = 3,
+        strides: int = 1,
+        *,
+        dilation: int = 1,
+        padding: str = "same",
+        use_bias: bool = False,
+        dtype: Any = jnp.float32,
+        rngs: nnx.Rngs,
+    ):
+        if padding not in ("same", "symmetric"):
+            raise ValueError(f"padding must be 'same' or 'symmetric', got {padding!r}")
+        pad = dilation * (kernel_size - 1) // 2
+        self.padding = "SAME" if padding == "same" else ((pad, pad), (pad, pad))
+        self.strides, self.dilation, self.dtype = strides, dilation, dtype
+        shape = (kernel_size, kernel_size, in_features, out_features)
+        self.kernel = nnx.Param(he_normal(rngs.params(), shape, jnp.float32))
+        if use_bias:
+            rngs.params()  # unused by the zero init, drawn as nnx.Conv draws it: the same seed, the same net
+        self.bias = nnx.Param(jnp.zeros((out_features,), jnp.float32)) if use_bias else None
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.kernel[...].astype(self.dtype)
+        y = conv2d_nhwc(x.astype(self.dtype), kernel, self.strides, self.padding, self.dilation)
+        if self.bias is not None:
+            y = y + self.bias[...].astype(self.dtype)
+        return y
 
 
 class Conv3D(nnx.Module):
@@ -176,7 +182,7 @@ class ConvBN(nnx.Module):
                 in_features, out_features, kernel_size, strides, dtype=dtype, impl=impl, rngs=rngs
             )
         else:
-            self.conv = conv2d(
+            self.conv = Conv2D(
                 in_features,
                 out_features,
                 kernel_size,
@@ -227,7 +233,7 @@ class SubPixelUp(nnx.Module):
         if ndim == 3:
             self.conv = Conv3D(in_features, out_features * mult, 3, dtype=dtype, impl=impl, rngs=rngs)
         else:
-            self.conv = conv2d(in_features, out_features * mult, 3, dtype=dtype, rngs=rngs)
+            self.conv = Conv2D(in_features, out_features * mult, 3, dtype=dtype, rngs=rngs)
         self.bn = nnx.BatchNorm(out_features, momentum=0.9, dtype=dtype, rngs=rngs)
 
     def __call__(self, x: jax.Array, out_shape: Sequence[int]) -> jax.Array:

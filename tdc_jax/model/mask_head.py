@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from tdc_jax.model.layers import ConvBN, avg_pool_factor, conv2d, upsample_bilinear
+from tdc_jax.model.layers import Conv2D, ConvBN, avg_pool_factor, upsample_bilinear
 from tdc_jax.model.single_view import normalize_depth
 
 DEPTH_CUES = 2  # valid fraction, mean normalised depth
@@ -29,7 +29,7 @@ class MaskHead(nnx.Module):
             ConvBN(c + DEPTH_CUES, c, 3, dtype=dt, rngs=rngs),
             ConvBN(c, c, 3, dtype=dt, rngs=rngs),
         )
-        self.logits = conv2d(c, 1, 1, use_bias=True, dtype=dt, rngs=rngs)
+        self.logits = Conv2D(c, 1, 1, use_bias=True, dtype=dt, rngs=rngs)
         self.config = config
 
     def __call__(self, ref_feat: jax.Array, depth_raw: jax.Array, scale: int) -> jax.Array:

@@ -36,7 +36,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from tdc_jax.model.layers import ConvBN, SubPixelUp, conv2d, maybe_remat
+from tdc_jax.model.layers import Conv2D, ConvBN, SubPixelUp, maybe_remat
 
 BOTTLENECK = 4  # a dense layer's 1x1 conv widens to BOTTLENECK * growth channels (DenseNet-B, as DFNet)
 
@@ -124,7 +124,7 @@ class SingleViewUNet(nnx.Module):
         # Decoder: level L -> L-1 on the bottom features, then [upsampled, skip] at each level back to 0.
         self.ups = nnx.List([stage(c if i == 0 else 2 * c, "up") for i in range(levels)])
         self.head = ConvBN(c, c, 3, dtype=dt, rngs=rngs)
-        self.logits = conv2d(c, config.num_planes, 3, use_bias=True, dtype=dt, rngs=rngs)
+        self.logits = Conv2D(c, config.num_planes, 3, use_bias=True, dtype=dt, rngs=rngs)
 
     def __call__(self, rgb: jax.Array, depth_raw: jax.Array, mask: jax.Array) -> jax.Array:
         cfg = self.config
