@@ -1,0 +1,180 @@
+"""Where a train step's convolution time goes on this backend, and what the tap-form weight gradient
+(`tdc_jax.model.conv`) saves: a census of every 2D convolution in the step (a benchmark, not a test).
+
+    python experiments/bench_conv_grad.py --json experiments/results/conv_grad_paper.json
+    python experiments/bench_conv_grad.py --preset small --batch 1 --repeats 1
+
+The train step (batch --batch, the preset's image size) is traced with XLA's own weight gradients and
+every forward convolution in it is collected, with how often it occurs (folded 3D convs included). Each
+distinct one is then timed alone, jitted, median of --repeats after a warm-up: its forward, XLA's input
+gradient, XLA's weight gradient and the tap form's. Totals are count-weighted sums of those times; the
+step itself also has everything else, and XLA may overlap programs inside it, so they are a breakdown,
+not the step's wall time. `--top` rows are printed, the largest XLA weight gradients first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import datetime
+import json
+import os
+import sys
+
+import jax
+import jax.numpy as jnp
+import optax
+from _timing import median_seconds  # experiments/, beside this script
+from bench import machine
+from flax import nnx
+from jax import lax
+
+from tdc_jax.losses import LossWeights
+from tdc_jax.model import ModelConfig, TDCNet, example_batch
+from tdc_jax.model.conv import uses_tap_weight_grad, weight_grad, weight_grad_taps
+from tdc_jax.train.state import TrainState
+from tdc_jax.train.step import make_train_step
+
+_FORWARD_SPECS = ((0, 3, 1, 2), (3, 2, 0, 1))  # NHWC input, HWIO kernel: a forward conv, not a gradient
+
+
+def forward_convs(cfg: ModelConfig, batch_size: int) -> collections.Counter:
+    """{(x shape, kernel shape, dtype, strides, padding, dilation): count} over the train step's jaxpr."""
+    graphdef, params, rest = nnx.split(TDCNet(cfg, rngs=nnx.Rngs(0)), nnx.Param, ...)
+    tx = optax.adam(1e-4)
+    state = TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest, opt_state=tx.init(params))
+    batch = example_batch(batch_size, cfg.num_source_views, cfg.image_size)
+    with weight_grad("xla"):
+        step = make_train_step(graphdef, tx, optax.constant_schedule(1e-4), LossWeights())
+        jaxpr = jax.make_jaxpr(step)(state, batch, jax.random.key(0))
+    found: collections.Counter = collections.Counter()
+
+    def walk(jp) -> None:
+        for eqn in jp.eqns:
+            p = eqn.params
+            if eqn.primitive.name == "conv_general_dilated":
+                dn = p["dimension_numbers"]
+                if (dn.lhs_spec, dn.rhs_spec) == _FORWARD_SPECS and p["lhs_dilation"] == (1, 1):
+                    x, w = (v.aval for v in eqn.invars)
+                    key = (
+                        x.shape,
+                        w.shape,
+                        str(x.dtype),
+                        p["window_strides"],
+                        p["padding"],
+                        p["rhs_dilation"],
+                    )
+                    found[key] += 1
+            for sub in jax.extend.core.jaxprs_in_params(p):
+                walk(sub)
+
+    walk(jaxpr.jaxpr)
+    return found
+
+
+def time_conv(key, repeats: int) -> dict:
+    x_shape, w_shape, dtype, strides, padding, dilation = key
+    kx, kw, kg = jax.random.split(jax.random.key(0), 3)
+    x = jax.random.normal(kx, x_shape, dtype)
+    w = jax.random.normal(kw, w_shape, dtype)
+
+    def conv(x, w):
+        dn = ("NHWC", "HWIO", "NHWC")
+        return lax.conv_general_dilated(x, w, strides, padding, rhs_dilation=dilation, dimension_numbers=dn)
+
+    g = jax.random.normal(kg, jax.eval_shape(conv, x, w).shape, dtype)
+    flop = 2 * g.size * w_shape[0] * w_shape[1] * w_shape[2]
+    fns = {
+        "forward": (jax.jit(conv), (x, w)),
+        "input_grad_xla": (jax.jit(lambda x, w, g: jax.vjp(lambda x: conv(x, w), x)[1](g)[0]), (x, w, g)),
+        "weight_grad_xla": (jax.jit(lambda x, w, g: jax.vjp(lambda w: conv(x, w), w)[1](g)[0]), (x, w, g)),
+        "weight_grad_taps": (
+            jax.jit(lambda x, g: weight_grad_taps(x, g, w_shape, strides, padding, dilation)),
+            (x, g),
+        ),
+    }
+    row = {
+        name: median_seconds(lambda fn=fn, args=args: jax.block_until_ready(fn(*args)), repeats)
+        for name, (fn, args) in fns.items()
+    }
+    row["gflop_per_conv"] = flop / 1e9
+    row["taps_in_auto"] = uses_tap_weight_grad(w_shape, "auto")
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--preset", default="paper")
+    parser.add_argument("--batch", type=int, default=4)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--top", type=int, default=12)
+    parser.add_argument("--json", help="also write the figures to this JSON file")
+    args = parser.parse_args(argv)
+    cfg = ModelConfig.preset(args.preset)
+    load_start = os.getloadavg()[0]
+    census = forward_convs(cfg, args.batch)
+    print(
+        f"{args.preset} {cfg.width}x{cfg.height}, batch {args.batch}: {sum(census.values())} forward convs, "
+        f"{len(census)} distinct; timing each (backend {jax.default_backend()})",
+        flush=True,
+    )
+    rows = []
+    for i, (key, count) in enumerate(census.items()):
+        rows.append(
+            {
+                "x": key[0],
+                "kernel": key[1],
+                "dtype": key[2],
+                "strides": key[3],
+                "padding": key[4],
+                "dilation": key[5],
+                "count": count,
+                **time_conv(key, args.repeats),
+            }
+        )
+        print(f"  {i + 1}/{len(census)}", end="\r", flush=True)
+    parts = ("forward", "input_grad_xla", "weight_grad_xla", "weight_grad_taps")
+    totals = {p: sum(r["count"] * r[p] for r in rows) for p in parts}
+    totals["weight_grad_auto"] = sum(
+        r["count"] * (r["weight_grad_taps"] if r["taps_in_auto"] else r["weight_grad_xla"]) for r in rows
+    )
+    rows.sort(key=lambda r: -r["count"] * r["weight_grad_xla"])
+    print("count, x, kernel, stride, dilation | ms: forward, input grad, weight grad XLA, taps | GFLOP/s")
+    for r in rows[: args.top]:
+        ms = [r[p] * 1e3 for p in parts]
+        rate = [r["gflop_per_conv"] / r[p] for p in ("forward", "weight_grad_xla", "weight_grad_taps")]
+        print(
+            f"{r['count']:3d} {str(r['x']):>19} {str(r['kernel']):>16} "
+            f"{r['strides'][0]} {r['dilation'][0]} | "
+            + " ".join(f"{v:7.1f}" for v in ms)
+            + " | "
+            + " ".join(f"{v:4.0f}" for v in rate)
+        )
+    print("count-weighted totals, s: " + ", ".join(f"{k} {v:.2f}" for k, v in totals.items()))
+    if args.json:
+        result = {
+            "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+            "machine": machine(),
+            "load_average_start": load_start,
+            "load_average_end": os.getloadavg()[0],
+            "command": "experiments/bench_conv_grad.py "
+            + " ".join(argv if argv is not None else sys.argv[1:]),
+            "preset": args.preset,
+            "image_size": cfg.image_size,
+            "batch": args.batch,
+            "repeats": args.repeats,
+            "totals_s": totals,
+            "convs": rows,
+        }
+        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
+        tmp = args.json + ".tmp"
+        with open(tmp, "w") as f:
+            json.dump(result, f, indent=1)
+        os.replace(tmp, args.json)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
