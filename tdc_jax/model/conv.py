@@ -2,8 +2,9 @@
 
 Why: XLA's CPU backend computes a convolution's weight gradient as a convolution with batch and features
 swapped, and runs it at 2-16 GFLOP/s where the forward pass and the input gradient run at 50-85 (both on
-the 2-core project machine). In the `paper` train step the weight gradients took 41 of the 57 s that all
-convolutions took (docs/design.md). The same gradient written per kernel tap,
+the 2-core project machine). In the `paper` train step they took 39 of the 55 s that its convolutions
+took, each timed alone (`experiments/bench_conv_grad.py`); the tap form takes them to 16 s. The same
+gradient written per kernel tap,
 
     dW[i, j] = sum over (b, y, x) of  x_padded[b, s*y + d*i, s*x + d*j, :]^T  g[b, y, x, :],
 
@@ -14,9 +15,9 @@ output channels, and slower for the narrowest layers (1-5 channels: the RGB inpu
 the slices cost more than the dots: `TAP_MIN_FEATURES` draws that line. The input gradient stays XLA's
 own (fast).
 
-The mode: "auto" (default: the tap form on the CPU for the layers that gain), "taps" (everywhere; for
-tests) or "xla" (XLA's own gradient everywhere, which also keeps forward-mode differentiation: the tap
-form is a `jax.custom_vjp`, reverse-mode only). Set it with the environment variable
+The mode: "auto" (default: the tap form on the CPU, in a single process, for the layers that gain),
+"taps" (everywhere; for tests) or "xla" (XLA's own gradient everywhere, which also keeps forward-mode
+differentiation: the tap form is a `jax.custom_vjp`, reverse-mode only). Set it with the environment variable
 `TDC_JAX_CONV_WEIGHT_GRAD` or, for a block of code, `with weight_grad("xla"):`. Either is read when a
 function is traced, so it applies to functions traced after it is set (a fresh `jax.jit`).
 """
@@ -72,7 +73,13 @@ def uses_tap_weight_grad(kernel_shape: Sequence[int], mode: str | None = None) -
     if mode != "auto":
         return mode == "taps"
     kh, kw, cin, cout = kernel_shape
-    return jax.default_backend() == "cpu" and (kh * kw == 1 or min(cin, cout) >= TAP_MIN_FEATURES)
+    # One process only: across processes the scan's per-tap all-reduces (the dot sums over the sharded
+    # batch) reached gloo in different orders in the two processes ("collective mismatch", a crash).
+    return (
+        jax.default_backend() == "cpu"
+        and jax.process_count() == 1
+        and (kh * kw == 1 or min(cin, cout) >= TAP_MIN_FEATURES)
+    )
 
 
 def explicit_padding(

@@ -1,5 +1,6 @@
-"""Building blocks shared by the modules: a fast 3D convolution, conv-BN-ReLU units, sub-pixel
-upsampling and cheap resampling helpers. Layouts are channels-last: NHWC and NDHWC.
+"""Building blocks shared by the modules: the 2D conv layer (its CPU weight gradient: `model/conv.py`), a
+fast 3D convolution, conv-BN-ReLU units, sub-pixel upsampling and cheap resampling helpers. Layouts are
+channels-last: NHWC and NDHWC.
 
 Why a custom 3D conv: XLA's CPU conv3d runs at about a tenth of the machine's speed (docs/design.md); the
 same op written as a sum over the kernel's depth taps of 2D convolutions (depth folded into the batch) is
