@@ -150,8 +150,8 @@ def _conv_tap_grad_bwd(strides, padding, dilation, residuals, g):
     x, kernel = residuals
     _, input_vjp = jax.vjp(lambda x_: _xla_conv(x_, kernel, strides, padding, dilation), x)
     (dx,) = input_vjp(g)
-    dw = weight_grad_taps(x, g, kernel.shape, strides, padding, dilation).astype(kernel.dtype)
-    return dx, dw
+    # x and kernel share a dtype (the forward conv requires it), which weight_grad_taps returns.
+    return dx, weight_grad_taps(x, g, kernel.shape, strides, padding, dilation)
 
 
 _conv_tap_grad.defvjp(_conv_tap_grad_fwd, _conv_tap_grad_bwd)
