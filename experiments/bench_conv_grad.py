@@ -1,5 +1,6 @@
-"""Where a train step's convolution time goes on this backend, and what the tap-form weight gradient
-(`tdc_jax.model.conv`) saves: a census of every 2D convolution in the step (a benchmark, not a test).
+"""Where a train step's convolution time goes on this backend, and what the fast weight gradients
+(`tdc_jax.model.conv`: the C++ kernel, the tap form) save: a census of every 2D convolution in the step
+(a benchmark, not a test).
 
     python experiments/bench_conv_grad.py --json experiments/results/conv_grad_paper.json
     python experiments/bench_conv_grad.py --preset small --batch 1 --repeats 1
@@ -7,9 +8,11 @@
 The train step (batch --batch, the preset's image size) is traced with XLA's own weight gradients and
 every forward convolution in it is collected, with how often it occurs (folded 3D convs included). Each
 distinct one is then timed alone, jitted, median of --repeats after a warm-up: its forward, XLA's input
-gradient, XLA's weight gradient and the tap form's. Totals are count-weighted sums of those times; the
-step itself also has everything else, and XLA may overlap programs inside it, so they are a breakdown,
-not the step's wall time. `--top` rows are printed, the largest XLA weight gradients first.
+gradient, and the weight gradient three ways: XLA's, the tap form's and the C++ kernel's (where the CPU
+kernels could be built). `weight_grad_auto` totals the one the default mode picks for each. Totals are
+count-weighted sums of those times; the step itself also has everything else, and XLA may overlap
+programs inside it, so they are a breakdown, not the step's wall time. `--top` rows are printed, the
+largest XLA weight gradients first.
 """
 
 from __future__ import annotations
@@ -29,9 +32,10 @@ from bench import machine
 from flax import nnx
 from jax import lax
 
+from tdc_jax import kernels
 from tdc_jax.losses import LossWeights
 from tdc_jax.model import ModelConfig, TDCNet, example_batch
-from tdc_jax.model.conv import uses_tap_weight_grad, weight_grad, weight_grad_taps
+from tdc_jax.model.conv import weight_grad, weight_grad_kernel, weight_grad_path, weight_grad_taps
 from tdc_jax.train.state import TrainState
 from tdc_jax.train.step import make_train_step
 
@@ -93,12 +97,17 @@ def time_conv(key, repeats: int) -> dict:
             (x, g),
         ),
     }
+    if kernels.use_cpu_kernels() and dtype == "float32":
+        fns["weight_grad_kernel"] = (
+            jax.jit(lambda x, g: weight_grad_kernel(x, g, w_shape, strides, padding, dilation)),
+            (x, g),
+        )
     row = {
         name: median_seconds(lambda fn=fn, args=args: jax.block_until_ready(fn(*args)), repeats)
         for name, (fn, args) in fns.items()
     }
     row["gflop_per_conv"] = flop / 1e9
-    row["taps_in_auto"] = uses_tap_weight_grad(w_shape, "auto")
+    row["path_in_auto"] = weight_grad_path(w_shape, dtype, "auto")
     return row
 
 
@@ -135,16 +144,15 @@ def main(argv: list[str] | None = None) -> int:
             }
         )
         print(f"  {i + 1}/{len(census)}", end="\r", flush=True)
-    parts = ("forward", "input_grad_xla", "weight_grad_xla", "weight_grad_taps")
+    parts = ["forward", "input_grad_xla", "weight_grad_xla", "weight_grad_taps"]
+    parts += ["weight_grad_kernel"] if all("weight_grad_kernel" in r for r in rows) else []
     totals = {p: sum(r["count"] * r[p] for r in rows) for p in parts}
-    totals["weight_grad_auto"] = sum(
-        r["count"] * (r["weight_grad_taps"] if r["taps_in_auto"] else r["weight_grad_xla"]) for r in rows
-    )
+    totals["weight_grad_auto"] = sum(r["count"] * r[f"weight_grad_{r['path_in_auto']}"] for r in rows)
     rows.sort(key=lambda r: -r["count"] * r["weight_grad_xla"])
-    print("count, x, kernel, stride, dilation | ms: forward, input grad, weight grad XLA, taps | GFLOP/s")
+    print(f"count, x, kernel, stride, dilation | ms: {', '.join(parts)} | GFLOP/s: the same")
     for r in rows[: args.top]:
         ms = [r[p] * 1e3 for p in parts]
-        rate = [r["gflop_per_conv"] / r[p] for p in ("forward", "weight_grad_xla", "weight_grad_taps")]
+        rate = [r["gflop_per_conv"] / r[p] for p in parts]
         print(
             f"{r['count']:3d} {str(r['x']):>19} {str(r['kernel']):>16} "
             f"{r['strides'][0]} {r['dilation'][0]} | "

@@ -1,5 +1,6 @@
-"""The 2D conv with the tap-form weight gradient equals XLA's convolution: values, both gradients, in every
-padding, stride and dilation the network uses, under vmap and remat, and in bfloat16."""
+"""The 2D conv with the fast weight gradients (the C++ kernel, the tap form) equals XLA's convolution:
+values, both gradients, in every padding, stride and dilation the network uses, under vmap and remat, and
+in bfloat16."""
 
 import jax
 import jax.numpy as jnp
@@ -7,14 +8,24 @@ import numpy as np
 import pytest
 from jax import lax
 
+from tdc_jax import kernels
 from tdc_jax.model.conv import (
     TAP_MIN_FEATURES,
     conv2d_nhwc,
     explicit_padding,
-    uses_tap_weight_grad,
     weight_grad,
     weight_grad_mode,
+    weight_grad_path,
 )
+
+# The two fast weight gradients; the kernel's tests need the C++ CPU kernels (a compiler).
+FAST = [
+    "taps",
+    pytest.param(
+        "kernel",
+        marks=pytest.mark.skipif(not kernels.use_cpu_kernels(), reason="the CPU kernels could not be built"),
+    ),
+]
 
 
 def _reference(x, w, strides, padding, dilation):
@@ -45,9 +56,10 @@ CASES = [
 ]
 
 
+@pytest.mark.parametrize("mode", FAST)
 @pytest.mark.parametrize("x_shape, k_shape, strides, padding, dilation", CASES)
-def test_tap_weight_gradient_equals_xla(monkeypatch, x_shape, k_shape, strides, padding, dilation):
-    monkeypatch.setenv("TDC_JAX_CONV_WEIGHT_GRAD", "taps")
+def test_fast_weight_gradient_equals_xla(monkeypatch, mode, x_shape, k_shape, strides, padding, dilation):
+    monkeypatch.setenv("TDC_JAX_CONV_WEIGHT_GRAD", mode)
     x, w = _inputs(x_shape, k_shape)
     pads = explicit_padding(padding, x_shape[1:3], k_shape[:2], strides, dilation)
     y_ref = _reference(x, w, strides, pads, dilation)
@@ -72,8 +84,9 @@ def test_tap_weight_gradient_equals_xla(monkeypatch, x_shape, k_shape, strides, 
     assert dw.shape == w.shape and dw.dtype == w.dtype
 
 
-def test_tap_weight_gradient_under_vmap_and_remat_and_in_bfloat16(monkeypatch):
-    monkeypatch.setenv("TDC_JAX_CONV_WEIGHT_GRAD", "taps")
+@pytest.mark.parametrize("mode", FAST)
+def test_fast_weight_gradient_under_vmap_and_remat_and_in_bfloat16(monkeypatch, mode):
+    monkeypatch.setenv("TDC_JAX_CONV_WEIGHT_GRAD", mode)
     x, w = _inputs((3, 2, 6, 8, 4), (3, 3, 4, 4))  # a leading axis vmapped over, with one shared kernel
 
     def loss(conv, x, w):
@@ -98,12 +111,25 @@ def test_tap_weight_gradient_under_vmap_and_remat_and_in_bfloat16(monkeypatch):
 
 def test_mode_picks_the_gradient_and_rejects_an_unknown_value(monkeypatch):
     wide, narrow, pointwise = (3, 3, TAP_MIN_FEATURES, 64), (3, 3, 32, 2), (1, 1, 113, 1)
+    f32, bf16 = jnp.float32, jnp.bfloat16
     monkeypatch.delenv("TDC_JAX_CONV_WEIGHT_GRAD", raising=False)
     assert weight_grad_mode() == "auto"
     on_cpu = jax.default_backend() == "cpu"
-    assert uses_tap_weight_grad(wide) is on_cpu and uses_tap_weight_grad(pointwise) is on_cpu
-    assert not uses_tap_weight_grad(narrow)
-    assert uses_tap_weight_grad(narrow, "taps") and not uses_tap_weight_grad(wide, "xla")
+    if not on_cpu:
+        want = ("xla", "xla", "xla")
+    elif kernels.use_cpu_kernels():
+        want = ("kernel", "kernel", "kernel")  # float32, every shape
+    else:
+        want = ("taps", "xla", "taps")  # the tap form where it gains
+    assert tuple(weight_grad_path(k, f32) for k in (wide, narrow, pointwise)) == want
+    assert weight_grad_path(wide, bf16) == weight_grad_path(pointwise, bf16) == ("taps" if on_cpu else "xla")
+    assert weight_grad_path(narrow, bf16) == "xla"
+    assert weight_grad_path(narrow, f32, "taps") == "taps" and weight_grad_path(wide, f32, "xla") == "xla"
+    monkeypatch.setenv("TDC_JAX_CPU_KERNELS", "0")
+    assert weight_grad_path(wide, f32) == ("taps" if on_cpu else "xla")
+    with pytest.raises(RuntimeError, match="TDC_JAX_CONV_WEIGHT_GRAD=kernel needs the CPU kernels"):
+        weight_grad_path(wide, f32, "kernel")
+    monkeypatch.delenv("TDC_JAX_CPU_KERNELS")
 
     # "xla" keeps XLA's own gradient, so forward-mode differentiation works; the tap form is reverse-only.
     x, w = _inputs((1, 5, 5, 2), (3, 3, 2, 2))
@@ -114,7 +140,7 @@ def test_mode_picks_the_gradient_and_rejects_an_unknown_value(monkeypatch):
         jax.jvp(lambda w: conv2d_nhwc(x, w), (w,), (jnp.ones_like(w),))
 
     with weight_grad("xla"):  # the block wins over the environment
-        assert weight_grad_mode() == "xla" and not uses_tap_weight_grad(wide)
+        assert weight_grad_mode() == "xla" and weight_grad_path(wide, f32) == "xla"
     assert weight_grad_mode() == "taps"
 
     monkeypatch.setenv("TDC_JAX_CONV_WEIGHT_GRAD", "fast")
@@ -131,9 +157,10 @@ def test_shape_errors_name_the_operands():
         conv2d_nhwc(jnp.zeros((1, 5, 5, 2)), jnp.zeros((3, 3, 3, 2)))
 
 
-def test_network_gradients_equal_with_either_weight_gradient(monkeypatch):
-    # The wiring: every Conv2D (strided, dilated, symmetric, biased) and the folded 3D conv hand the tap
-    # form the same strides, padding and dilation as their forward pass.
+def test_network_gradients_equal_with_the_fast_weight_gradient(monkeypatch):
+    # The wiring: every Conv2D (strided, dilated, symmetric, biased) and the folded 3D conv hand the fast
+    # weight gradient (the kernel, else the tap form: both take the same arguments) the same strides,
+    # padding and dilation as their forward pass.
     from flax import nnx
 
     from tdc_jax.losses import LossWeights, depth_completion_loss
@@ -153,7 +180,7 @@ def test_network_gradients_equal_with_either_weight_gradient(monkeypatch):
 
     monkeypatch.setenv("TDC_JAX_CONV_WEIGHT_GRAD", "xla")
     ref = grads()
-    monkeypatch.setenv("TDC_JAX_CONV_WEIGHT_GRAD", "taps")
+    monkeypatch.setenv("TDC_JAX_CONV_WEIGHT_GRAD", "kernel" if kernels.use_cpu_kernels() else "taps")
     ours = grads()
     for (path, got), (_, want) in zip(nnx.to_flat_state(ours), nnx.to_flat_state(ref), strict=True):
         scale = float(np.abs(want[...]).max()) + 1e-12

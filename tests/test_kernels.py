@@ -138,7 +138,8 @@ def test_nan_coordinates_give_nan_coordinate_gradients_and_leave_the_image_gradi
 
 def test_failed_build_names_the_command_and_leaves_no_partial_file(tmp_path, monkeypatch):
     monkeypatch.setenv("TDC_JAX_CACHE_DIR", str(tmp_path))
-    with pytest.raises(RuntimeError, match=r"false .*bilinear_sample_grad_cpu\.cc failed \(exit 1\)"):
+    failed = r"false .*bilinear_sample_grad_cpu\.cc .*conv_weight_grad_cpu\.cc failed \(exit 1\)"
+    with pytest.raises(RuntimeError, match=failed):
         kernels.build("false")
     assert list((tmp_path / "kernels").iterdir()) == []
 
@@ -150,7 +151,7 @@ def test_no_compiler_or_a_failed_build_warns_and_falls_back(tmp_path, monkeypatc
         assert check() is False
     monkeypatch.setenv("TDC_JAX_CACHE_DIR", str(tmp_path))
     monkeypatch.setattr(kernels, "_compiler", lambda: "false")
-    with pytest.warns(RuntimeWarning, match=r"building the CPU gradient kernel failed(.|\n)*exit 1"):
+    with pytest.warns(RuntimeWarning, match=r"building the CPU gradient kernels failed(.|\n)*exit 1"):
         assert check() is False
 
 
@@ -179,7 +180,12 @@ def test_cache_key_covers_source_compiler_version_and_jaxlib(tmp_path, monkeypat
     assert kernels._cache_key([str(fake)]) != first
     other = tmp_path / "other.cc"
     other.write_text("// another source\n")
-    monkeypatch.setattr(kernels, "SOURCE", other)
+    monkeypatch.setattr(kernels, "SOURCES", (*kernels.SOURCES[:-1], other))
+    assert kernels._cache_key(command) != key
+    monkeypatch.undo()
+    header = tmp_path / "other.h"  # a changed header (each source includes it)
+    header.write_text("// another header\n")
+    monkeypatch.setattr(kernels, "HEADERS", (header,))
     assert kernels._cache_key(command) != key
 
 

@@ -1,16 +1,19 @@
 """CPU kernels for XLA, compiled at first use against the installed jaxlib's FFI headers.
 
-`bilinear_sample_grad_cpu.cc` is the gradient of bilinear sampling in one pass (see its header comment for
-why XLA's own gradient is slow on the CPU). `cpu_kernels_available()` builds it with the system C++
-compiler (`$CXX`, else `c++`, `g++` or `clang++`) into a cache directory, loads it and registers it as an
-XLA FFI target; `use_cpu_kernels()` is what callers ask at trace time. The cache key (a hash in the file
-name) covers the source, the compiler's path, version and flags, and the jaxlib version, so a new jaxlib,
+Two gradients that XLA's CPU backend computes slowly, each explained in its source's header comment:
+- `bilinear_sample_grad_cpu.cc`: the gradient of bilinear sampling (the plane sweep) in one pass;
+- `conv_weight_grad_cpu.cc`: the weight gradient of a 2D convolution (tdc_jax.model.conv).
+
+`cpu_kernels_available()` builds both with the system C++ compiler (`$CXX`, else `c++`, `g++` or
+`clang++`) into one library in a cache directory, loads it and registers its XLA FFI targets;
+`use_cpu_kernels()` is what callers ask at trace time. The cache key (a hash in the file name) covers the
+sources and their header, the compiler's path, version and flags, and the jaxlib version, so a new jaxlib,
 compiler or source rebuilds. A missing compiler or a failed build warns once (with the compiler's message)
-and returns False: callers then use XLA's own gradient, which computes the same values more slowly.
+and returns False: callers then use XLA's own gradients, which compute the same values more slowly.
 
 Loading a shared library runs its code, so the cache is trusted only when it is this user's own: the
 directory is created owner-only (0o700), and a cache directory or library that is a symbolic link, belongs
-to another user or is writable by others is never loaded. Then the kernel is built, with a warning, into a
+to another user or is writable by others is never loaded. Then the library is built, with a warning, into a
 private temporary directory for this process (removed at exit) and the cache is left untouched.
 
 Environment:
@@ -39,9 +42,12 @@ import jaxlib
 
 from tdc_jax.cache import user_cache_dir
 
-SOURCE = Path(__file__).with_name("bilinear_sample_grad_cpu.cc")
+_HERE = Path(__file__).parent
+SOURCES = (_HERE / "bilinear_sample_grad_cpu.cc", _HERE / "conv_weight_grad_cpu.cc")
+HEADERS = (_HERE / "parallel_chunks.h",)
+LIBRARY = "tdc_jax_cpu_kernels"
 # FFI target name -> exported handler symbol.
-TARGETS = {"tdc_bilinear_sample_grad": "TdcBilinearSampleGrad"}
+TARGETS = {"tdc_bilinear_sample_grad": "TdcBilinearSampleGrad", "tdc_conv_weight_grad": "TdcConvWeightGrad"}
 _FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-fopenmp-simd")
 
 
@@ -79,9 +85,11 @@ def _private_cache_dir() -> Path:
 
 
 def _cache_key(command: list[str]) -> str:
-    """Hash of the kernel source, the compile command, the compiler's version and the jaxlib version."""
+    """Hash of the kernel sources and headers, the compile command, the compiler's version and the jaxlib
+    version."""
     version = subprocess.run([command[0], "--version"], capture_output=True, text=True, check=False).stdout
-    parts = [SOURCE.read_bytes(), " ".join(command).encode(), version.encode(), jaxlib.__version__.encode()]
+    sources = [path.read_bytes() for path in (*SOURCES, *HEADERS)]
+    parts = [*sources, " ".join(command).encode(), version.encode(), jaxlib.__version__.encode()]
     return hashlib.sha256(b"\0".join(parts)).hexdigest()[:16]
 
 
@@ -94,7 +102,7 @@ def build(compiler: str) -> Path:
     compiler's output if the build fails.
     """
     command = [compiler, *_FLAGS, f"-I{jax.ffi.include_dir()}"]
-    name = f"{SOURCE.stem}-{_cache_key(command)}.so"
+    name = f"{LIBRARY}-{_cache_key(command)}.so"
     cache = _private_cache_dir()
     target = cache / name
     bad, reason = cache, untrusted_reason(cache)
@@ -115,11 +123,11 @@ def build(compiler: str) -> Path:
     with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
         partial = Path(tmp) / target.name
         result = subprocess.run(
-            [*command, str(SOURCE), "-o", str(partial)], capture_output=True, text=True, check=False
+            [*command, *map(str, SOURCES), "-o", str(partial)], capture_output=True, text=True, check=False
         )
         if result.returncode != 0:
             raise RuntimeError(
-                f"{' '.join([*command, str(SOURCE)])} failed (exit {result.returncode}):\n"
+                f"{' '.join([*command, *map(str, SOURCES)])} failed (exit {result.returncode}):\n"
                 f"{result.stderr.strip()[-2000:]}"
             )
         os.replace(partial, target)
@@ -138,8 +146,8 @@ def cpu_kernels_available() -> bool:
     compiler = _compiler()
     if compiler is None:
         warnings.warn(
-            "tdc_jax: no C++ compiler found ($CXX, c++, g++ or clang++), so plane-sweep gradients on the CPU "
-            "use XLA's slower scatter; install g++ (or set CXX) for the fast kernel",
+            "tdc_jax: no C++ compiler found ($CXX, c++, g++ or clang++), so plane-sweep and convolution "
+            "gradients on the CPU use XLA's slower ones; install g++ (or set CXX) for the fast kernels",
             RuntimeWarning,
             stacklevel=3,
         )
@@ -148,8 +156,8 @@ def cpu_kernels_available() -> bool:
         library = ctypes.cdll.LoadLibrary(str(build(compiler)))
     except (RuntimeError, OSError) as error:
         warnings.warn(
-            "tdc_jax: building the CPU gradient kernel failed, so plane-sweep gradients on the CPU use "
-            f"XLA's slower scatter.\n{error}",
+            "tdc_jax: building the CPU gradient kernels failed, so plane-sweep and convolution gradients on "
+            f"the CPU use XLA's slower ones.\n{error}",
             RuntimeWarning,
             stacklevel=3,
         )

@@ -17,14 +17,12 @@
 // Built at first use by tdc_jax/kernels/__init__.py against the installed jaxlib's FFI headers.
 
 #include <algorithm>
-#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <limits>
-#include <memory>
-#include <thread>
 #include <vector>
 
+#include "parallel_chunks.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
@@ -66,27 +64,6 @@ inline Taps<T> taps_at(T u, T v, int64_t hs, int64_t ws) {
     t.weight[k] = inside ? wu[k & 1] * wv[k >> 1] : T(0);
   }
   return t;
-}
-
-// Runs body(chunk) for chunk in [0, chunks) on the caller and the pool. The caller takes chunks too and
-// waits only for chunks another thread has started, so a busy pool (even one whose threads are all inside
-// this handler) cannot deadlock it.
-template <typename Body>
-void parallel_chunks(ffi::ThreadPool& pool, int64_t chunks, const Body& body) {
-  struct State {
-    std::atomic<int64_t> next{0}, done{0};
-  };
-  auto state = std::make_shared<State>();
-  auto work = [state, chunks, &body] {
-    for (int64_t c; (c = state->next.fetch_add(1)) < chunks;) {
-      body(c);
-      state->done.fetch_add(1, std::memory_order_release);
-    }
-  };
-  // A helper that starts after the caller finished finds no chunk left and touches only `state`.
-  for (int64_t i = 1; i < chunks; ++i) pool.Schedule([work] { work(); });
-  work();
-  while (state->done.load(std::memory_order_acquire) < chunks) std::this_thread::yield();
 }
 
 ffi::Error check_shapes(const ffi::AnyBuffer& image, const ffi::AnyBuffer& uv, const ffi::AnyBuffer& ct,
@@ -175,7 +152,7 @@ ffi::Error backward_typed(ffi::ThreadPool pool, const Geometry& g, const T* imag
   const std::vector<T> zeros(static_cast<size_t>(g.channels), T(0));
   std::vector<T> discard(static_cast<size_t>(chunks * 4 * g.channels));
   std::fill(grad_image, grad_image + image_size, T(0));
-  parallel_chunks(pool, chunks, [&](int64_t c) {
+  tdc::parallel_chunks(pool, chunks, [&](int64_t c) {
     const int64_t begin = by_batch ? g.batch * c / chunks * g.samples : total * c / chunks;
     const int64_t end = by_batch ? g.batch * (c + 1) / chunks * g.samples : total * (c + 1) / chunks;
     T* target = by_batch || c == 0 ? grad_image : scratch.data() + (c - 1) * image_size;

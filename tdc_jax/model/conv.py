@@ -1,25 +1,26 @@
-"""2D convolution (NHWC activations, HWIO kernels) whose weight gradient on the CPU is a sum of plain dots.
+"""2D convolution (NHWC activations, HWIO kernels) with a fast weight gradient on the CPU.
 
 Why: XLA's CPU backend computes a convolution's weight gradient as a convolution with batch and features
-swapped, and runs it at 2-16 GFLOP/s where the forward pass and the input gradient run at 50-85 (both on
-the 2-core project machine). In the `paper` train step they took 39 of the 55 s that its convolutions
-took, each timed alone (`experiments/bench_conv_grad.py`); the tap form takes them to 16 s. The same
-gradient written per kernel tap,
+swapped, and runs it at 2-21 GFLOP/s where the forward pass and the input gradient run at 50-95 (on the
+2-core project machine). In the `paper` train step they took 39 of the 55 s that its convolutions took,
+each timed alone (`experiments/bench_conv_grad.py`). The gradient is
 
     dW[i, j] = sum over (b, y, x) of  x_padded[b, s*y + d*i, s*x + d*j, :]^T  g[b, y, x, :],
 
-is one (Cout, N) x (N, Cin) dot per tap (N = B*Ho*Wo) on a strided slice of the padded input, which XLA
-runs through its matrix-multiply kernel; a scan over the taps keeps one slice in memory at a time. It
-is 10-18x faster for 1x1 kernels (a single dot), 1.1-5.6x for 3x3 kernels with at least 8 input and
-output channels, and slower for the narrowest layers (1-5 channels: the RGB input, the logits), where
-the slices cost more than the dots: `TAP_MIN_FEATURES` draws that line. The input gradient stays XLA's
-own (fast).
+and this module computes it one of two ways, keeping XLA's forward pass and input gradient (both fast):
+- "kernel": a C++ FFI handler (`tdc_jax/kernels/conv_weight_grad_cpu.cc`) that sums it directly, blocked
+  for registers and cache; float32 only.
+- "taps": one (Cout, N) x (N, Cin) dot per kernel tap (N = B*Ho*Wo) on a strided slice of the padded input,
+  under a scan (one slice in memory at a time). It runs at XLA's dot speed for these shapes (30-50
+  GFLOP/s) and is slower than XLA's gradient for the narrowest layers (1-5 channels: the RGB input, the
+  logits), where the slices cost more than the dots: `TAP_MIN_FEATURES` draws that line.
 
-The mode: "auto" (default: the tap form on the CPU, in a single process, for the layers that gain),
-"taps" (everywhere; for tests) or "xla" (XLA's own gradient everywhere, which also keeps forward-mode
-differentiation: the tap form is a `jax.custom_vjp`, reverse-mode only). Set it with the environment variable
-`TDC_JAX_CONV_WEIGHT_GRAD` or, for a block of code, `with weight_grad("xla"):`. Either is read when a
-function is traced, so it applies to functions traced after it is set (a fresh `jax.jit`).
+The mode: "auto" (default: on the CPU in a single process, the kernel for float32 where it could be built
+and the JAX process has one device, else the tap form for the layers that gain), "kernel" or "taps"
+(everywhere they apply; for tests and benchmarks) or "xla" (XLA's own gradient everywhere, which also keeps
+forward-mode differentiation: the fast forms are a `jax.custom_vjp`, reverse-mode only). Set it with the
+environment variable `TDC_JAX_CONV_WEIGHT_GRAD` or, for a block of code, `with weight_grad("xla"):`.
+Either is read when a function is traced, so it applies to functions traced after it is set.
 """
 
 from __future__ import annotations
@@ -31,12 +32,15 @@ from collections.abc import Iterator, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
+
+from tdc_jax import kernels
 
 Padding = tuple[tuple[int, int], tuple[int, int]]
 
 _DN = ("NHWC", "HWIO", "NHWC")
-_MODES = ("auto", "taps", "xla")
+_MODES = ("auto", "kernel", "taps", "xla")
 # A kxk kernel with fewer input or output channels than this keeps XLA's weight gradient (measured faster).
 TAP_MIN_FEATURES = 8
 
@@ -57,7 +61,7 @@ def weight_grad_mode() -> str:
 
 @contextlib.contextmanager
 def weight_grad(mode: str) -> Iterator[None]:
-    """Functions traced inside this block use weight-gradient `mode` ("auto", "taps" or "xla")."""
+    """Functions traced inside this block use weight-gradient `mode` ("auto", "kernel", "taps" or "xla")."""
     if mode not in _MODES:
         raise ValueError(f"weight_grad(mode={mode!r}): expected one of {_MODES}")
     _override.append(mode)
@@ -67,19 +71,30 @@ def weight_grad(mode: str) -> Iterator[None]:
         _override.pop()
 
 
-def uses_tap_weight_grad(kernel_shape: Sequence[int], mode: str | None = None) -> bool:
-    """Whether a conv with this HWIO kernel shape, traced now, gets the tap-form weight gradient."""
+def weight_grad_path(kernel_shape: Sequence[int], dtype, mode: str | None = None) -> str:
+    """The weight gradient ("kernel", "taps" or "xla") a conv with this HWIO kernel shape and dtype gets
+    when traced now. Mode "kernel" raises a RuntimeError if the CPU kernels cannot be used."""
     mode = weight_grad_mode() if mode is None else mode
+    float32 = jnp.dtype(dtype) == jnp.float32
+    if mode == "kernel":
+        if not kernels.use_cpu_kernels():
+            raise RuntimeError(
+                "TDC_JAX_CONV_WEIGHT_GRAD=kernel needs the CPU kernels (tdc_jax.kernels): the default "
+                f"backend is {jax.default_backend()!r}, TDC_JAX_CPU_KERNELS turned them off, or they could "
+                "not be built"
+            )
+        return "kernel" if float32 else "taps"
     if mode != "auto":
-        return mode == "taps"
+        return mode
     kh, kw, cin, cout = kernel_shape
     # One process only: across processes the scan's per-tap all-reduces (the dot sums over the sharded
     # batch) reached gloo in different orders in the two processes ("collective mismatch", a crash).
-    return (
-        jax.default_backend() == "cpu"
-        and jax.process_count() == 1
-        and (kh * kw == 1 or min(cin, cout) >= TAP_MIN_FEATURES)
-    )
+    if jax.default_backend() != "cpu" or jax.process_count() != 1:
+        return "xla"
+    # One device only for the kernel: XLA would gather a sharded batch onto every device to call it.
+    if float32 and jax.device_count() == 1 and kernels.use_cpu_kernels():
+        return "kernel"
+    return "taps" if kh * kw == 1 or min(cin, cout) >= TAP_MIN_FEATURES else "xla"
 
 
 def explicit_padding(
@@ -137,24 +152,63 @@ def weight_grad_taps(
     return taps.reshape(kh, kw, cout, cin).swapaxes(-1, -2).astype(x.dtype)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4))
-def _conv_tap_grad(x, kernel, strides, padding, dilation):
+def weight_grad_kernel(
+    x: jax.Array,
+    g: jax.Array,
+    kernel_shape: Sequence[int],
+    strides: Sequence[int],
+    padding: Padding,
+    dilation: Sequence[int],
+) -> jax.Array:
+    """`weight_grad_taps` in one pass of the C++ handler (float32 x and g; the CPU kernels registered)."""
+    kh, kw, _, _ = kernel_shape
+    (sh, sw), (dh, dw) = strides, dilation
+    x_pad = jnp.pad(x, ((0, 0), padding[0], padding[1], (0, 0)))
+    call = jax.ffi.ffi_call(
+        "tdc_conv_weight_grad",
+        jax.ShapeDtypeStruct(tuple(kernel_shape), jnp.float32),
+        vmap_method="sequential",
+    )
+    return call(
+        x_pad,
+        g,
+        kh=np.int64(kh),
+        kw=np.int64(kw),
+        sh=np.int64(sh),
+        sw=np.int64(sw),
+        dh=np.int64(dh),
+        dw=np.int64(dw),
+    )
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5))
+def _conv_fast_weight_grad(x, kernel, strides, padding, dilation, path):
     return _xla_conv(x, kernel, strides, padding, dilation)
 
 
-def _conv_tap_grad_fwd(x, kernel, strides, padding, dilation):
+def _conv_fast_weight_grad_fwd(x, kernel, strides, padding, dilation, path):
     return _xla_conv(x, kernel, strides, padding, dilation), (x, kernel)
 
 
-def _conv_tap_grad_bwd(strides, padding, dilation, residuals, g):
+def _conv_fast_weight_grad_bwd(strides, padding, dilation, path, residuals, g):
     x, kernel = residuals
-    _, input_vjp = jax.vjp(lambda x_: _xla_conv(x_, kernel, strides, padding, dilation), x)
-    (dx,) = input_vjp(g)
-    # x and kernel share a dtype (the forward conv requires it), which weight_grad_taps returns.
-    return dx, weight_grad_taps(x, g, kernel.shape, strides, padding, dilation)
+    input_vjp = jax.vjp(lambda x_: _xla_conv(x_, kernel, strides, padding, dilation), x)[1]
+    if path == "kernel":
+        # The handler is the CPU's; another platform lowering this function gets XLA's own gradient.
+        def xla(x, g):
+            return jax.vjp(lambda w: _xla_conv(x, w, strides, padding, dilation), kernel)[1](g)[0]
+
+        def cpu(x, g):
+            return weight_grad_kernel(x, g, kernel.shape, strides, padding, dilation)
+
+        dw = lax.platform_dependent(x, g, cpu=cpu, default=xla)
+    else:
+        # x and kernel share a dtype (the forward conv requires it), which weight_grad_taps returns.
+        dw = weight_grad_taps(x, g, kernel.shape, strides, padding, dilation)
+    return input_vjp(g)[0], dw
 
 
-_conv_tap_grad.defvjp(_conv_tap_grad_fwd, _conv_tap_grad_bwd)
+_conv_fast_weight_grad.defvjp(_conv_fast_weight_grad_fwd, _conv_fast_weight_grad_bwd)
 
 
 def conv2d_nhwc(
@@ -165,7 +219,7 @@ def conv2d_nhwc(
     dilation: int | Sequence[int] = 1,
 ) -> jax.Array:
     """`lax.conv_general_dilated` for x (B, H, W, Cin) and kernel (kh, kw, Cin, Cout), same values; on the
-    CPU its weight gradient takes the tap form where that is faster (module docstring)."""
+    CPU its weight gradient is the C++ kernel's or the tap form where that is faster (module docstring)."""
     strides = (strides, strides) if isinstance(strides, int) else tuple(strides)
     dilation = (dilation, dilation) if isinstance(dilation, int) else tuple(dilation)
     if x.ndim != 4 or kernel.ndim != 4 or x.shape[-1] != kernel.shape[2]:
@@ -173,6 +227,7 @@ def conv2d_nhwc(
             f"conv2d_nhwc: x {x.shape} must be (B, H, W, Cin) and kernel {kernel.shape} (kh, kw, Cin, Cout)"
         )
     pads = explicit_padding(padding, x.shape[1:3], kernel.shape[:2], strides, dilation)
-    if uses_tap_weight_grad(kernel.shape):
-        return _conv_tap_grad(x, kernel, strides, pads, dilation)
-    return _xla_conv(x, kernel, strides, pads, dilation)
+    path = weight_grad_path(kernel.shape, x.dtype)
+    if path == "xla":
+        return _xla_conv(x, kernel, strides, pads, dilation)
+    return _conv_fast_weight_grad(x, kernel, strides, pads, dilation, path)
