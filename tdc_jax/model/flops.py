@@ -50,8 +50,9 @@ def work_gflop(make_fn, *args) -> float:
     """GFLOP of the work of `make_fn()` (a factory of a fresh, unjitted function) on `args`, by XLA's
     cost analysis of the lowered program traced with XLA's own convolution weight gradients.
 
-    Why: XLA counts a loop's body once, so the CPU's tap-form weight gradients (a scan over the kernel
-    taps, `model/conv.py`) would be undercounted, by 28% for the `paper` train step. A fresh function,
+    Why: the CPU's fast weight gradients (`model/conv.py`) hide work from the count: XLA counts a loop's
+    body once (the tap form's scan over the kernel taps: 28% too little for the `paper` train step) and a
+    custom call (the C++ kernel) not at all. A fresh function,
     because jax.jit reuses a function's earlier trace whatever the mode was then.
     """
     with conv.weight_grad("xla"):
