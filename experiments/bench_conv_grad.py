@@ -35,7 +35,13 @@ from jax import lax
 from tdc_jax import kernels
 from tdc_jax.losses import LossWeights
 from tdc_jax.model import ModelConfig, TDCNet, example_batch
-from tdc_jax.model.conv import weight_grad, weight_grad_kernel, weight_grad_path, weight_grad_taps
+from tdc_jax.model.conv import (
+    weight_grad,
+    weight_grad_kernel,
+    weight_grad_path,
+    weight_grad_taps,
+    weight_grad_xla,
+)
 from tdc_jax.train.state import TrainState
 from tdc_jax.train.step import make_train_step
 
@@ -91,15 +97,13 @@ def time_conv(key, repeats: int) -> dict:
     fns = {
         "forward": (jax.jit(conv), (x, w)),
         "input_grad_xla": (jax.jit(lambda x, w, g: jax.vjp(lambda x: conv(x, w), x)[1](g)[0]), (x, w, g)),
-        "weight_grad_xla": (jax.jit(lambda x, w, g: jax.vjp(lambda w: conv(x, w), w)[1](g)[0]), (x, w, g)),
-        "weight_grad_taps": (
-            jax.jit(lambda x, g: weight_grad_taps(x, g, w_shape, strides, padding, dilation)),
-            (x, g),
-        ),
     }
+    ways = {"xla": weight_grad_xla, "taps": weight_grad_taps}
     if kernels.use_cpu_kernels() and dtype == "float32":
-        fns["weight_grad_kernel"] = (
-            jax.jit(lambda x, g: weight_grad_kernel(x, g, w_shape, strides, padding, dilation)),
+        ways["kernel"] = weight_grad_kernel
+    for way, fn in ways.items():
+        fns[f"weight_grad_{way}"] = (
+            jax.jit(lambda x, g, fn=fn: fn(x, g, w_shape, strides, padding, dilation)),
             (x, g),
         )
     row = {

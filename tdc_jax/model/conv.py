@@ -2,7 +2,7 @@
 
 Why: XLA's CPU backend computes a convolution's weight gradient as a convolution with batch and features
 swapped, and runs it at 2-21 GFLOP/s where the forward pass and the input gradient run at 50-95 (on the
-2-core project machine). In the `paper` train step they took 39 of the 55 s that its convolutions took,
+2-core project machine). In the `paper` train step they took 41 of the 56 s that its convolutions took,
 each timed alone (`experiments/bench_conv_grad.py`). The gradient is
 
     dW[i, j] = sum over (b, y, x) of  x_padded[b, s*y + d*i, s*x + d*j, :]^T  g[b, y, x, :],
@@ -118,6 +118,19 @@ def _xla_conv(x, kernel, strides, padding, dilation):
     return lax.conv_general_dilated(x, kernel, strides, padding, rhs_dilation=dilation, dimension_numbers=_DN)
 
 
+def weight_grad_xla(
+    x: jax.Array,
+    g: jax.Array,
+    kernel_shape: Sequence[int],
+    strides: Sequence[int],
+    padding: Padding,
+    dilation: Sequence[int],
+) -> jax.Array:
+    """XLA's own weight gradient (its transpose of the conv; the kernel's values do not enter it)."""
+    kernel = jnp.zeros(tuple(kernel_shape), x.dtype)
+    return jax.vjp(lambda w: _xla_conv(x, w, strides, padding, dilation), kernel)[1](g)[0]
+
+
 def weight_grad_taps(
     x: jax.Array,
     g: jax.Array,
@@ -193,18 +206,18 @@ def _conv_fast_weight_grad_fwd(x, kernel, strides, padding, dilation, path):
 def _conv_fast_weight_grad_bwd(strides, padding, dilation, path, residuals, g):
     x, kernel = residuals
     input_vjp = jax.vjp(lambda x_: _xla_conv(x_, kernel, strides, padding, dilation), x)[1]
+    args = (kernel.shape, strides, padding, dilation)
     if path == "kernel":
         # The handler is the CPU's; another platform lowering this function gets XLA's own gradient.
-        def xla(x, g):
-            return jax.vjp(lambda w: _xla_conv(x, w, strides, padding, dilation), kernel)[1](g)[0]
-
-        def cpu(x, g):
-            return weight_grad_kernel(x, g, kernel.shape, strides, padding, dilation)
-
-        dw = lax.platform_dependent(x, g, cpu=cpu, default=xla)
+        dw = lax.platform_dependent(
+            x,
+            g,
+            cpu=lambda x, g: weight_grad_kernel(x, g, *args),
+            default=lambda x, g: weight_grad_xla(x, g, *args),
+        )
     else:
         # x and kernel share a dtype (the forward conv requires it), which weight_grad_taps returns.
-        dw = weight_grad_taps(x, g, kernel.shape, strides, padding, dilation)
+        dw = weight_grad_taps(x, g, *args)
     return input_vjp(g)[0], dw
 
 
