@@ -17,3 +17,10 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 # Keep the test run on the CPU even where an accelerator is visible: shapes and tolerances assume it.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+
+def pytest_xdist_auto_num_workers(config) -> int:
+    """`-n auto` (pyproject's addopts): one worker per core, at most four. Most test time is XLA compiling
+    tiny programs on one thread, so two cores run two files at once; more workers than four mostly add
+    memory, since each holds its own JAX runtime and the slowest file bounds the run anyway."""
+    return max(1, min(os.cpu_count() or 1, 4))
