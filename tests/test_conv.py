@@ -118,12 +118,15 @@ def test_mode_picks_the_gradient_and_rejects_an_unknown_value(monkeypatch):
     if not on_cpu:
         want = ("xla", "xla", "xla")
     elif kernels.use_cpu_kernels():
-        want = ("kernel", "kernel", "kernel")  # float32, every shape
+        want = ("kernel", "kernel", "kernel")  # every shape
     else:
         want = ("taps", "xla", "taps")  # the tap form where it gains
-    assert tuple(weight_grad_path(k, f32) for k in (wide, narrow, pointwise)) == want
-    assert weight_grad_path(wide, bf16) == weight_grad_path(pointwise, bf16) == ("taps" if on_cpu else "xla")
-    assert weight_grad_path(narrow, bf16) == "xla"
+    for dtype in (f32, bf16, jnp.float16):  # the kernel takes the half types through a float32 cast
+        assert tuple(weight_grad_path(k, dtype) for k in (wide, narrow, pointwise)) == want
+    # float64 would lose precision in the float32 kernel: the tap form, even when "kernel" is asked for.
+    assert weight_grad_path(wide, jnp.float64) == ("taps" if on_cpu else "xla")
+    if kernels.use_cpu_kernels():
+        assert weight_grad_path(wide, jnp.float64, "kernel") == "taps"
     assert weight_grad_path(narrow, f32, "taps") == "taps" and weight_grad_path(wide, f32, "xla") == "xla"
     monkeypatch.setenv("TDC_JAX_CPU_KERNELS", "0")
     assert weight_grad_path(wide, f32) == ("taps" if on_cpu else "xla")

@@ -9,17 +9,19 @@ each timed alone (`experiments/bench_conv_grad.py`). The gradient is
 
 and this module computes it one of two ways, keeping XLA's forward pass and input gradient (both fast):
 - "kernel": a C++ FFI handler (`tdc_jax/kernels/conv_weight_grad_cpu.cc`) that sums it directly, blocked
-  for registers and cache; float32 only.
+  for registers and cache. It sums in float32; bfloat16 and float16 operands are cast to float32 for it
+  (exact) and the result rounded once, as the tap form's float32 accumulation does.
 - "taps": one (Cout, N) x (N, Cin) dot per kernel tap (N = B*Ho*Wo) on a strided slice of the padded input,
   under a scan (one slice in memory at a time). It runs at XLA's dot speed for these shapes (30-50
   GFLOP/s) and is slower than XLA's gradient for the narrowest layers (1-5 channels: the RGB input, the
   logits), where the slices cost more than the dots: `TAP_MIN_FEATURES` draws that line.
 
-The mode: "auto" (default: on the CPU in a single process, the kernel for float32 where it could be built
-and the JAX process has one device, else the tap form for the layers that gain), "kernel" or "taps"
-(everywhere they apply; for tests and benchmarks) or "xla" (XLA's own gradient everywhere, which also keeps
-forward-mode differentiation: the fast forms are a `jax.custom_vjp`, reverse-mode only). Set it with the
-environment variable `TDC_JAX_CONV_WEIGHT_GRAD` or, for a block of code, `with weight_grad("xla"):`.
+The mode: "auto" (default: on the CPU in a single process, the kernel for float32, bfloat16 and float16
+where it could be built and the JAX process has one device, else the tap form for the layers that gain),
+"kernel" or "taps" (everywhere they apply; for tests and benchmarks) or "xla" (XLA's own gradient
+everywhere, which also keeps forward-mode differentiation: the fast forms are a `jax.custom_vjp`,
+reverse-mode only). Set it with the environment variable `TDC_JAX_CONV_WEIGHT_GRAD` or, for a block of
+code, `with weight_grad("xla"):`.
 Either is read when a function is traced, so it applies to functions traced after it is set.
 """
 
@@ -43,6 +45,8 @@ _DN = ("NHWC", "HWIO", "NHWC")
 _MODES = ("auto", "kernel", "taps", "xla")
 # A kxk kernel with fewer input or output channels than this keeps XLA's weight gradient (measured faster).
 TAP_MIN_FEATURES = 8
+# The dtypes the float32 kernel takes through an exact cast (float64 would lose precision: the tap form).
+KERNEL_DTYPES = (jnp.dtype(jnp.float32), jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
 
 
 _override: list[str] = []  # the modes of the enclosing `weight_grad` blocks, innermost last
@@ -75,7 +79,7 @@ def weight_grad_path(kernel_shape: Sequence[int], dtype, mode: str | None = None
     """The weight gradient ("kernel", "taps" or "xla") a conv with this HWIO kernel shape and dtype gets
     when traced now. Mode "kernel" raises a RuntimeError if the CPU kernels cannot be used."""
     mode = weight_grad_mode() if mode is None else mode
-    float32 = jnp.dtype(dtype) == jnp.float32
+    kernel_dtype = jnp.dtype(dtype) in KERNEL_DTYPES
     if mode == "kernel":
         if not kernels.use_cpu_kernels():
             raise RuntimeError(
@@ -83,7 +87,7 @@ def weight_grad_path(kernel_shape: Sequence[int], dtype, mode: str | None = None
                 f"backend is {jax.default_backend()!r}, TDC_JAX_CPU_KERNELS turned them off, or they could "
                 "not be built"
             )
-        return "kernel" if float32 else "taps"
+        return "kernel" if kernel_dtype else "taps"
     if mode != "auto":
         return mode
     kh, kw, cin, cout = kernel_shape
@@ -92,7 +96,7 @@ def weight_grad_path(kernel_shape: Sequence[int], dtype, mode: str | None = None
     if jax.default_backend() != "cpu" or jax.process_count() != 1:
         return "xla"
     # One device only for the kernel: XLA would gather a sharded batch onto every device to call it.
-    if float32 and jax.device_count() == 1 and kernels.use_cpu_kernels():
+    if kernel_dtype and jax.device_count() == 1 and kernels.use_cpu_kernels():
         return "kernel"
     return "taps" if kh * kw == 1 or min(cin, cout) >= TAP_MIN_FEATURES else "xla"
 
@@ -173,18 +177,20 @@ def weight_grad_kernel(
     padding: Padding,
     dilation: Sequence[int],
 ) -> jax.Array:
-    """`weight_grad_taps` in one pass of the C++ handler (float32 x and g; the CPU kernels registered)."""
+    """`weight_grad_taps` in one pass of the C++ handler (the CPU kernels registered). It sums in float32:
+    x and g of a `KERNEL_DTYPES` dtype are cast to it, and dW is returned in the dtype of x."""
     kh, kw, _, _ = kernel_shape
     (sh, sw), (dh, dw) = strides, dilation
-    x_pad = jnp.pad(x, ((0, 0), padding[0], padding[1], (0, 0)))
+    # The cast (none in float32) fuses into the pad's copy; bfloat16 operands become float32 buffers.
+    x_pad = jnp.pad(x.astype(jnp.float32), ((0, 0), padding[0], padding[1], (0, 0)))
     call = jax.ffi.ffi_call(
         "tdc_conv_weight_grad",
         jax.ShapeDtypeStruct(tuple(kernel_shape), jnp.float32),
         vmap_method="sequential",
     )
-    return call(
+    grad = call(
         x_pad,
-        g,
+        g.astype(jnp.float32),
         kh=np.int64(kh),
         kw=np.int64(kw),
         sh=np.int64(sh),
@@ -192,6 +198,7 @@ def weight_grad_kernel(
         dh=np.int64(dh),
         dw=np.int64(dw),
     )
+    return grad.astype(x.dtype)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2, 3, 4, 5))
