@@ -107,11 +107,13 @@ def machine() -> dict:
         (line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name")),
         platform.processor(),
     )
-    flags = next((line for line in open("/proc/cpuinfo") if line.startswith("flags")), "")
+    flags = next((line for line in open("/proc/cpuinfo") if line.startswith("flags")), "").split()
     info = {
         "cpu": cpu,
         "cores": os.cpu_count(),
         "amx": "amx_bf16" in flags,
+        # What decides the float32 and bfloat16 rates here (PyTorch's bfloat16 needs avx512_bf16 or amx).
+        "isa": [f for f in ("avx2", "avx512f", "avx512_bf16", "amx_bf16") if f in flags],
         "python": platform.python_version(),
         "jax": jax.__version__,
         "jaxlib": jaxlib.__version__,
