@@ -21,7 +21,8 @@ from tdc_jax.model.layers import (
 @pytest.mark.parametrize(
     "x_shape, k_shape, strides",
     [
-        ((2, 6, 8, 10, 3), (3, 3, 3, 3, 4), 1),  # stride 1
+        ((2, 6, 8, 10, 3), (3, 3, 3, 3, 4), 1),  # stride 1: one 2D conv with the depth taps side by side
+        ((1, 5, 7, 9, 2), (2, 3, 3, 2, 3), (1, 2, 2)),  # depth stride 1, even depth kernel, strided rows
         ((2, 6, 8, 10, 3), (3, 3, 3, 3, 4), 2),  # stride 2, even sizes
         ((1, 7, 5, 9, 2), (3, 1, 5, 2, 3), (2, 1, 2)),  # odd sizes, mixed strides, non-cubic kernel
     ],

@@ -3,9 +3,11 @@ fast 3D convolution, conv-BN-ReLU units, sub-pixel upsampling and cheap resampli
 channels-last: NHWC and NDHWC.
 
 Why a custom 3D conv: XLA's CPU conv3d runs at about a tenth of the machine's speed (docs/design.md); the
-same op written as a sum over the kernel's depth taps of 2D convolutions (depth folded into the batch) is
-4-5x faster, forward and backward. On accelerators the native op is fast, so `impl="auto"` picks by
-`jax.default_backend()`. Stride-2 3D ConvTranspose is slower still: upsampling uses sub-pixel convolution.
+same op written with 2D convolutions, depth folded into the batch, is 4-5x faster, forward and backward.
+With depth stride 1 and few outputs it is one 2D conv with the depth taps' kernels side by side, summed
+at their depth offsets; else one 2D conv per depth tap. On accelerators the native op is fast, so
+`impl="auto"` picks by `jax.default_backend()`. Stride-2 3D ConvTranspose is slower still: upsampling
+uses sub-pixel convolution.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ from jax import lax
 from tdc_jax.model.conv import conv2d_nhwc
 
 _DN3 = ("NDHWC", "DHWIO", "NDHWC")
+# The folded conv3d puts the depth taps' kernels side by side up to this many outputs (kd * Cout).
+SIDE_BY_SIDE_MAX_FEATURES = 64
 
 
 def _triple(v: int | Sequence[int]) -> tuple[int, int, int]:
@@ -51,8 +55,8 @@ def conv3d(
 
     Args:
       x: (B, D, H, W, Cin); kernel: (kd, kh, kw, Cin, Cout); strides: int or (sd, sh, sw).
-      impl: "native" = one `lax.conv_general_dilated`; "folded" = sum over the kd depth taps of 2D convs
-        on depth-strided slices with depth folded into the batch (the same numbers, much faster on CPU).
+      impl: "native" = one `lax.conv_general_dilated`; "folded" = 2D convs with depth folded into the
+        batch (module docstring; the same numbers up to float rounding, much faster on CPU).
     Returns:
       (B, ceil(D/sd), ceil(H/sh), ceil(W/sw), Cout).
     """
@@ -61,9 +65,21 @@ def conv3d(
     if resolve_conv3d_impl(impl) == "native":
         return lax.conv_general_dilated(x, kernel, strides, pads, dimension_numbers=_DN3)
     b, d, h, w, c = x.shape
-    kd, sd = kernel.shape[0], strides[0]
+    kd, kh, kw, _, cout = kernel.shape
+    sd = strides[0]
     d_out, _ = same_padding(d, kd, sd)
     xp = jnp.pad(x, ((0, 0), pads[0], (0, 0), (0, 0), (0, 0)))
+    if sd == 1 and kd * cout <= SIDE_BY_SIDE_MAX_FEATURES:
+        # One 2D conv over every padded depth with the kd depth taps' kernels side by side (kd*Cout
+        # outputs), then each tap's outputs summed at its depth offset: the input is read (and kept for
+        # the backward) once instead of kd times, and a narrow Cout gets kd times wider rows. Measured
+        # 1.3-2.2x faster for Cout 1-16 at kd 3, slower in the backward from kd*Cout ~ 192 (the summed
+        # outputs' traffic dominates). With depth stride 2 it would compute twice the outputs.
+        dp = xp.shape[1]
+        kernel_wide = jnp.moveaxis(kernel, 0, 3).reshape(kh, kw, c, kd * cout)
+        y = conv2d_nhwc(xp.reshape(b * dp, h, w, c), kernel_wide, strides[1:], pads[1:])
+        y = y.reshape(b, dp, *y.shape[1:3], kd, cout)
+        return sum(y[:, i : i + d_out, :, :, i] for i in range(kd))
     out = None
     for i in range(kd):
         xs = lax.slice_in_dim(xp, i, i + (d_out - 1) * sd + 1, stride=sd, axis=1)
