@@ -2,6 +2,8 @@
 values, both gradients, in every padding, stride and dilation the network uses, under vmap and remat, and
 in bfloat16."""
 
+import threading
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -204,3 +206,25 @@ def test_work_gflop_counts_every_tap(monkeypatch):
     # gradient: it is not asked for), within 5% for the square and the sum.
     assert work_gflop(make, w, x) == pytest.approx(2 * 2 * 2 * 14 * 14 * 8 * 8 * 9 / 1e9, rel=0.05)
     assert gflop(jax.jit(make()).lower(w, x)) < 0.6 * work_gflop(make, w, x)
+
+
+def test_weight_grad_blocks_nest_and_stay_in_their_thread(monkeypatch):
+    monkeypatch.delenv("TDC_JAX_CONV_WEIGHT_GRAD", raising=False)
+    inside, started = threading.Event(), threading.Event()
+    seen = []
+
+    def other_thread():
+        started.wait()
+        seen.append(weight_grad_mode())  # while the main thread is inside its "xla" block
+        inside.set()
+
+    worker = threading.Thread(target=other_thread)
+    worker.start()
+    with weight_grad("xla"):
+        with weight_grad("taps"):
+            assert weight_grad_mode() == "taps"
+        assert weight_grad_mode() == "xla"
+        started.set()
+        inside.wait(timeout=30)
+    worker.join(timeout=30)
+    assert seen == ["auto"] and weight_grad_mode() == "auto"

@@ -28,6 +28,7 @@ Either is read when a function is traced, so it applies to functions traced afte
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import functools
 import os
 from collections.abc import Iterator, Sequence
@@ -49,14 +50,15 @@ TAP_MIN_FEATURES = 8
 KERNEL_DTYPES = (jnp.dtype(jnp.float32), jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
 
 
-_override: list[str] = []  # the modes of the enclosing `weight_grad` blocks, innermost last
+# The innermost enclosing `weight_grad` block's mode, per thread and async task (None: no block).
+_override: contextvars.ContextVar[str | None] = contextvars.ContextVar("tdc_conv_weight_grad", default=None)
 
 
 def weight_grad_mode() -> str:
     """The innermost `weight_grad` block's mode, else `TDC_JAX_CONV_WEIGHT_GRAD` ("auto" when unset); a
     ValueError names the variable if it is invalid."""
-    if _override:
-        return _override[-1]
+    if (mode := _override.get()) is not None:
+        return mode
     mode = os.environ.get("TDC_JAX_CONV_WEIGHT_GRAD", "auto").strip().lower() or "auto"
     if mode not in _MODES:
         raise ValueError(f"TDC_JAX_CONV_WEIGHT_GRAD={mode!r}: expected one of {_MODES}")
@@ -65,14 +67,15 @@ def weight_grad_mode() -> str:
 
 @contextlib.contextmanager
 def weight_grad(mode: str) -> Iterator[None]:
-    """Functions traced inside this block use weight-gradient `mode` ("auto", "kernel", "taps" or "xla")."""
+    """Functions traced inside this block, in this thread or task, use weight-gradient `mode` ("auto",
+    "kernel", "taps" or "xla"); other threads keep theirs."""
     if mode not in _MODES:
         raise ValueError(f"weight_grad(mode={mode!r}): expected one of {_MODES}")
-    _override.append(mode)
+    token = _override.set(mode)
     try:
         yield
     finally:
-        _override.pop()
+        _override.reset(token)
 
 
 def weight_grad_path(kernel_shape: Sequence[int], dtype, mode: str | None = None) -> str:
