@@ -50,6 +50,7 @@ def bench(cfg: ModelConfig, batch_size: int, repeats: int, train: bool) -> dict[
 
     if train:
         tx = optax.adam(1e-4)
+
         def make_step():
             return make_train_step(graphdef, tx, optax.constant_schedule(1e-4), LossWeights())
 
