@@ -25,6 +25,7 @@ from collections.abc import Mapping
 import numpy as np
 import torch
 import torch.nn.functional as F
+from _calibrate import calibrated_model
 from flax import nnx
 from torch import nn
 
@@ -554,34 +555,6 @@ def depth_completion_loss(outputs, batch, weights: LossWeights = _WEIGHTS) -> to
         dice = 1.0 - (2.0 * (p * t * v).sum() + 1.0) / (((p + t) * v).sum() + 1.0)
         total = total + weights.mask * (bce + dice)
     return total
-
-
-def calibrate_batch_stats(model: nnx.Module, batch: Mapping[str, np.ndarray]) -> None:
-    """Sets every BatchNorm's running statistics of the Flax `model` to the batch statistics of `batch`
-    (one train-mode forward with momentum 0), then puts it in eval mode.
-
-    A fresh network's running averages (mean 0, var 1) leave eval-mode activations unnormalised, so
-    residual stages grow them by orders of magnitude; calibrated statistics make the eval comparison one
-    of a realistic network, and make the loaded statistics matter.
-    """
-    norms = [m for _, m in nnx.iter_graph(model) if isinstance(m, nnx.BatchNorm)]
-    momenta = [m.momentum for m in norms]
-    for m in norms:
-        m.momentum = 0.0
-    model.train()
-    nnx.jit(lambda net, b: net(b)["depth"])(model, batch)
-    for m, momentum in zip(norms, momenta, strict=True):
-        m.momentum = momentum
-    model.eval()
-
-
-def calibrated_model(cfg: ModelConfig, seed: int = 0) -> nnx.Module:
-    """A Flax TDCNet of `cfg` (parameters from `seed`), BatchNorm statistics of batch `seed`, eval mode."""
-    from tdc_jax.model import TDCNet, example_batch
-
-    model = TDCNet(cfg, rngs=nnx.Rngs(seed))
-    calibrate_batch_stats(model, example_batch(2, 1, cfg.image_size, seed=seed))
-    return model
 
 
 def output_diffs(model: nnx.Module, batch: Mapping[str, np.ndarray]) -> dict[str, float]:

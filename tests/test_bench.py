@@ -1,6 +1,8 @@
 """The arithmetic behind the benchmark's reported figures (experiments/bench.py): the roofline of the
-0.5x goal and the scaling fits, on synthetic timings whose answers are known."""
+0.5x goal and the scaling fits, on synthetic timings whose answers are known; and the A/B script
+(experiments/bench_ab.py) end to end on the tiny preset."""
 
+import json
 import os
 import sys
 
@@ -62,3 +64,19 @@ def test_batch_estimate_extrapolates_memory_linearly_in_pixels():
     assert est["peak_rss"]["batch"] == int((24.0 - 2.0) // per_sample)
     assert est["xla_buffers"]["fixed_gib"] == pytest.approx(1.0)
     assert np.isfinite(est["xla_buffers"]["batch"])
+
+
+def test_ab_benchmark_times_both_variants_of_the_same_computation(tmp_path):
+    import bench_ab  # noqa: E402  (beside bench.py)
+
+    out = tmp_path / "ab.json"
+    assert bench_ab.main(["conv3d", "--preset", "tiny", "--repeats", "2", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    keys = {f"{v}.{what}" for v in ("per_tap", "side_by_side") for what in ("train_step", "inference")}
+    assert set(result["median_s"]) == keys and all(len(t) == 2 for t in result["times_s"].values())
+    # The switch changes the order of float sums only.
+    assert result["train_loss_abs_diff"] < 1e-5 and result["grad_norm_rel_diff"] < 1e-4
+    assert result["inference_depth_max_abs_diff_m"] < 1e-5
+    from tdc_jax.model import layers
+
+    assert layers.SIDE_BY_SIDE_MAX_FEATURES == 64  # restored after the per-tap variant

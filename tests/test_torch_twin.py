@@ -16,6 +16,7 @@ torch = pytest.importorskip("torch")
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
 import jax  # noqa: E402
 import torch_twin  # noqa: E402
+from _calibrate import calibrate_batch_stats  # noqa: E402
 from flax import nnx  # noqa: E402
 
 from tdc_jax.losses import depth_completion_loss  # noqa: E402
@@ -48,7 +49,7 @@ def test_loaded_batch_statistics_change_the_twin():
     # The running statistics are carried: a twin with default statistics gives other depths.
     cfg = ModelConfig.preset("tiny")
     model = TDCNet(cfg, rngs=nnx.Rngs(0))
-    torch_twin.calibrate_batch_stats(model, example_batch(2, 1, cfg.image_size, seed=0))
+    calibrate_batch_stats(model, example_batch(2, 1, cfg.image_size, seed=0))
     batch = torch_twin.torch_batch(example_batch(1, 1, cfg.image_size, seed=1))
     twin = torch_twin.from_flax(model).eval()
     fresh = torch_twin.from_flax(model).eval()
