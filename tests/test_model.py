@@ -7,6 +7,8 @@ compiled value-and-grad serves both the output checks and the gradient checks.
 """
 
 import json
+import os
+import sys
 
 import jax
 import numpy as np
@@ -349,3 +351,38 @@ def test_missing_batch_keys_are_named():
     del batch["K_src"]
     with pytest.raises(ValueError, match="K_src"):
         net(batch)
+
+
+def test_the_fused_depth_alone_is_the_fused_depth_among_all_outputs():
+    # XLA's CPU YNN fusions computed the paper network's `depth` 0.5 m off when it was the only output
+    # (tdc_jax/_xla_flags.py turns them off); with them on, this failed on the AMD machine.
+    cfg = ModelConfig.preset("paper")
+    net = TDCNet(cfg, rngs=nnx.Rngs(0))
+    net.eval()
+    graphdef, state = nnx.split(net)
+    batch = example_batch(1, 1, cfg.image_size, seed=1)
+    everything = jax.jit(lambda s, b: nnx.merge(graphdef, s)(b))(state, batch)
+    depth_alone = jax.jit(lambda s, b: nnx.merge(graphdef, s)(b)["depth"])(state, batch)
+    np.testing.assert_allclose(np.asarray(depth_alone), np.asarray(everything["depth"]), atol=1e-4)
+
+
+def test_ynn_fusions_are_turned_off_unless_asked_or_already_named(monkeypatch):
+    from tdc_jax import _xla_flags
+
+    flag = f"{_xla_flags.YNN_FLAG}="
+    assert flag in os.environ["XLA_FLAGS"].split()  # by `import tdc_jax`, before any backend started
+    monkeypatch.setitem(sys.modules, "jax._src.xla_bridge", None)  # as if no backend had started yet
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+    assert _xla_flags.turn_off_ynn_fusions()
+    assert os.environ["XLA_FLAGS"] == f"--xla_force_host_platform_device_count=2 {flag}"
+    monkeypatch.setenv("XLA_FLAGS", f"{_xla_flags.YNN_FLAG}=reduce")  # the user's own choice stays
+    assert not _xla_flags.turn_off_ynn_fusions() and os.environ["XLA_FLAGS"].endswith("=reduce")
+    monkeypatch.setenv("XLA_FLAGS", "")
+    monkeypatch.setenv("TDC_JAX_XLA_YNN_FUSIONS", "1")
+    assert not _xla_flags.turn_off_ynn_fusions() and os.environ["XLA_FLAGS"] == ""
+    monkeypatch.delenv("TDC_JAX_XLA_YNN_FUSIONS")
+    monkeypatch.undo()  # the real bridge, whose CPU backend this test process has started: too late
+    monkeypatch.setenv("XLA_FLAGS", "")
+    jax.devices()
+    with pytest.warns(UserWarning, match="imported after JAX started its backends"):
+        assert not _xla_flags.turn_off_ynn_fusions()
