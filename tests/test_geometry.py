@@ -270,7 +270,9 @@ def test_vmap_over_batch_equals_loop_and_jit_traces_once():
     batched(src + 1.0, K, T)  # same shapes: no second trace
     for i in range(b):
         w_i, v_i = geometry.plane_sweep(src[i], K[i], K[i], T[i], depths)
-        np.testing.assert_allclose(warped[i], w_i, atol=1e-6)
+        # The two programs fuse differently: a float32 rounding of the projected coordinates (~1e-6 px)
+        # moves a sample by up to that times the image's slope between pixels (up to 1 here).
+        np.testing.assert_allclose(warped[i], w_i, atol=1e-5)
         np.testing.assert_array_equal(valid[i], v_i)
 
 
