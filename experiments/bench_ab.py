@@ -10,9 +10,10 @@ drift falls on both alike; the first call of each is left out of the median.
   batch 4 and inference (depth only) at batch 1.
 - `bf16-weight-grad`: bfloat16 compute with the tap form's weight gradient (as before fd58090) against
   "auto" (the float32 kernel through a cast); train step at batch 4.
-The variants' first train-step losses (and inference depths) must agree: their differences are in the
-JSON. Expected on the 2-core AMD machine (`paper`): conv3d train step 5.63 -> 5.24 s, inference 0.56 ->
-0.49 s; bfloat16 train step 8.3 -> 5.9 s.
+The variants' train-step losses and gradient norms, and their inference depths, are compared; the
+differences are in the JSON (this check found the XLA bug that `tdc_jax/_xla_flags.py` works around).
+Measured on the 2-core AMD machine (`paper`, XLA's YNN fusions still on): conv3d train step 5.60 ->
+5.12 s, inference 0.53 -> 0.48 s; bfloat16 train step 8.25 -> 6.04 s.
 """
 
 from __future__ import annotations
