@@ -38,7 +38,7 @@ from tdc_jax.train.state import TrainState
 from tdc_jax.train.step import make_train_step
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _calibrate import calibrate_batch_stats  # noqa: E402
+from _calibrate import calibrated_model  # noqa: E402
 from bench import machine  # noqa: E402
 
 
@@ -91,9 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     state = TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest, opt_state=tx.init(params))
     # Eval mode with running statistics calibrated on a batch: a fresh network's (mean 0, var 1) leave
     # activations unnormalised, and float rounding differences then grow to metres in the depth.
-    eval_net = TDCNet(cfg, rngs=nnx.Rngs(0))
-    calibrate_batch_stats(eval_net, example_batch(2, 1, cfg.image_size, seed=0))
-    eval_graphdef, eval_state = nnx.split(eval_net)
+    eval_graphdef, eval_state = nnx.split(calibrated_model(cfg))
 
     calls, outputs = {}, {}
     result = {"switch": args.switch, "preset": args.preset, "dtype": dtype, "machine": machine()}

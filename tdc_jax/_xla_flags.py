@@ -1,8 +1,8 @@
 """XLA flags tdc-jax sets before JAX starts its CPU backend (imported first by `tdc_jax/__init__.py`).
 
 XLA's CPU YNNPACK fusions (jaxlib 0.10.2, where they are on by default) computed the `paper` network's
-fused depth wrong when `depth_multi` was not itself an output of the jitted function: up to 0.5-0.9 m off
-at almost every pixel of `jax.jit(lambda s, b: nnx.merge(g, s)(b)["depth"])`, while the same function
+fused depth wrong when `depth_multi` was not itself an output of the jitted function: up to 0.5-1.1 m off
+at most pixels of `jax.jit(lambda s, b: nnx.merge(g, s)(b)["depth"])`, while the same function
 returning `depth_multi` too was right (to 1e-7 of the eager result). Turning the YNN fusions off made the
 two agree. So tdc-jax turns them off unless told otherwise: `TDC_JAX_XLA_YNN_FUSIONS=1` keeps XLA's
 default, and an `XLA_FLAGS` that already names the flag is left alone. `tests/test_model.py` holds the
