@@ -25,8 +25,23 @@ def cannot_write(path: str | os.PathLike, error: OSError) -> OSError:
     return OSError(f"could not write {path}: {error.strerror or error}")
 
 
+def new_file_mode() -> int:
+    """The permissions `open(path, "w")` gives a new file: 0o666 less the process umask. The umask is read
+    from /proc where it can be (os.umask can only read it by setting it, which races with other threads)."""
+    try:
+        with open("/proc/self/status") as f:
+            umask = next((int(line.split()[1], 8) for line in f if line.startswith("Umask:")), None)
+    except OSError:
+        umask = None
+    if umask is None:
+        umask = os.umask(0o022)
+        os.umask(umask)
+    return 0o666 & ~umask
+
+
 def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
-    """Write `data` to `path` atomically (temp file, fsync, rename); the temp file is removed on failure."""
+    """Write `data` to `path` atomically (temp file, fsync, rename); the temp file is removed on failure.
+    The file gets the permissions a plain write would give it (mkstemp's are owner-only)."""
     path = Path(path)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -34,6 +49,7 @@ def write_bytes(path: str | os.PathLike, data: bytes) -> Path:
     except OSError as e:
         raise cannot_write(path, e) from e
     try:
+        os.chmod(tmp, new_file_mode())
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()

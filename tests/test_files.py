@@ -70,3 +70,25 @@ def test_a_failed_write_leaves_the_old_file_and_no_temp_file(tmp_path):
     finally:
         os.replace = real
     assert target.read_text() == "old" and os.listdir(tmp_path) == ["x.txt"]
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
+def test_written_files_get_the_permissions_a_plain_write_would(tmp_path, umask):
+    # mkstemp makes its file owner-only; a rendered dataset or a run's metrics must stay readable by the
+    # group and others exactly as the user's umask allows, as open() would leave them.
+    old = os.umask(umask)
+    try:
+        assert files.new_file_mode() == 0o666 & ~umask
+        written = [
+            files.write_json(tmp_path / "m.json", {"a": 1}),
+            files.write_png(tmp_path / "i.png", np.zeros((2, 2), np.uint8)),
+            files.write_npy(tmp_path / "d.npy", np.zeros(3)),
+        ]
+        with open(tmp_path / "plain.txt", "w"):
+            pass
+    finally:
+        os.umask(old)
+    plain = os.stat(tmp_path / "plain.txt").st_mode & 0o777
+    assert plain == 0o666 & ~umask
+    for p in written:
+        assert os.stat(p).st_mode & 0o777 == plain, p
