@@ -127,14 +127,16 @@ def jax_timings(net, parts: dict, repeats: int) -> dict:
         y = jax.jit(apply)(params, rest, xs)
         cot = jax.random.normal(jax.random.key(1), y.shape, jnp.float32)
 
-        def loss(params, xs, rest, apply=apply, cot=cot):
+        # The cotangent is an argument: captured by the closure, it would be a constant of the program,
+        # which XLA spent 39 s constant-folding in SPP's gradient and then ran 1.3x slower.
+        def loss(params, xs, rest, cot, apply=apply):
             return jnp.sum(apply(params, rest, xs).astype(jnp.float32) * cot)
 
         fwd = jax.jit(apply)
         grad = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
         out[name] = {
             "forward_s": median_time(partial(fwd, params, rest, xs), repeats),
-            "forward_backward_s": median_time(partial(grad, params, xs, rest), repeats),
+            "forward_backward_s": median_time(partial(grad, params, xs, rest, cot), repeats),
             "cotangent": cot,
             "input_shapes": [list(x.shape) for x in xs if x is not None],
         }
@@ -256,6 +258,8 @@ def main(argv: list[str] | None = None) -> int:
         side: {k: sum(r[side][k] for r in rows.values()) for k in ("forward_s", "forward_backward_s")}
         for side in ("jax", "torch")
     }
+    from bench import machine
+
     result = {
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "command": " ".join(["experiments/bench_components.py", *(argv or sys.argv[1:])]),
@@ -264,7 +268,7 @@ def main(argv: list[str] | None = None) -> int:
         "num_planes": cfg.num_planes,
         "batch": args.batch,
         "repeats": args.repeats,
-        "versions": {"jax": jax.__version__, "torch": torch.__version__},
+        "machine": machine(),
         "load_average_start": load_start,
         "load_average_end": os.getloadavg(),
         "parts": rows,

@@ -15,14 +15,19 @@ The machine's load average is printed with each figure: on a shared machine it e
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import os
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
+from bench import machine  # experiments/, beside this script
+
+from tdc_jax.files import write_json
 
 
 def write_fullsize_transcg(root: Path, scenes: int = 2, perspectives: int = 8) -> Path:
@@ -123,7 +128,11 @@ def main() -> None:
     ap.add_argument("--json", help="also write the results here")
     args = ap.parse_args()
     work = Path(args.out or tempfile.mkdtemp(prefix="bench_data_"))
-    results: dict = {"cpus": os.cpu_count()}
+    results: dict = {
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "command": " ".join(["experiments/bench_data.py", *sys.argv[1:]]),
+        "machine": machine(),
+    }
 
     root = write_fullsize_transcg(work / "transcg_1280x720")
     for nw in (0, 2):
@@ -152,7 +161,7 @@ def main() -> None:
             flush=True,
         )
     if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=1))
+        write_json(args.json, results)
 
 
 if __name__ == "__main__":

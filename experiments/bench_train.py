@@ -13,6 +13,7 @@ random arrays of the preset's image size (data loading is not part of the step).
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import os
 import subprocess
@@ -106,8 +107,19 @@ def main(argv: list[str] | None = None) -> int:
                     flush=True,
                 )
     if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=2)
+        from bench import machine
+
+        from tdc_jax.files import write_json
+
+        write_json(
+            args.json,
+            {
+                "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+                "command": " ".join(["experiments/bench_train.py", *(argv or sys.argv[1:])]),
+                "machine": machine(),
+                "runs": results,
+            },
+        )
     return 0
 
 

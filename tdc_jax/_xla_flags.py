@@ -7,6 +7,12 @@ returning `depth_multi` too was right (to 1e-7 of the eager result). Turning the
 two agree. So tdc-jax turns them off unless told otherwise: `TDC_JAX_XLA_YNN_FUSIONS=1` keeps XLA's
 default, and an `XLA_FLAGS` that already names the flag is left alone. `tests/test_model.py` holds the
 case. Measured on the 2-core AMD machine: train step about 9% slower, inference about 20% faster.
+
+The wrong result comes from the `reduce` fusion type alone: with `=reduce` the fused depth was 1.09 m off,
+with `=-reduce` (the default list less `reduce`), `=dot`, `=eltwise`, `=individual_dot` or
+`=individual_convolution` it was right. All of them stay off, not only `reduce`: in worker processes
+alternated on the AMD machine, `=-reduce` made the float32 train step 9% slower than none (7.60 and 8.01 s
+against 6.94 and 7.31 s) and the bfloat16 one 17% slower (8.32 against 7.12 s).
 """
 
 from __future__ import annotations
