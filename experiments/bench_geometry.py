@@ -1,6 +1,7 @@
 """Benchmark: `tdc_jax.geometry.plane_sweep` against PyTorch's `grid_sample` doing the same warp.
 
     pip install -e '.[bench]' && python experiments/bench_geometry.py [--planes 45 --channels 32 --hw 60 80]
+        [--json OUT]
 
 Prints, for the paper's 1/4-resolution cost volume at 320x240 (45 planes x 32 channels x 60x80), the median
 time of the forward warp and of forward+backward (gradient w.r.t. the source features and the plane depths)
@@ -13,14 +14,18 @@ Expected on the 2-core project CPU: see the README's Performance table.
 from __future__ import annotations
 
 import argparse
+import datetime
 import os
+import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from _timing import median_seconds  # experiments/_timing.py, beside this script
+from bench import machine
 
 from tdc_jax import geometry, kernels
+from tdc_jax.files import write_json
 
 
 def scene(planes: int, channels: int, h: int, w: int):
@@ -47,12 +52,13 @@ def bench_jax(src, K, T, depths, weights, repeats: int, cpu_kernels: bool) -> tu
     def forward(src, depths):
         return geometry.plane_sweep(src, K, K, T, depths)[0]
 
+    # The cotangent is an argument: a closure would make it a 27 MB constant of the program.
     @jax.jit
-    def forward_backward(src, depths):
+    def forward_backward(src, depths, weights):
         return jax.grad(lambda s, d: jnp.sum(forward(s, d) * weights), argnums=(0, 1))(src, depths)
 
     fwd = median_seconds(lambda: forward(src, depths).block_until_ready(), repeats)
-    bwd = median_seconds(lambda: jax.block_until_ready(forward_backward(src, depths)), repeats)
+    bwd = median_seconds(lambda: jax.block_until_ready(forward_backward(src, depths, weights)), repeats)
     return fwd, bwd
 
 
@@ -101,6 +107,7 @@ def main() -> None:
     parser.add_argument("--channels", type=int, default=32)
     parser.add_argument("--hw", type=int, nargs=2, default=(60, 80), metavar=("H", "W"))
     parser.add_argument("--repeats", type=int, default=10)
+    parser.add_argument("--json", help="also write the figures and the machine here")
     args = parser.parse_args()
     data = scene(args.planes, args.channels, *args.hw)
     print(
@@ -133,6 +140,19 @@ def main() -> None:
         print(f"{name:52s} {fwd * 1e3:8.1f}ms {bwd * 1e3:8.1f}ms")
     if torch_fwd is not None:
         print(f"{'ratio JAX / PyTorch':52s} {jax_fwd / torch_fwd:9.2f}x {jax_bwd / torch_bwd:9.2f}x")
+    if args.json:
+        write_json(
+            args.json,
+            {
+                "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+                "command": " ".join(["experiments/bench_geometry.py", *sys.argv[1:]]),
+                "machine": machine(),
+                "load_average": os.getloadavg(),
+                "shape": {"planes": args.planes, "channels": args.channels, "hw": list(args.hw)},
+                "repeats": args.repeats,
+                "rows": [{"name": n, "forward_s": f, "forward_backward_s": b} for n, f, b in rows],
+            },
+        )
 
 
 if __name__ == "__main__":
