@@ -9,7 +9,9 @@ from flax import nnx
 from tdc_jax.model.layers import (
     Conv2D,
     Conv3D,
+    RunningStat,
     avg_pool_factor,
+    batch_norm,
     conv3d,
     pixel_shuffle,
     resolve_conv3d_impl,
@@ -167,3 +169,39 @@ def test_single_view_strided_convs_sit_on_the_depth_pyramid_pixels():
     down.eval()
     x = jnp.asarray(np.random.default_rng(1).uniform(0.1, 1.0, (1, 8, 12, 1)), jnp.float32)
     np.testing.assert_allclose(down(x), x[:, ::2, ::2], rtol=1e-4)
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_batch_norm_statistics_update_like_flax_without_walking_the_trace(monkeypatch, dtype):
+    from jax._src.interpreters import partial_eval as pe
+
+    walks = []
+    original = pe.JaxprStackFrame.find_progenitors
+    monkeypatch.setattr(
+        pe.JaxprStackFrame, "find_progenitors", lambda self, t: walks.append(1) or original(self, t)
+    )
+    ours = batch_norm(6, dtype=jnp.dtype(dtype), rngs=nnx.Rngs(0))
+    flax_bn = nnx.BatchNorm(6, momentum=0.9, dtype=jnp.dtype(dtype), rngs=nnx.Rngs(0))
+    x = jax.random.normal(jax.random.key(0), (2, 5, 4, 6)) * 3 + 1
+
+    @nnx.jit
+    def train_call(bn, x):
+        return bn(x)
+
+    y_ours, y_flax = train_call(ours, x), train_call(flax_bn, x)
+    np.testing.assert_array_equal(np.asarray(y_ours, np.float32), np.asarray(y_flax, np.float32))
+    for name in ("mean", "var"):
+        stat = getattr(ours, name)
+        assert isinstance(stat, RunningStat) and stat.get_value().dtype == jnp.float32
+        np.testing.assert_array_equal(
+            np.asarray(stat.get_value()), np.asarray(getattr(flax_bn, name).get_value())
+        )
+        assert not np.allclose(np.asarray(stat.get_value()), 0.0 if name == "mean" else 1.0)  # it moved
+    assert nnx.state(ours, nnx.BatchStat)  # still found by the BatchStat filter (train step, checkpoints)
+    # Flax asks the new and the old tracer for its sharding, mean and var: 4 walks of the trace per call.
+    walks.clear()
+    jax.jit(lambda s, x: nnx.merge(*s)(x)).trace(nnx.split(flax_bn), x)
+    assert len(walks) == 4
+    walks.clear()
+    jax.jit(lambda s, x: nnx.merge(*s)(x)).trace(nnx.split(ours), x)
+    assert walks == []

@@ -174,6 +174,38 @@ class Conv3D(nnx.Module):
         return y
 
 
+class RunningStat(nnx.BatchStat):
+    """A BatchNorm running statistic (mean or variance) whose update inside a trace is cheap.
+
+    `nnx.BatchNorm` stores its statistics with `stat[...] = new`. Flax 0.12.8 then compares `new.sharding`
+    with the old value's; on a tracer that attribute raises an AttributeError whose message JAX builds by
+    walking the whole program traced so far, so tracing the `paper` train step spent about two thirds of
+    its 30 s there. A tracer has no sharding to compare: a tracer of the same shape and dtype replaces the
+    value directly, which is what Flax's own code ends with (a direct replace, or `.at[...].set` of a
+    value of that shape and dtype, equal to it). Every other assignment goes through Flax unchanged."""
+
+    def __setitem__(self, key, value) -> None:
+        raw = self.get_raw_value()
+        if (
+            key is Ellipsis
+            and isinstance(value, jax.core.Tracer)
+            and isinstance(raw, jax.Array)
+            and value.shape == raw.shape
+            and value.dtype == raw.dtype
+        ):
+            self.set_value(value)
+        else:
+            super().__setitem__(key, value)
+
+
+def batch_norm(features: int, *, dtype: Any, rngs: nnx.Rngs) -> nnx.BatchNorm:
+    """`nnx.BatchNorm` (momentum 0.9) with its statistics held as `RunningStat`s."""
+    bn = nnx.BatchNorm(features, momentum=0.9, dtype=dtype, rngs=rngs)
+    bn.mean = RunningStat(bn.mean.get_value())
+    bn.var = RunningStat(bn.var.get_value())
+    return bn
+
+
 class ConvBN(nnx.Module):
     """Conv (2D or 3D, no bias: BatchNorm's shift makes it redundant) -> BatchNorm -> optional ReLU."""
 
@@ -209,7 +241,7 @@ class ConvBN(nnx.Module):
                 dtype=dtype,
                 rngs=rngs,
             )
-        self.bn = nnx.BatchNorm(out_features, momentum=0.9, dtype=dtype, rngs=rngs)
+        self.bn = batch_norm(out_features, dtype=dtype, rngs=rngs)
         self.relu = relu
 
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -251,7 +283,7 @@ class SubPixelUp(nnx.Module):
             self.conv = Conv3D(in_features, out_features * mult, 3, dtype=dtype, impl=impl, rngs=rngs)
         else:
             self.conv = Conv2D(in_features, out_features * mult, 3, dtype=dtype, rngs=rngs)
-        self.bn = nnx.BatchNorm(out_features, momentum=0.9, dtype=dtype, rngs=rngs)
+        self.bn = batch_norm(out_features, dtype=dtype, rngs=rngs)
 
     def __call__(self, x: jax.Array, out_shape: Sequence[int]) -> jax.Array:
         y = pixel_shuffle(self.conv(x), 2)
