@@ -38,7 +38,8 @@ class ModelConfig:
         Injection needs the U-Net. The value in effect is `resolved_cost_regularizer`.
       refinement: confidence fusion of the two depths; False = "w/o refinement" (depth = depth_multi).
       dtype: compute dtype ("float32" or "bfloat16"); parameters and softmax/soft-argmin stay float32.
-      remat: rematerialise the heavy blocks in the backward pass (saves activation memory).
+      remat: rematerialise the heavy blocks in the backward pass, to save activation memory (on the
+        CPU it saved none: XLA's buffers were the same at every point of the README's scaling grid).
       sv_width: channels of the single-view U-Net (DFNet's hidden channels); sv_levels: its dense levels,
         at 1/2 .. 1/2**sv_levels (a stride-2 first conv, then sv_levels - 1 stride-2 stages);
         sv_dense_layers / sv_growth: bottleneck layers and growth rate of each dense block.
