@@ -98,6 +98,17 @@ def torch_matmul_gflops(dtype: str, repeats: int = 5) -> float:
     return 2 * MATMUL_N**3 / statistics.median(times) / 1e9
 
 
+def run_record(script: str, argv: list[str] | None = None) -> dict:
+    """The head of a benchmark JSON: UTC date, the command (`experiments/<script>` and its arguments) and
+    the machine."""
+    args = sys.argv[1:] if argv is None else argv
+    return {
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "command": " ".join([f"experiments/{script}", *args]),
+        "machine": machine(),
+    }
+
+
 def machine() -> dict:
     import flax
     import jax

@@ -18,7 +18,6 @@ change shows in both. Ratios: JAX / PyTorch (below 1: JAX is faster).
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
 import statistics
 import sys
@@ -258,17 +257,15 @@ def main(argv: list[str] | None = None) -> int:
         side: {k: sum(r[side][k] for r in rows.values()) for k in ("forward_s", "forward_backward_s")}
         for side in ("jax", "torch")
     }
-    from bench import machine
+    from bench import run_record
 
     result = {
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "command": " ".join(["experiments/bench_components.py", *(argv or sys.argv[1:])]),
+        **run_record("bench_components.py", argv),
         "preset": args.preset,
         "image_size": list(cfg.image_size),
         "num_planes": cfg.num_planes,
         "batch": args.batch,
         "repeats": args.repeats,
-        "machine": machine(),
         "load_average_start": load_start,
         "load_average_end": os.getloadavg(),
         "parts": rows,

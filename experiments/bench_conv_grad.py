@@ -19,16 +19,14 @@ from __future__ import annotations
 
 import argparse
 import collections
-import datetime
 import json
 import os
-import sys
 
 import jax
 import jax.numpy as jnp
 import optax
 from _timing import median_seconds  # experiments/, beside this script
-from bench import machine
+from bench import run_record
 from flax import nnx
 from jax import lax
 
@@ -167,12 +165,9 @@ def main(argv: list[str] | None = None) -> int:
     print("count-weighted totals, s: " + ", ".join(f"{k} {v:.2f}" for k, v in totals.items()))
     if args.json:
         result = {
-            "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-            "machine": machine(),
+            **run_record("bench_conv_grad.py", argv),
             "load_average_start": load_start,
             "load_average_end": os.getloadavg()[0],
-            "command": "experiments/bench_conv_grad.py "
-            + " ".join(argv if argv is not None else sys.argv[1:]),
             "preset": args.preset,
             "image_size": cfg.image_size,
             "batch": args.batch,

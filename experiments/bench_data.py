@@ -15,17 +15,15 @@ The machine's load average is printed with each figure: on a shared machine it e
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import cv2
 import numpy as np
-from bench import machine  # experiments/, beside this script
+from bench import run_record  # experiments/, beside this script
 
 from tdc_jax.files import write_json
 
@@ -128,11 +126,7 @@ def main() -> None:
     ap.add_argument("--json", help="also write the results here")
     args = ap.parse_args()
     work = Path(args.out or tempfile.mkdtemp(prefix="bench_data_"))
-    results: dict = {
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "command": " ".join(["experiments/bench_data.py", *sys.argv[1:]]),
-        "machine": machine(),
-    }
+    results: dict = run_record("bench_data.py")
 
     root = write_fullsize_transcg(work / "transcg_1280x720")
     for nw in (0, 2):

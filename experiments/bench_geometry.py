@@ -14,15 +14,13 @@ Expected on the 2-core project CPU: see the README's Performance table.
 from __future__ import annotations
 
 import argparse
-import datetime
 import os
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from _timing import median_seconds  # experiments/_timing.py, beside this script
-from bench import machine
+from bench import run_record
 
 from tdc_jax import geometry, kernels
 from tdc_jax.files import write_json
@@ -144,9 +142,7 @@ def main() -> None:
         write_json(
             args.json,
             {
-                "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-                "command": " ".join(["experiments/bench_geometry.py", *sys.argv[1:]]),
-                "machine": machine(),
+                **run_record("bench_geometry.py"),
                 "load_average": os.getloadavg(),
                 "shape": {"planes": args.planes, "channels": args.channels, "hw": list(args.hw)},
                 "repeats": args.repeats,

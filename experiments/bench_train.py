@@ -13,7 +13,6 @@ random arrays of the preset's image size (data loading is not part of the step).
 from __future__ import annotations
 
 import argparse
-import datetime
 import json
 import os
 import subprocess
@@ -107,16 +106,14 @@ def main(argv: list[str] | None = None) -> int:
                     flush=True,
                 )
     if args.json:
-        from bench import machine
+        from bench import run_record
 
         from tdc_jax.files import write_json
 
         write_json(
             args.json,
             {
-                "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-                "command": " ".join(["experiments/bench_train.py", *(argv or sys.argv[1:])]),
-                "machine": machine(),
+                **run_record("bench_train.py", argv),
                 "runs": results,
             },
         )
