@@ -25,10 +25,10 @@ from collections.abc import Mapping
 import numpy as np
 import torch
 import torch.nn.functional as F
-from _calibrate import calibrated_model
 from flax import nnx
 from torch import nn
 
+from experiments.bench.common import calibrated_model
 from tdc_jax.geometry import _MIN_Z, _OUTSIDE_UV  # the sweep's behind-camera rule, exactly as there
 from tdc_jax.losses import LossWeights
 from tdc_jax.model.config import ModelConfig

@@ -13,12 +13,12 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "experiments"))
+sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))  # experiments/ is not installed
 import jax  # noqa: E402
-import torch_twin  # noqa: E402
-from _calibrate import calibrate_batch_stats  # noqa: E402
 from flax import nnx  # noqa: E402
 
+from experiments import torch_twin  # noqa: E402
+from experiments.bench.common import calibrate_batch_stats  # noqa: E402
 from tdc_jax.losses import depth_completion_loss  # noqa: E402
 from tdc_jax.model import ModelConfig, TDCNet, example_batch  # noqa: E402
 from tdc_jax.model import layers as flax_layers  # noqa: E402

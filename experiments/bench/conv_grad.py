@@ -2,8 +2,8 @@
 (`tdc_jax.model.conv`: the C++ kernel, the tap form) save: a census of every 2D convolution in the step
 (a benchmark, not a test).
 
-    python experiments/bench_conv_grad.py --json experiments/results/conv_grad_paper.json
-    python experiments/bench_conv_grad.py --preset small --batch 1 --repeats 1
+    python -m experiments.bench conv_grad --json experiments/results/conv_grad_paper_amd.json
+    python -m experiments.bench conv_grad --preset small --batch 1 --repeats 1
 
 The train step (batch --batch, the preset's image size) is traced with XLA's own weight gradients and
 every forward convolution in it is collected, with how often it occurs (folded 3D convs included). Each
@@ -12,24 +12,24 @@ gradient, and the weight gradient three ways: XLA's, the tap form's and the C++ 
 kernels could be built). `weight_grad_auto` totals the one the default mode picks for each. Totals are
 count-weighted sums of those times; the step itself also has everything else, and XLA may overlap
 programs inside it, so they are a breakdown, not the step's wall time. `--top` rows are printed, the
-largest XLA weight gradients first.
+largest XLA weight gradients first; `--limit N` times only the first N distinct convolutions.
+
+Takes here: about 2-3 min for `paper` at batch 4 on the 2-core AMD machine; --quick (`tiny`, batch 1,
+1 repeat, 3 convolutions) a few seconds.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
-import json
-import os
 
 import jax
 import jax.numpy as jnp
 import optax
-from _timing import median_seconds  # experiments/, beside this script
-from bench import run_record
 from flax import nnx
 from jax import lax
 
+from experiments.bench.common import median_seconds
 from tdc_jax import kernels
 from tdc_jax.losses import LossWeights
 from tdc_jax.model import ModelConfig, TDCNet, example_batch
@@ -43,6 +43,8 @@ from tdc_jax.model.conv import (
 from tdc_jax.train.state import TrainState
 from tdc_jax.train.step import make_train_step
 
+NEEDS = ()
+QUICK = {"preset": "tiny", "batch": 1, "repeats": 1, "limit": 3}
 _FORWARD_SPECS = ((0, 3, 1, 2), (3, 2, 0, 1))  # NHWC input, HWIO kernel: a forward conv, not a gradient
 
 
@@ -113,19 +115,19 @@ def time_conv(key, repeats: int) -> dict:
     return row
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--preset", default="paper")
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--preset", default="paper", choices=["paper", "small", "tiny"])
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--top", type=int, default=12)
-    parser.add_argument("--json", help="also write the figures to this JSON file")
-    args = parser.parse_args(argv)
+    parser.add_argument("--top", type=int, default=12, help="rows printed")
+    parser.add_argument("--limit", type=int, help="time only the first N distinct convolutions")
+
+
+def run(args: argparse.Namespace) -> dict:
     cfg = ModelConfig.preset(args.preset)
-    load_start = os.getloadavg()[0]
     census = forward_convs(cfg, args.batch)
+    if args.limit is not None:
+        census = collections.Counter(dict(list(census.items())[: args.limit]))
     print(
         f"{args.preset} {cfg.width}x{cfg.height}, batch {args.batch}: {sum(census.values())} forward convs, "
         f"{len(census)} distinct; timing each (backend {jax.default_backend()})",
@@ -163,25 +165,11 @@ def main(argv: list[str] | None = None) -> int:
             + " ".join(f"{v:4.0f}" for v in rate)
         )
     print("count-weighted totals, s: " + ", ".join(f"{k} {v:.2f}" for k, v in totals.items()))
-    if args.json:
-        result = {
-            **run_record("bench_conv_grad.py", argv),
-            "load_average_start": load_start,
-            "load_average_end": os.getloadavg()[0],
-            "preset": args.preset,
-            "image_size": cfg.image_size,
-            "batch": args.batch,
-            "repeats": args.repeats,
-            "totals_s": totals,
-            "convs": rows,
-        }
-        os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
-        tmp = args.json + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(result, f, indent=1)
-        os.replace(tmp, args.json)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    return {
+        "preset": args.preset,
+        "image_size": cfg.image_size,
+        "batch": args.batch,
+        "repeats": args.repeats,
+        "totals_s": totals,
+        "convs": rows,
+    }

@@ -1,13 +1,16 @@
-"""Benchmark of the training step: time to first step (trace + compile + run) and steady steps per second,
-for model presets, with a cold and a warm persistent compilation cache.
+"""Training: time to the first step (trace + compile + run) and steady steps per second, per preset, with a
+cold and a warm persistent compilation cache.
 
-    python experiments/bench_train.py                          # small and paper presets, batch 4
-    python experiments/bench_train.py --presets small --steps 20 --json bench_train.json
+    python -m experiments.bench train --json experiments/results/train_amd.json    # small and paper, batch 4
+    python -m experiments.bench train --presets small --steps 20
 
 Each measurement runs in a fresh subprocess (the cache is configured at JAX start-up): "cold" starts with
 an empty cache directory and fills it, "warm" is the same command again reading that directory. Inputs are
 random arrays of the preset's image size (data loading is not part of the step). The step is the real one
 (tdc_jax.train.step: forward, the paper's loss, backward, Adam), jitted with the state donated.
+
+Takes here: about 3.5 min for `small` and `paper` on the 2-core AMD machine; --quick (`tiny`, 2 steps)
+well under a minute.
 """
 
 from __future__ import annotations
@@ -19,6 +22,9 @@ import subprocess
 import sys
 import tempfile
 import time
+
+NEEDS = ()
+QUICK = {"presets": ["tiny"], "steps": 2}
 
 _CHILD = r"""
 import json, sys, time
@@ -81,15 +87,14 @@ def run_child(preset: str, batch_size: int, steps: int, cache_dir: str, timeout:
     return {**json.loads(line[7:]), "wall_s": time.perf_counter() - t0}
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--presets", nargs="+", default=["small", "paper"])
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--steps", type=int, default=10, help="timed steps (paper: at most 3)")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per subprocess")
-    parser.add_argument("--json", help="also write the results to this JSON file")
-    args = parser.parse_args(argv)
 
+
+def run(args: argparse.Namespace) -> dict:
     results = []
     for preset in args.presets:
         steps = min(args.steps, 3) if preset == "paper" else args.steps
@@ -105,20 +110,4 @@ def main(argv: list[str] | None = None) -> int:
                     f"({r['samples_per_s']:.2f} samples/s) on {r['device']}",
                     flush=True,
                 )
-    if args.json:
-        from bench import run_record
-
-        from tdc_jax.files import write_json
-
-        write_json(
-            args.json,
-            {
-                **run_record("bench_train.py", argv),
-                "runs": results,
-            },
-        )
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    return {"runs": results}

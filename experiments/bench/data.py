@@ -1,6 +1,6 @@
-"""Data benchmarks: input-pipeline throughput and renderer speed.
+"""Data: input-pipeline throughput and renderer speed.
 
-    python experiments/bench_data.py [--out DIR] [--skip-render] [--json results.json]
+    python -m experiments.bench data --json experiments/results/data_amd.json
 
 1. Pipeline: samples/s of `make_dataset(TransCG(...), batch_size=4, augment=True)` at 320x240 on a
    TransCG-layout set of full-size 1280x720 PNGs (what reading the real dataset costs: decode 4 + 1 PNGs,
@@ -10,6 +10,9 @@
 3. The demo-size render: 8 scenes x 4 perspectives at 160x120, 16 spp (what `tdc-jax train` renders on
    first use), end to end including PNG writing and the contact sheet.
 The machine's load average is printed with each figure: on a shared machine it explains the spread.
+--quick: 2 perspectives per scene, 2 batches, renders at 32x24 and 2 spp.
+
+Takes here: about 2 min on the 2-core AMD machine; --quick about 10 s.
 """
 
 from __future__ import annotations
@@ -23,9 +26,10 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from bench import run_record  # experiments/, beside this script
 
-from tdc_jax.files import write_json
+NEEDS = ()
+QUICK = {"perspectives": 2, "batches": 2, "render_size": (32, 24), "spp": 2, "demo_size": (32, 24),
+         "demo_spp": 2, "demo_scenes": 1}  # fmt: skip
 
 
 def write_fullsize_transcg(root: Path, scenes: int = 2, perspectives: int = 8) -> Path:
@@ -119,18 +123,24 @@ def bench_render(out: Path, size, spp: int, scenes: int, perspectives: int) -> d
     }
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--out", help="working directory (default: a temporary one)")
-    ap.add_argument("--skip-render", action="store_true")
-    ap.add_argument("--json", help="also write the results here")
-    args = ap.parse_args()
-    work = Path(args.out or tempfile.mkdtemp(prefix="bench_data_"))
-    results: dict = run_record("bench_data.py")
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", help="working directory (default: a temporary one)")
+    parser.add_argument("--perspectives", type=int, default=8, help="per scene of the 2-scene PNG set")
+    parser.add_argument("--batches", type=int, default=12, help="timed batches of 4")
+    parser.add_argument("--skip-render", action="store_true")
+    parser.add_argument("--render-size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"))
+    parser.add_argument("--spp", type=int, default=32)
+    parser.add_argument("--demo-size", type=int, nargs=2, default=(160, 120), metavar=("W", "H"))
+    parser.add_argument("--demo-spp", type=int, default=16)
+    parser.add_argument("--demo-scenes", type=int, default=8, help="of 4 perspectives each")
 
-    root = write_fullsize_transcg(work / "transcg_1280x720")
+
+def run(args: argparse.Namespace) -> dict:
+    work = Path(args.out or tempfile.mkdtemp(prefix="bench_data_"))
+    results: dict = {}
+    root = write_fullsize_transcg(work / "transcg_1280x720", perspectives=args.perspectives)
     for nw in (0, 2):
-        r = bench_pipeline(root, nw)
+        r = bench_pipeline(root, nw, args.batches)
         results[f"pipeline_workers{nw}"] = r
         print(
             f"pipeline 320x240, batch 4, augment, workers={nw}: {r['samples_per_s']:.1f} samples/s "
@@ -139,24 +149,20 @@ def main() -> None:
             flush=True,
         )
     if not args.skip_render:
-        r = bench_render(work / "render_320x240", (320, 240), 32, 1, 3)
-        results["render_320x240_32spp"] = r
+        (w, h), (dw, dh) = args.render_size, args.demo_size
+        r = bench_render(work / f"render_{w}x{h}", (w, h), args.spp, 1, 3)
+        results[f"render_{w}x{h}_{args.spp}spp"] = r
         print(
-            f"render 320x240, 32 spp: {r['s_per_perspective']:.2f} s per perspective (2 cameras), CPU "
-            f"{r['cpu_s_per_perspective']:.2f} s (load {r['load']:.1f})",
+            f"render {w}x{h}, {args.spp} spp: {r['s_per_perspective']:.2f} s per perspective (2 cameras), "
+            f"CPU {r['cpu_s_per_perspective']:.2f} s (load {r['load']:.1f})",
             flush=True,
         )
-        r = bench_render(work / "render_demo", (160, 120), 16, 8, 4)
-        results["render_demo_8x4_160x120_16spp"] = r
+        r = bench_render(work / "render_demo", (dw, dh), args.demo_spp, args.demo_scenes, 4)
+        results[f"render_demo_{args.demo_scenes}x4_{dw}x{dh}_{args.demo_spp}spp"] = r
         print(
-            f"demo render 8 scenes x 4 perspectives, 160x120, 16 spp: {r['total_s']:.1f} s total, "
-            f"{r['s_per_perspective']:.2f} s per perspective, CPU {r['cpu_s_total']:.1f} s total "
-            f"(load {r['load']:.1f})",
+            f"demo render {args.demo_scenes} scenes x 4 perspectives, {dw}x{dh}, {args.demo_spp} spp: "
+            f"{r['total_s']:.1f} s total, {r['s_per_perspective']:.2f} s per perspective, CPU "
+            f"{r['cpu_s_total']:.1f} s total (load {r['load']:.1f})",
             flush=True,
         )
-    if args.json:
-        write_json(args.json, results)
-
-
-if __name__ == "__main__":
-    main()
+    return results

@@ -1,14 +1,16 @@
-"""Benchmark: `tdc_jax.geometry.plane_sweep` against PyTorch's `grid_sample` doing the same warp.
+"""The plane sweep: `tdc_jax.geometry.plane_sweep` against PyTorch's `grid_sample` doing the same warp.
 
-    pip install -e '.[bench]' && python experiments/bench_geometry.py [--planes 45 --channels 32 --hw 60 80]
-        [--json OUT]
+    python -m experiments.bench geometry --repeats 30 --json experiments/results/geometry_amd.json
 
 Prints, for the paper's 1/4-resolution cost volume at 320x240 (45 planes x 32 channels x 60x80), the median
 time of the forward warp and of forward+backward (gradient w.r.t. the source features and the plane depths)
 for both, measured in this one run, and the ratio JAX / PyTorch. Both compute the homography grid inside the
 timed function, as a network does. On the CPU plane_sweep's gradient is tdc_jax.kernels' C++ pass; a second
-row times XLA's own gradient of the gathers (TDC_JAX_CPU_KERNELS=0) in the same run.
-Expected on the 2-core project CPU: see the README's Performance table.
+row times XLA's own gradient of the gathers (TDC_JAX_CPU_KERNELS=0) in the same run. PyTorch's row is
+left out, with a note, where it is not installed (pip install -e '.[bench]').
+
+Takes here: about a minute at 30 repeats on the 2-core AMD machine; --quick (4 planes x 4 channels x
+12x16, 1 repeat) a few seconds. Figures: docs/performance.md.
 """
 
 from __future__ import annotations
@@ -19,11 +21,12 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
-from _timing import median_seconds  # experiments/_timing.py, beside this script
-from bench import run_record
 
+from experiments.bench.common import median_seconds
 from tdc_jax import geometry, kernels
-from tdc_jax.files import write_json
+
+NEEDS = ()
+QUICK = {"planes": 4, "channels": 4, "hw": (12, 16), "repeats": 1}
 
 
 def scene(planes: int, channels: int, h: int, w: int):
@@ -97,16 +100,14 @@ def bench_torch(src, K, T, depths, weights, repeats: int) -> tuple[float, float]
     return median_seconds(forward, repeats), median_seconds(forward_backward, repeats)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--planes", type=int, default=45)
     parser.add_argument("--channels", type=int, default=32)
     parser.add_argument("--hw", type=int, nargs=2, default=(60, 80), metavar=("H", "W"))
     parser.add_argument("--repeats", type=int, default=10)
-    parser.add_argument("--json", help="also write the figures and the machine here")
-    args = parser.parse_args()
+
+
+def run(args: argparse.Namespace) -> dict:
     data = scene(args.planes, args.channels, *args.hw)
     print(
         f"plane sweep: {args.planes} planes x {args.channels} channels x {args.hw[0]}x{args.hw[1]}, "
@@ -138,18 +139,8 @@ def main() -> None:
         print(f"{name:52s} {fwd * 1e3:8.1f}ms {bwd * 1e3:8.1f}ms")
     if torch_fwd is not None:
         print(f"{'ratio JAX / PyTorch':52s} {jax_fwd / torch_fwd:9.2f}x {jax_bwd / torch_bwd:9.2f}x")
-    if args.json:
-        write_json(
-            args.json,
-            {
-                **run_record("bench_geometry.py"),
-                "load_average": os.getloadavg(),
-                "shape": {"planes": args.planes, "channels": args.channels, "hw": list(args.hw)},
-                "repeats": args.repeats,
-                "rows": [{"name": n, "forward_s": f, "forward_backward_s": b} for n, f, b in rows],
-            },
-        )
-
-
-if __name__ == "__main__":
-    main()
+    return {
+        "shape": {"planes": args.planes, "channels": args.channels, "hw": list(args.hw)},
+        "repeats": args.repeats,
+        "rows": [{"name": n, "forward_s": f, "forward_backward_s": b} for n, f, b in rows],
+    }

@@ -1,7 +1,7 @@
 """In-process A/B of one implementation switch on the `paper` network (320x240, 45 planes).
 
-    python experiments/bench_ab.py conv3d --json experiments/results/ab_conv3d_amd.json
-    python experiments/bench_ab.py bf16-weight-grad --json experiments/results/ab_bf16_weight_grad_amd.json
+    python -m experiments.bench ab conv3d --json experiments/results/ab_conv3d_amd.json
+    python -m experiments.bench ab bf16-weight-grad --json experiments/results/ab_bf16_weight_grad_amd.json
 
 Both variants are compiled in one process and then timed alternately (A, B, A, B, ...), so the machine's
 drift falls on both alike; the first call of each is left out of the median.
@@ -14,15 +14,16 @@ The variants' train-step losses and gradient norms, and their inference depths, 
 differences are in the JSON (this check found the XLA bug that `tdc_jax/_xla_flags.py` works around).
 Measured on the 2-core AMD machine (`paper`, XLA's YNN fusions still on): conv3d train step 5.60 ->
 5.12 s, inference 0.53 -> 0.48 s; bfloat16 train step 8.25 -> 6.04 s.
+
+Takes here: a few minutes for `paper` (two compiles of the train step, 4 rounds; estimated from the step
+and compile times, not timed as a whole); --quick (`tiny`, 2 rounds) well under a minute.
 """
 
 from __future__ import annotations
 
 import argparse
 import contextlib
-import os
 import statistics
-import sys
 import time
 
 import jax
@@ -30,16 +31,15 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
-from tdc_jax.files import write_json
+from experiments.bench.common import calibrated_model
 from tdc_jax.losses import LossWeights
 from tdc_jax.model import PRESETS, ModelConfig, TDCNet, example_batch, layers
 from tdc_jax.model.conv import weight_grad
 from tdc_jax.train.state import TrainState
 from tdc_jax.train.step import make_train_step
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _calibrate import calibrated_model  # noqa: E402
-from bench import machine  # noqa: E402
+NEEDS = ()
+QUICK = {"preset": "tiny", "repeats": 2}
 
 
 @contextlib.contextmanager
@@ -66,19 +66,17 @@ SWITCHES = {
 }
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("switch", choices=sorted(SWITCHES))
     parser.add_argument("--preset", default="paper", choices=sorted(PRESETS))
     parser.add_argument(
         "--repeats", type=int, default=4, help="timed calls per variant (the first is dropped)"
     )
-    parser.add_argument("--json", help="write the figures here")
-    args = parser.parse_args(argv)
+
+
+def run(args: argparse.Namespace) -> dict:
     if args.repeats < 2:
-        parser.error(f"--repeats={args.repeats}: need at least 2 (the first call is not counted)")
+        raise SystemExit(f"--repeats={args.repeats}: need at least 2 (the first call is not counted)")
     dtype, with_infer, variants = SWITCHES[args.switch]
     jax.config.update("jax_enable_compilation_cache", False)
     cfg = ModelConfig.preset(args.preset, dtype=dtype)
@@ -94,9 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     eval_graphdef, eval_state = nnx.split(calibrated_model(cfg))
 
     calls, outputs = {}, {}
-    result = {"switch": args.switch, "preset": args.preset, "dtype": dtype, "machine": machine()}
-    result["command"] = sys.argv
-    result["load_average_start"] = os.getloadavg()
+    result = {"switch": args.switch, "preset": args.preset, "dtype": dtype}
     for name, context in variants.items():
         with context():
             step = jax.jit(make_train_step(graphdef, tx, optax.constant_schedule(1e-4), LossWeights()))
@@ -115,7 +111,6 @@ def main(argv: list[str] | None = None) -> int:
         print(f"round {i + 1}/{args.repeats}", flush=True)
     result["times_s"] = times
     result["median_s"] = {key: statistics.median(t[1:]) for key, t in times.items()}
-    result["load_average_end"] = os.getloadavg()
     # The two variants must compute the same thing: the train step's loss and gradient norm (the weight
     # gradient switch changes only the latter), the inference depth.
     a, b = variants
@@ -129,10 +124,4 @@ def main(argv: list[str] | None = None) -> int:
     print({k: v for k, v in result.items() if "_diff" in k})
     for key, seconds in result["median_s"].items():
         print(f"{key:>28}: {seconds:.3f} s")
-    if args.json:
-        write_json(args.json, result)  # atomic (temp file + rename)
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    return result

@@ -1,8 +1,8 @@
 """Where the train step's time goes: each part of TDCNet, forward and forward+backward, JAX against its
 PyTorch twin (experiments/torch_twin.py), same weights, same inputs.
 
-    python experiments/bench_components.py --json experiments/results/components_paper.json
-    python experiments/bench_components.py --preset small --batch 1 --repeats 3
+    python -m experiments.bench components --json experiments/results/components_paper_amd.json
+    python -m experiments.bench components --preset small --batch 1 --repeats 3
 
 Parts, in the order the network runs them: `features` (the SPP feature net on the reference and source
 images), `mask_head`, `single_view` (the DFNet-layout U-Net), `sweep` (plane sweep + variance cost
@@ -13,40 +13,30 @@ part's parameters and its floating-point inputs: JAX `jax.jit(jax.value_and_grad
 `.backward()`. Medians of --repeats calls after one warm-up (JAX's warm-up includes the compile).
 Both libraries use 2 threads; they run one after the other in this process, part by part, so a load
 change shows in both. Ratios: JAX / PyTorch (below 1: JAX is faster).
+
+Takes here: about 3 min for `paper` at batch 4 on the 2-core AMD machine; --quick (`tiny`, batch 1, 1
+repeat) well under a minute. Needs PyTorch: pip install -e '.[bench]'.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-import statistics
-import sys
-import time
 from functools import partial
 
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # torch_twin beside this script
+from experiments.bench.common import TORCH_THREADS, median_seconds
 
+NEEDS = ("torch",)
+QUICK = {"preset": "tiny", "batch": 1, "repeats": 1}
 PARTS = ("features", "mask_head", "single_view", "sweep", "cost", "fusion")
 
 
 def median_time(fn, repeats: int) -> float:
-    """Median seconds of `fn()` (its result blocked on, for JAX) over `repeats` calls after a warm-up."""
-    block = _block_until_ready()
-    block(fn())  # warm-up (and JAX's compile)
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        block(fn())
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
-
-
-def _block_until_ready():
+    """Median seconds of `fn()`, its result blocked on (JAX), over `repeats` calls after a warm-up."""
     import jax
 
-    return jax.block_until_ready
+    return median_seconds(lambda: jax.block_until_ready(fn()), repeats)
 
 
 def jax_parts(net, batch) -> dict:
@@ -145,7 +135,8 @@ def jax_timings(net, parts: dict, repeats: int) -> dict:
 def torch_timings(twin, batch, cotangents: dict, repeats: int) -> dict:
     import torch
     import torch.nn.functional as F
-    import torch_twin as tt
+
+    from experiments import torch_twin as tt
 
     b = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
     b = {k: x if x.dtype == torch.bool else x.float() for k, x in b.items()}
@@ -216,31 +207,27 @@ def torch_timings(twin, batch, cotangents: dict, repeats: int) -> dict:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--preset", default="paper", choices=["paper", "small", "tiny"])
     parser.add_argument("--batch", type=int, default=4, help="batch size (default 4, the train step's)")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--json", help="write the figures here")
-    args = parser.parse_args(argv)
 
+
+def run(args: argparse.Namespace) -> dict:
     import jax
     import torch
-    import torch_twin
     from flax import nnx
 
+    from experiments import torch_twin
     from tdc_jax.model import ModelConfig, TDCNet, example_batch
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(TORCH_THREADS)
     jax.config.update("jax_enable_compilation_cache", False)
     cfg = ModelConfig.preset(args.preset)
     net = TDCNet(cfg, rngs=nnx.Rngs(0))
     twin = torch_twin.from_flax(net)
     net.train()
     batch = example_batch(args.batch, 1, cfg.image_size, seed=2)
-    load_start = os.getloadavg()
     jax_res = jax_timings(net, jax_parts(net, batch), args.repeats)
     cotangents = {name: r.pop("cotangent") for name, r in jax_res.items()}
     torch_res = torch_timings(twin, batch, cotangents, args.repeats)
@@ -257,23 +244,18 @@ def main(argv: list[str] | None = None) -> int:
         side: {k: sum(r[side][k] for r in rows.values()) for k in ("forward_s", "forward_backward_s")}
         for side in ("jax", "torch")
     }
-    from bench import run_record
-
     result = {
-        **run_record("bench_components.py", argv),
         "preset": args.preset,
         "image_size": list(cfg.image_size),
         "num_planes": cfg.num_planes,
         "batch": args.batch,
         "repeats": args.repeats,
-        "load_average_start": load_start,
-        "load_average_end": os.getloadavg(),
         "parts": rows,
         "sum_of_parts": totals,
     }
     print(
         f"{args.preset} {cfg.image_size[0]}x{cfg.image_size[1]}, {cfg.num_planes} planes, batch "
-        f"{args.batch}; load {load_start[0]:.1f} -> {os.getloadavg()[0]:.1f}; seconds, ratio = JAX / torch"
+        f"{args.batch}; seconds, ratio = JAX / torch"
     )
     heads = ("JAX fwd", "torch", "ratio", "JAX f+b", "torch", "ratio")
     print(f"{'part':12s} " + " ".join(f"{h:>{6 if i % 3 == 2 else 9}s}" for i, h in enumerate(heads)))
@@ -286,12 +268,4 @@ def main(argv: list[str] | None = None) -> int:
             f"{name:12s} "
             + " ".join(f"{c:{6 if i % 3 == 2 else 9}.{2 if i % 3 == 2 else 3}f}" for i, c in enumerate(cells))
         )
-    if args.json:
-        from tdc_jax import files
-
-        files.write_json(args.json, result)
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    return result

@@ -1,6 +1,6 @@
 """What share of TDCNet's time XLA spends in convolutions (issue 13's spike: what an AMX conv could save).
 
-    python experiments/spike_onednn/conv_share.py [--preset paper] [--dtype bfloat16] [--batch-size 4]
+    python experiments/results/spike_onednn/conv_share.py [--preset paper] [--dtype bfloat16] [--batch-size 4]
         [--no-train]
 
 Traces one inference (batch 1) and one train step with jax.profiler and sums, per program, the time of the
