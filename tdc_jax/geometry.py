@@ -40,6 +40,16 @@ def _check_shape(name: str, x: Array, shape: Sequence[int | None]) -> None:
         raise ValueError(f"{name} must have shape {want}, got {got}")
 
 
+def _check_floating(name: str, x: Array) -> None:
+    """Raises a ValueError naming `name` unless `x` has a floating-point dtype (checked when traced)."""
+    dtype = jnp.result_type(x)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(
+            f"{name} must have a floating-point dtype, got {dtype}: bilinear weights would be rounded to "
+            f"{dtype} and the samples come out 0; cast it first, e.g. {name}.astype(jnp.float32)"
+        )
+
+
 def _coord_dtype(*xs: Array) -> jnp.dtype:
     """float32, or wider if a camera input is wider: pixel coordinates need at least float32 precision."""
     return jnp.result_type(jnp.float32, *(jnp.result_type(x) for x in xs))
@@ -144,6 +154,15 @@ def _sample_grad_xla(image: Array, uv: Array, cotangent: Array) -> tuple[Array, 
     return jax.vjp(_sample_xla, image, uv)[1](cotangent)
 
 
+SECOND_DERIVATIVE_UNSUPPORTED = (
+    "second derivatives of geometry.bilinear_sample / plane_sweep (jax.hessian, a jvp or grad of their "
+    "gradient) are not supported with the CPU gradient kernel, which has no derivative of its own; set "
+    "TDC_JAX_CPU_KERNELS=0 before tracing to use XLA's gradient of the gathers, which is differentiable "
+    "(slower), or differentiate on a GPU or TPU, which always use it"
+)
+
+
+@jax.custom_jvp
 def _sample_grad_cpu(image: Array, uv: Array, cotangent: Array) -> tuple[Array, Array]:
     """The gradient in one pass of tdc_jax/kernels' C++ handler (float32, or float64 under x64)."""
     dtype = jnp.promote_types(image.dtype, uv.dtype)
@@ -155,6 +174,13 @@ def _sample_grad_cpu(image: Array, uv: Array, cotangent: Array) -> tuple[Array, 
         vmap_method="broadcast_all",
     )(image.astype(dtype), uv.reshape(-1, 2).astype(dtype), cotangent.reshape(-1, c).astype(dtype))
     return grad_image.astype(image.dtype), grad_uv.reshape(uv.shape).astype(uv.dtype)
+
+
+@_sample_grad_cpu.defjvp
+def _sample_grad_cpu_jvp(primals: tuple, tangents: tuple) -> tuple:
+    # Reached only when the gradient itself is differentiated: without this JAX says that an FFI call
+    # cannot be differentiated, which does not say what to do.
+    raise NotImplementedError(SECOND_DERIVATIVE_UNSUPPORTED)
 
 
 @jax.custom_vjp
@@ -188,13 +214,16 @@ def bilinear_sample(image: Array, uv: Array) -> tuple[Array, Array]:
     exist.
 
     The forward pass is a 4-tap XLA gather (which XLA fuses into its consumers). The gradient (to `image`
-    and to `uv`) is reverse-mode only (`jax.grad`, `vjp`, `jacrev`; not `jvp`/`jacfwd`, and not twice): on
-    the CPU it is one pass of a C++ kernel (`tdc_jax.kernels`), elsewhere XLA's scatter-add. A NaN
+    and to `uv`) is reverse-mode only (`jax.grad`, `vjp`, `jacrev`; not `jvp`/`jacfwd`): on the CPU it is
+    one pass of a C++ kernel (`tdc_jax.kernels`), elsewhere XLA's scatter-add. Second derivatives
+    (`jax.hessian`) need XLA's: through the kernel they are a NotImplementedError that says to set
+    `TDC_JAX_CPU_KERNELS=0`. `image` must be floating point (a ValueError otherwise). A NaN
     coordinate samples NaN and gets a NaN coordinate gradient (the kernel adds nothing for it to the image
     gradient; XLA's gradient may put NaN there too).
     """
     image = jnp.asarray(image)
     _check_shape("image", image, (None, None, None))
+    _check_floating("image", image)
     uv = jnp.asarray(uv, _coord_dtype(uv))
     if uv.ndim < 1 or uv.shape[-1] != 2:
         raise ValueError(f"uv must have shape (..., 2), got {uv.shape}")
@@ -220,7 +249,8 @@ def plane_sweep(
     (this is the plane-induced homography `K_src (R + t n^T / d) K_ref^-1` with `n = (0, 0, 1)`).
 
     Args:
-      src: `(Hs, Ws, C)` source image or features (any float dtype; the output keeps it).
+      src: `(Hs, Ws, C)` source image or features (any float dtype, which the output keeps; an integer
+        image is a ValueError).
       K_ref: `(3, 3)` reference intrinsics at the output resolution.
       K_src: `(3, 3)` source intrinsics at the resolution of `src`.
       T_src_ref: `(4, 4)` rigid transform, reference-camera points -> source-camera points.
@@ -237,6 +267,7 @@ def plane_sweep(
     under `jax.vmap` over `depths`.
     """
     _check_shape("src", src, (None, None, None))
+    _check_floating("src", src)
     _check_shape("K_ref", K_ref, (3, 3))
     _check_shape("K_src", K_src, (3, 3))
     _check_shape("T_src_ref", T_src_ref, (4, 4))

@@ -285,6 +285,8 @@ def test_vmap_over_batch_equals_loop_and_jit_traces_once():
         (dict(T_src_ref=np.eye(3)), r"T_src_ref must have shape \(4, 4\), got \(3, 3\)"),
         (dict(depths=np.ones((2, 2))), r"depths must have shape \(\*\), got \(2, 2\)"),
         (dict(out_hw=(4,)), r"out_hw must be a pair"),
+        (dict(src=np.zeros((4, 5, 2), np.uint8)), r"src must have a floating-point dtype, got uint8"),
+        (dict(src=np.zeros((4, 5, 2), np.int32)), r"src must have a floating-point dtype, got int32"),
     ],
 )
 def test_bad_shapes_raise_named_value_errors(kwargs, message):
@@ -294,6 +296,14 @@ def test_bad_shapes_raise_named_value_errors(kwargs, message):
     args.update(kwargs)
     with pytest.raises(ValueError, match=message):
         jax.jit(geometry.plane_sweep, static_argnames="out_hw")(**args)
+
+
+def test_an_integer_image_is_refused_not_sampled_to_zeros():
+    # Bilinear weights cast to an integer dtype are 0: the samples would all be 0, with no error.
+    with pytest.raises(ValueError, match=r"image must have a floating-point dtype, got int32.*astype"):
+        geometry.bilinear_sample(jnp.ones((3, 4, 1), jnp.int32), jnp.array([[1.5, 1.5]]))
+    values, _ = geometry.bilinear_sample(jnp.ones((3, 4, 1), jnp.float16), jnp.array([[1.5, 1.5]]))
+    assert values.dtype == jnp.float16 and float(values[0, 0]) == 1.0
 
 
 def test_mismatched_shapes_in_other_functions():

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import stat
+import subprocess
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -240,3 +242,101 @@ def test_a_library_others_can_write_is_not_loaded(tmp_path, monkeypatch):
     with pytest.warns(RuntimeWarning, match=rf"{cached.name} is writable by other users \(mode 666\)"):
         private = kernels.build(compiler)
     assert private.parent != cached.parent and private.is_file()
+
+
+def fake_compiler(tmp_path, library: Path) -> str:
+    """A "compiler" that answers --version and copies `library` to its -o argument (no real build)."""
+    fake = tmp_path / "fake-c++"
+    fake.write_text(
+        "#!/bin/sh\n"
+        '[ "$1" = --version ] && { echo fake 1.0; exit 0; }\n'
+        'while [ $# -gt 1 ]; do [ "$1" = -o ] && exec cp "' + str(library) + '" "$2"; shift; done\n'
+        "exit 1\n"
+    )
+    fake.chmod(0o755)
+    return str(fake)
+
+
+def test_a_cached_library_that_does_not_load_is_named_moved_aside_and_rebuilt(tmp_path, monkeypatch):
+    real = kernels.build(kernels._compiler())  # this session's library, already built
+    monkeypatch.setenv("TDC_JAX_CACHE_DIR", str(tmp_path / "cache"))
+    compiler = fake_compiler(tmp_path, real)
+    cached = kernels.build(compiler)
+    garbage = tmp_path / "garbage"
+    garbage.write_bytes(b"not a shared library")
+    os.replace(garbage, cached)  # a new file: the one loaded at the build stays mapped
+    with pytest.warns(RuntimeWarning) as warned:
+        assert kernels.build(compiler) == cached
+    (aside,) = cached.parent.glob(f"{cached.name}.unloadable-*")
+    (message,) = [str(w.message) for w in warned]
+    assert f"the cached CPU kernel library {cached} does not load (" in message
+    assert f"moved it aside to {aside.name} and rebuilding it" in message
+    assert aside.read_bytes() == b"not a shared library"
+    assert kernels.load_problem(cached) is None  # the rebuilt one
+
+
+def test_a_built_library_that_does_not_load_is_refused_and_not_cached(tmp_path, monkeypatch):
+    garbage = tmp_path / "garbage.so"
+    garbage.write_bytes(b"\x7fELF but nothing more")
+    monkeypatch.setenv("TDC_JAX_CACHE_DIR", str(tmp_path / "cache"))
+    with pytest.raises(
+        RuntimeError, match="fake-c.. .* built a library that does not load: .*: file too short"
+    ):
+        kernels.build(fake_compiler(tmp_path, garbage))
+    assert list((tmp_path / "cache" / "kernels").iterdir()) == []  # the next process builds afresh
+
+
+def test_a_library_without_the_handlers_is_named(tmp_path):
+    source = tmp_path / "other.cc"
+    source.write_text('extern "C" int other() { return 0; }\n')
+    other = tmp_path / "other.so"
+    subprocess.run([kernels._compiler(), "-shared", "-fPIC", str(source), "-o", str(other)], check=True)
+    assert kernels.load_problem(other) == "it does not export TdcBilinearSampleGrad, TdcConvWeightGrad"
+
+
+@pytest.mark.parametrize("value", ["maybe", "2", "enabled"])
+def test_an_unknown_cpu_kernels_setting_is_refused(value, monkeypatch):
+    monkeypatch.setenv("TDC_JAX_CPU_KERNELS", value)
+    with pytest.raises(
+        ValueError, match=f"TDC_JAX_CPU_KERNELS='{value}': expected one of 1, true, yes, on, 0"
+    ):
+        kernels.use_cpu_kernels()
+    for on, off in (("1", "0"), (" Yes", "off "), ("TRUE", "No")):
+        monkeypatch.setenv("TDC_JAX_CPU_KERNELS", on)
+        assert kernels.enabled()
+        monkeypatch.setenv("TDC_JAX_CPU_KERNELS", off)
+        assert not kernels.enabled()
+    monkeypatch.setenv("TDC_JAX_CPU_KERNELS", "")
+    assert kernels.enabled()
+
+
+def sweep_energy(src, t):
+    """A loss with non-zero second derivatives in the translation."""
+    K = jnp.array([[5.0, 0, 2.2], [0, 5.0, 1.7], [0, 0, 1]], src.dtype)
+    T = jnp.eye(4, dtype=src.dtype).at[:3, 3].set(t)
+    warped = geometry.plane_sweep(src, K, K, T, jnp.array([0.9], src.dtype))[0]
+    return jnp.sum(jnp.square(warped))
+
+
+def test_second_derivatives_through_the_kernel_say_what_to_use(monkeypatch):
+    src = jnp.asarray(np.random.default_rng(5).random((4, 5, 1)), jnp.float32)
+    t = jnp.array([0.031, -0.012, 0.02], jnp.float32)
+    monkeypatch.setenv("TDC_JAX_CPU_KERNELS", "1")
+    grad_of_grad = jax.grad(lambda s, t: jax.grad(sweep_energy, argnums=1)(s, t).sum(), argnums=1)
+    for second in (jax.hessian(sweep_energy, argnums=1), grad_of_grad):
+        with pytest.raises(NotImplementedError, match="second derivatives .* set TDC_JAX_CPU_KERNELS=0"):
+            jax.jit(second)(src, t)
+
+
+def test_second_derivatives_with_the_kernel_off_are_right(monkeypatch):
+    # What the message above advises: XLA's gradient of the gathers, checked against central differences.
+    monkeypatch.setenv("TDC_JAX_CPU_KERNELS", "0")
+    with jax.enable_x64(True):
+        src = jnp.asarray(np.random.default_rng(5).random((4, 5, 1)))
+        t = jnp.array([0.031, -0.012, 0.02])
+        hessian = np.asarray(jax.jit(jax.hessian(sweep_energy, argnums=1))(src, t))
+        grad = jax.jit(jax.grad(sweep_energy, argnums=1))
+        eps = 1e-6
+        columns = [(grad(src, t + eps * e) - grad(src, t - eps * e)) / (2 * eps) for e in jnp.eye(3)]
+        np.testing.assert_allclose(hessian, np.stack(columns, axis=1), rtol=1e-5, atol=1e-5)
+        assert np.abs(hessian).max() > 1e-2

@@ -9,7 +9,10 @@ Two gradients that XLA's CPU backend computes slowly, each explained in its sour
 `use_cpu_kernels()` is what callers ask at trace time. The cache key (a hash in the file name) covers the
 sources and their header, the compiler's path, version and flags, and the jaxlib version, so a new jaxlib,
 compiler or source rebuilds. A missing compiler or a failed build warns once (with the compiler's message)
-and returns False: callers then use XLA's own gradients, which compute the same values more slowly.
+and returns False: callers then use XLA's own gradients, which compute the same values more slowly. A
+build is loaded once before it goes into the cache, so the cache holds only libraries that load; a cached
+file that does not (truncated, garbage, another library) is named in a warning, moved aside to
+`<name>.unloadable-<YYYYmmddTHHMMSS>` and rebuilt.
 
 Loading a shared library runs its code, so the cache is trusted only when it is this user's own: the
 directory is created owner-only (0o700), and a cache directory or library that is a symbolic link, belongs
@@ -17,8 +20,9 @@ to another user or is writable by others is never loaded. Then the library is bu
 private temporary directory for this process (removed at exit) and the cache is left untouched.
 
 Environment:
-- `TDC_JAX_CPU_KERNELS=0` turns the kernels off (callers fall back to XLA; read at trace time, so it
-  applies to functions traced after it is set).
+- `TDC_JAX_CPU_KERNELS=0` (or false, no, off) turns the kernels off and 1 (true, yes, on; the default)
+  on; any other value is a ValueError naming the variable. Callers fall back to XLA; it is read at trace
+  time, so it applies to functions traced after it is set.
 - Builds are kept under `tdc_jax.cache.user_cache_dir() / "kernels"` ($TDC_JAX_CACHE_DIR, else
   $XDG_CACHE_HOME/tdc-jax, else ~/.cache/tdc-jax).
 """
@@ -34,7 +38,9 @@ import shutil
 import stat
 import subprocess
 import tempfile
+import time
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import jax
@@ -51,9 +57,22 @@ TARGETS = {"tdc_bilinear_sample_grad": "TdcBilinearSampleGrad", "tdc_conv_weight
 _FLAGS = ("-O3", "-std=c++17", "-shared", "-fPIC", "-fopenmp-simd")
 
 
+# TDC_JAX_CPU_KERNELS's accepted values.
+_SWITCH = dict.fromkeys(("1", "true", "yes", "on"), True) | dict.fromkeys(("0", "false", "no", "off"), False)
+
+
+def env_choice(name: str, choices: Sequence[str], default: str) -> str:
+    """Environment variable `name`, stripped and lower-cased (`default` when unset or empty); a ValueError
+    naming the variable, its value and the accepted ones when it is anything else."""
+    value = os.environ.get(name, "").strip().lower() or default
+    if value not in choices:
+        raise ValueError(f"{name}={os.environ[name]!r}: expected one of {', '.join(choices)}")
+    return value
+
+
 def enabled() -> bool:
-    """False when `TDC_JAX_CPU_KERNELS` is set to 0/false/no/off."""
-    return os.environ.get("TDC_JAX_CPU_KERNELS", "1").strip().lower() not in {"0", "false", "no", "off"}
+    """`TDC_JAX_CPU_KERNELS`: False for 0/false/no/off, True for 1/true/yes/on or unset."""
+    return _SWITCH[env_choice("TDC_JAX_CPU_KERNELS", tuple(_SWITCH), "1")]
 
 
 def _compiler() -> str | None:
@@ -93,13 +112,25 @@ def _cache_key(command: list[str]) -> str:
     return hashlib.sha256(b"\0".join(parts)).hexdigest()[:16]
 
 
+def load_problem(path: Path) -> str | None:
+    """Why the library at `path` cannot serve the kernels (it does not load, or lacks a handler), or None."""
+    try:
+        library = ctypes.CDLL(str(path))
+    except OSError as error:
+        return str(error)
+    missing = [symbol for symbol in TARGETS.values() if not hasattr(library, symbol)]
+    return f"it does not export {', '.join(missing)}" if missing else None
+
+
 def build(compiler: str) -> Path:
     """Compiles the kernels (or finds them in the cache) and returns the shared library's path.
 
-    Writes the library under a temporary name and renames it into place, so processes building at the same
-    time never load a half-written file. An untrusted cache (see `untrusted_reason`) is warned about and
-    bypassed: the library is built into a private temporary directory instead. Raises RuntimeError with the
-    compiler's output if the build fails.
+    Writes the library under a temporary name, checks that it loads, and renames it into place, so
+    processes building at the same time never load a half-written file and the cache holds only libraries
+    that load. A cached file that does not load is moved aside (warning naming it) and rebuilt. An untrusted
+    cache (see `untrusted_reason`) is warned about and bypassed: the library is built into a private
+    temporary directory instead. Raises RuntimeError with the compiler's output if the build fails, or
+    with the loader's message if the built library does not load.
     """
     command = [compiler, *_FLAGS, f"-I{jax.ffi.include_dir()}"]
     name = f"{LIBRARY}-{_cache_key(command)}.so"
@@ -109,7 +140,17 @@ def build(compiler: str) -> Path:
     if reason is None and os.path.lexists(target):
         bad, reason = target, untrusted_reason(target)
         if reason is None:
-            return target
+            problem = load_problem(target)
+            if problem is None:
+                return target
+            aside = target.with_name(f"{name}.unloadable-{time.strftime('%Y%m%dT%H%M%S')}")
+            os.replace(target, aside)
+            warnings.warn(
+                f"tdc_jax: the cached CPU kernel library {target} does not load ({problem}); moved it "
+                f"aside to {aside.name} and rebuilding it",
+                RuntimeWarning,
+                stacklevel=2,
+            )
     if reason is not None:
         private = Path(tempfile.mkdtemp(prefix="tdc-jax-kernels-"))  # 0o700, ours
         atexit.register(shutil.rmtree, private, ignore_errors=True)
@@ -130,6 +171,9 @@ def build(compiler: str) -> Path:
                 f"{' '.join([*command, *map(str, SOURCES)])} failed (exit {result.returncode}):\n"
                 f"{result.stderr.strip()[-2000:]}"
             )
+        problem = load_problem(partial)
+        if problem is not None:
+            raise RuntimeError(f"{' '.join(command)} built a library that does not load: {problem}")
         os.replace(partial, target)
     return target
 

@@ -30,7 +30,6 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import functools
-import os
 from collections.abc import Iterator, Sequence
 
 import jax
@@ -59,10 +58,7 @@ def weight_grad_mode() -> str:
     ValueError names the variable if it is invalid."""
     if (mode := _override.get()) is not None:
         return mode
-    mode = os.environ.get("TDC_JAX_CONV_WEIGHT_GRAD", "auto").strip().lower() or "auto"
-    if mode not in _MODES:
-        raise ValueError(f"TDC_JAX_CONV_WEIGHT_GRAD={mode!r}: expected one of {_MODES}")
-    return mode
+    return kernels.env_choice("TDC_JAX_CONV_WEIGHT_GRAD", _MODES, "auto")
 
 
 @contextlib.contextmanager
