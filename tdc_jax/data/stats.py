@@ -1,0 +1,120 @@
+"""Depth-sensor statistics of a dataset, real or rendered, against the measured RealSense D435 ranges.
+
+Per view (raw depth, ground truth, transparent mask, in metres):
+- inside the mask: holes (raw = 0), see-through (raw > gt + 1 cm) and the median of raw - gt there,
+  correct (|raw - gt| <= 1 cm), in front (raw < gt - 1 cm);
+- outside it: holes; and holes in a ring around the objects 7 pixels wide at 1280 wide (scaled with the
+  image width: 2 pixels at 320);
+- the mask's share of the image.
+
+`tdc-jax check-data ROOT --stats` prints them; `sensor_stats_figure` draws their histograms over the
+views beside the measured ranges (`tdc_jax.data.synth.sensor.MEASURED`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from tdc_jax.data.synth.sensor import MEASURED
+
+TOLERANCE_M = 0.01
+KEYS = tuple(MEASURED)
+LABELS = {
+    "mask_hole": "in mask: holes",
+    "mask_see_through": "in mask: see-through (> 1 cm behind)",
+    "mask_see_through_median_m": "in mask: median see-through offset (m)",
+    "mask_correct": "in mask: correct (within 1 cm)",
+    "mask_front": "in mask: in front (> 1 cm)",
+    "outside_hole": "outside mask: holes",
+    "ring_hole": "ring around the objects: holes",
+    "mask_cover": "mask share of the image",
+}
+
+
+def view_stats(raw: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> dict[str, float]:
+    """The statistics of one view (NaN where a quantity has no pixel, e.g. no mask)."""
+    mask = mask & (gt > 0)
+    h, w = raw.shape
+    out: dict[str, float] = {k: float("nan") for k in KEYS}
+    out["mask_cover"] = float(mask.mean())
+    outside = ~mask
+    out["outside_hole"] = float((raw[outside] == 0).mean()) if outside.any() else float("nan")
+    if mask.any():
+        r, g = raw[mask], gt[mask]
+        valid = r > 0
+        behind = valid & (r > g + TOLERANCE_M)
+        out["mask_hole"] = float((~valid).mean())
+        out["mask_see_through"] = float(behind.mean())
+        out["mask_correct"] = float((valid & (np.abs(r - g) <= TOLERANCE_M)).mean())
+        out["mask_front"] = float((valid & (r < g - TOLERANCE_M)).mean())
+        if behind.any():
+            out["mask_see_through_median_m"] = float(np.median((r - g)[behind]))
+        k = 2 * max(1, round(7 * w / 1280)) + 1
+        ring = (cv2.dilate(mask.astype(np.uint8), np.ones((k, k), np.uint8)) > 0) & ~mask
+        if ring.any():
+            out["ring_hole"] = float((raw[ring] == 0).mean())
+    return out
+
+
+def summarize(per_view: Iterable[dict[str, float]]) -> dict[str, dict[str, float]]:
+    """{key: {mean, p10, p90, n, inside}}: over the views that have the quantity; `inside` is the share
+    of those views whose value falls in the measured range."""
+    rows = list(per_view)
+    out = {}
+    for k in KEYS:
+        v = np.array([r[k] for r in rows], float)
+        v = v[np.isfinite(v)]
+        lo, hi = MEASURED[k]
+        out[k] = {
+            "mean": float(v.mean()) if v.size else float("nan"),
+            "p10": float(np.percentile(v, 10)) if v.size else float("nan"),
+            "p90": float(np.percentile(v, 90)) if v.size else float("nan"),
+            "n": int(v.size),
+            "inside": float(((v >= lo) & (v <= hi)).mean()) if v.size else float("nan"),
+        }
+    return out
+
+
+def format_table(summary: dict[str, dict[str, float]]) -> str:
+    """The summary as a text table beside the measured D435 ranges."""
+    lines = [f"{'statistic':42s} {'mean':>7s} {'p10':>7s} {'p90':>7s}  measured D435   views in range"]
+    for k in KEYS:
+        s, (lo, hi) = summary[k], MEASURED[k]
+        fmt = "{:7.3f}" if k.endswith("_m") else "{:7.1%}"
+        vals = " ".join(fmt.format(s[x]) for x in ("mean", "p10", "p90"))
+        rng = f"{lo:.3f}-{hi:.3f} m" if k.endswith("_m") else f"{lo:.0%}-{hi:.0%}"
+        flag = "" if s["mean"] != s["mean"] or lo <= s["mean"] <= hi else "  <- mean outside"
+        lines.append(f"{LABELS[k]:42s} {vals}  {rng:14s} {s['inside']:6.0%} of {s['n']}{flag}")
+    return "\n".join(lines)
+
+
+def sensor_stats_figure(per_view: list[dict[str, float]], path: str | Path, title: str = "") -> Path:
+    """Histograms of each statistic over the views, the measured range shaded; written as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tdc_jax.files import write_bytes
+
+    fig, axes = plt.subplots(2, 4, figsize=(14, 6))
+    for ax, k in zip(axes.ravel(), KEYS, strict=True):
+        v = np.array([r[k] for r in per_view], float)
+        v = v[np.isfinite(v)]
+        lo, hi = MEASURED[k]
+        ax.axvspan(lo, hi, color="tab:green", alpha=0.2, label="measured D435 range")
+        ax.hist(v, bins=30, color="tab:blue")
+        ax.set_title(LABELS[k], fontsize=9)
+    axes[0, 0].legend(fontsize=8)
+    fig.suptitle(title or f"simulated sensor over {len(per_view)} views")
+    fig.tight_layout()
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    return write_bytes(path, buf.getvalue())

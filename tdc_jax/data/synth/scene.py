@@ -1,0 +1,231 @@
+"""Random tabletop scenes, camera rigs and viewpoints, as plain data.
+
+A scene: 1-8 glass objects (standing, lying, touching, occluding each other) and 0-3 opaque distractors
+on a textured table; in some scenes a wall behind or a second surface (a shelf-like block); a constant
+environment term plus 1-3 rectangular area lights of random size, colour temperature and intensity.
+
+A rig (drawn per scene): camera 1 and camera 2 with intrinsics drawn around a RealSense D435's, an
+L515's or a generic 640x480 camera's, at 4:3 or 16:9; camera 2 5-25 cm beside camera 1, converging.
+A viewpoint: 0.3-1.3 m from the objects, looking down 20-80 degrees, rolled up to 10 degrees.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import cv2
+import numpy as np
+
+from tdc_jax.data.synth import objects
+
+# Focal length / image width of each camera model at each aspect, from their published calibrations:
+# D435 colour 927 px at 1280x720 (its 640x480 mode: 615 px), L515 colour 902 px at 1280x720 (4:3: 600 px
+# at 640), a generic 640x480 camera (Kinect v1: 525 px) 0.8-0.95 of its width.
+CAMERA_MODELS = {
+    "D435": {"16:9": 927.17 / 1280, "4:3": 615.0 / 640},
+    "L515": {"16:9": 902.40 / 1280, "4:3": 600.0 / 640},
+    "generic": {"16:9": 0.7, "4:3": 0.87},
+}
+ASPECTS = {"4:3": 3 / 4, "16:9": 9 / 16}
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """Camera-to-world (4, 4) in the OpenCV convention (x right, y down, z forward) looking at target."""
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    if np.linalg.norm(x) < 1e-6:  # looking straight along `up`
+        x = np.cross(z, [0.0, 1.0, 0.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
+    return T
+
+
+def rot_z(a: float) -> np.ndarray:
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _roll(a: float) -> np.ndarray:
+    """Rotation about the camera's optical axis (z) by a radians."""
+    return rot_z(a)
+
+
+def image_shape(width: int, aspect: str) -> tuple[int, int]:
+    """(W, H) of an image `width` wide at `aspect` ("4:3" or "16:9"), H even."""
+    return width, 2 * round(width * ASPECTS[aspect] / 2)
+
+
+def intrinsics(model: str, aspect: str, size: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+    """K (3, 3) at `size` drawn around `model`'s calibration: focal length within 4%, principal point
+    within 2% of the size around the centre; square pixels (Mitsuba's pinhole has one focal length)."""
+    w, h = size
+    f = CAMERA_MODELS[model][aspect] * w * rng.uniform(0.96, 1.04)
+    if model == "generic":
+        f *= rng.uniform(0.92, 1.08)
+    cx, cy = (w - 1) / 2 + rng.uniform(-0.02, 0.02) * w, (h - 1) / 2 + rng.uniform(-0.02, 0.02) * h
+    return np.array([[f, 0.0, cx], [0.0, f, cy], [0.0, 0.0, 1.0]])
+
+
+def sample_rig(width: int, aspects: tuple[str, ...], rng: np.random.Generator) -> dict[str, Any]:
+    """A two-camera rig: image size, models, K1, K2 and T_21 (X_cam2 = T_21 @ X_cam1).
+
+    Camera 2 sits 5-25 cm to the right or left of camera 1 (up to 3 cm off in height and depth) and turns
+    to look at a point 0.5-1.0 m in front of camera 1, with a small roll."""
+    aspect = str(aspects[int(rng.integers(len(aspects)))])
+    size = image_shape(width, aspect)
+    models = [str(rng.choice(tuple(CAMERA_MODELS))) for _ in range(2)]
+    K1, K2 = (intrinsics(m, aspect, size, rng) for m in models)
+    side = 1.0 if rng.random() < 0.7 else -1.0
+    centre2 = np.array([side * rng.uniform(0.05, 0.25), rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03)])
+    C21 = look_at(centre2, np.array([0.0, 0.0, rng.uniform(0.5, 1.0)]), up=(0.0, -1.0, 0.0))
+    C21[:3, :3] = C21[:3, :3] @ _roll(rng.uniform(-0.05, 0.05))
+    return {
+        "aspect": aspect,
+        "size": list(size),
+        "models": models,
+        "K1": K1,
+        "K2": K2,
+        "T21": np.linalg.inv(C21),
+    }
+
+
+# ----------------------------------------------------------------------------------------------- textures
+def _noise(rng: np.random.Generator, size: int, cells: int) -> np.ndarray:
+    return cv2.resize(
+        rng.random((cells, cells)).astype(np.float32), (size, size), interpolation=cv2.INTER_CUBIC
+    )
+
+
+def texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
+    """A random surface texture (size, size, 3) float32 in [0, 1] in random colours: multi-scale noise,
+    stripes, checks, a cloth-like weave, wood-like grain, or a plain surface with faint noise."""
+    c0, c1 = rng.uniform(0.03, 0.9, 3), rng.uniform(0.03, 0.9, 3)
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / size
+    style = str(rng.choice(("noise", "stripes", "checks", "weave", "wood", "plain")))
+    if style == "noise":  # fractal: octaves of halving amplitude
+        t = sum(0.5**k * _noise(rng, size, 4 * 2**k) for k in range(5)) / 1.94
+    elif style == "stripes":
+        f, a = rng.uniform(3, 20), rng.uniform(0, math.pi)
+        t = 0.5 + 0.5 * np.sign(np.sin(2 * math.pi * f * (xx * math.cos(a) + yy * math.sin(a))))
+    elif style == "checks":
+        n = int(rng.integers(3, 16))
+        t = ((np.floor(xx * n) + np.floor(yy * n)) % 2).astype(np.float32)
+    elif style == "weave":
+        n = rng.uniform(20, 60)
+        warp = 0.5 + 0.5 * np.sin(2 * math.pi * n * xx)
+        weft = 0.5 + 0.5 * np.sin(2 * math.pi * n * yy)
+        over = ((np.floor(xx * n) + np.floor(yy * n)) % 2).astype(np.float32)
+        t = over * warp + (1 - over) * weft
+    elif style == "wood":
+        rings = rng.uniform(8, 25)
+        wobble = 0.15 * _noise(rng, size, 6)
+        t = 0.5 + 0.5 * np.sin(2 * math.pi * rings * (yy + wobble + 0.03 * _noise(rng, size, 32)))
+        t = t**2
+    else:
+        c1, t = c0, np.zeros((size, size), np.float32)
+    t = np.clip(t + rng.normal(0, rng.uniform(0.02, 0.12), t.shape), 0, 1)[..., None]
+    return (c0 * (1 - t) + c1 * t).astype(np.float32)
+
+
+def blackbody_rgb(kelvin: float) -> list[float]:
+    """Approximate linear RGB of a black body at `kelvin` (2700-6500 K), normalised to max 1."""
+    t = kelvin / 100.0
+    r = 1.0 if t <= 66 else 1.29 * (t - 60) ** -0.1332
+    g = 0.39 * math.log(t) - 0.631 if t <= 66 else 1.13 * (t - 60) ** -0.0755
+    b = 1.0 if t >= 66 else (0.543 * math.log(t - 10) - 1.196 if t > 19 else 0.0)
+    rgb = np.clip([r, g, b], 0.0, None) ** 2.2  # sRGB-ish -> linear
+    return (rgb / rgb.max()).tolist()
+
+
+# -------------------------------------------------------------------------------------------------- scenes
+def _place(objs: list[dict[str, Any]], rng: np.random.Generator) -> None:
+    """Positions and yaws on the table, clustered; objects may touch (gap 0) but do not intersect."""
+    placed: list[tuple[float, float, float]] = []
+    spread = rng.uniform(0.12, 0.3)
+    for o in objs:
+        fp = objects.footprint(o)
+        for _ in range(200):
+            x, y = rng.uniform(-spread, spread, 2)
+            gap = 0.0 if rng.random() < 0.3 else rng.uniform(0.002, 0.05)
+            if all(math.hypot(x - px, y - py) >= fp + pr + gap for px, py, pr in placed):
+                break
+        else:
+            x, y = rng.uniform(-0.5, 0.5, 2)  # crowded: put it further out rather than intersect
+        placed.append((float(x), float(y), fp))
+        o["x"], o["y"], o["yaw"] = float(x), float(y), float(rng.uniform(0, 2 * math.pi))
+
+
+def sample_scene(rng: np.random.Generator) -> dict[str, Any]:
+    """A random scene description (plain data: JSON-able apart from the texture arrays)."""
+    n_glass = int(rng.choice(np.arange(1, 9), p=[0.08, 0.14, 0.18, 0.18, 0.15, 0.11, 0.09, 0.07]))
+    glass = [
+        objects.sample_glass(str(rng.choice(objects.GLASS_KINDS, p=objects.GLASS_WEIGHTS)), rng)
+        for _ in range(n_glass)
+    ]
+    opaque = [objects.sample_opaque(rng) for _ in range(int(rng.integers(0, 4)))]
+    objs = glass + opaque
+    _place(objs, rng)
+    lights = []
+    for _ in range(int(rng.integers(1, 4))):
+        az, r = rng.uniform(0, 2 * math.pi), rng.uniform(0.0, 1.2)
+        lights.append(
+            {
+                # Above the highest camera (1.4 m): a light between the camera and the table would hide it.
+                "position": [r * math.cos(az), r * math.sin(az), float(rng.uniform(1.5, 2.5))],
+                "size": [float(rng.uniform(0.1, 1.0)), float(rng.uniform(0.1, 1.0))],
+                "yaw": float(rng.uniform(0, math.pi)),
+                "color": blackbody_rgb(float(rng.uniform(2700, 6500))),
+                "intensity": float(rng.uniform(2.0, 14.0)),
+            }
+        )
+    wall = None
+    if rng.random() < 0.45:
+        wall = {"distance": float(rng.uniform(0.3, 1.0)), "yaw": float(rng.uniform(0, 2 * math.pi))}
+    shelf = None
+    if rng.random() < 0.2:
+        shelf = {
+            "x": float(rng.uniform(-0.5, 0.5)),
+            "y": float(rng.uniform(0.35, 0.6)) * (1 if rng.random() < 0.5 else -1),
+            "size": [
+                float(rng.uniform(0.15, 0.5)),
+                float(rng.uniform(0.1, 0.3)),
+                float(rng.uniform(0.03, 0.25)),
+            ],
+            "yaw": float(rng.uniform(0, math.pi)),
+        }
+    return {
+        "objects": objs,
+        "table_texture": texture(rng),
+        "wall_texture": texture(rng),
+        "floor_texture": texture(rng),
+        "shelf_texture": texture(rng),
+        "table_uv_scale": float(rng.uniform(1.0, 6.0)),
+        "table_half_size": [float(rng.uniform(0.5, 1.0)), float(rng.uniform(0.4, 0.8))],
+        "table_height": float(rng.uniform(0.6, 0.9)),
+        "ambient": [float(a) for a in rng.uniform(0.05, 0.5) * rng.uniform(0.85, 1.0, 3)],
+        "lights": lights,
+        "wall": wall,
+        "shelf": shelf,
+    }
+
+
+def sample_perspective(rng: np.random.Generator, scene: dict[str, Any]) -> np.ndarray:
+    """Camera-1-to-world (4, 4): 0.3-1.3 m from a point of the object cluster (at least 3x the tallest glass
+    object's height), looking down 20-80 degrees, rolled by up to 10 degrees."""
+    glass = [o for o in scene["objects"] if o["glass"]] or scene["objects"]
+    pick = glass[int(rng.integers(len(glass)))]
+    centre = np.mean([[o["x"], o["y"]] for o in glass], axis=0)
+    xy = centre + rng.uniform(0.0, 1.0) * (np.array([pick["x"], pick["y"]]) - centre)
+    target = np.array([*(xy + rng.uniform(-0.03, 0.03, 2)), rng.uniform(0.02, 0.1)])
+    # Tall objects are photographed from further away (they fill 3-13% of real frames, not the whole).
+    near = min(max(0.3, 3.0 * max(o["height"] for o in glass)), 0.9)
+    az, el, dist = rng.uniform(0, 2 * math.pi), math.radians(rng.uniform(20, 80)), rng.uniform(near, 1.3)
+    eye = target + dist * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+    C = look_at(eye, target)
+    C[:3, :3] = C[:3, :3] @ _roll(math.radians(rng.uniform(-10, 10)))
+    return C
