@@ -14,7 +14,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from tdc_jax.train.checkpoint import Checkpointer, CheckpointSaveError, CorruptCheckpointError
+from tdc_jax.train.checkpoint import (
+    Checkpointer,
+    CheckpointRemovedError,
+    CheckpointSaveError,
+    CorruptCheckpointError,
+)
 from tdc_jax.train.config import TrainConfig
 from tdc_jax.train.state import TrainState
 
@@ -334,3 +339,55 @@ def test_unreadable_iterator_position_falls_back_with_the_iterator_of_the_good_o
     step, _ = Checkpointer(ckpt_dir).restore_latest(ABSTRACT, iterator, warn=warnings.append)
     assert step == 4 and next(iterator) == 4
     assert str(ckpt_dir / "8") in warnings[0]
+
+
+def test_a_checkpoint_being_written_is_named_as_in_progress(ckpt_dir):
+    # What a reader sees while a trainer saves step 12: Orbax's temporary directory, renamed when complete.
+    partial = ckpt_dir / "12.orbax-checkpoint-tmp-1765000000000000"
+    shutil.copytree(ckpt_dir / "8", partial)
+    (partial / "state" / "_METADATA").unlink()
+    ckpt = Checkpointer(ckpt_dir, create=False)
+    assert ckpt.step_and_config()[0] == 8  # the latest complete one
+    with pytest.raises(FileNotFoundError, match=r"checkpoint 12 in .* is still being written by a trainer"):
+        ckpt.step_and_config(12)
+    for step in (4, 8):
+        shutil.rmtree(ckpt_dir / str(step))
+    with pytest.raises(FileNotFoundError, match=r"checkpoint 12 .* being written .*no complete one yet"):
+        Checkpointer(ckpt_dir, create=False).step_and_config()
+
+
+def test_a_checkpoint_rotated_out_during_the_read_is_not_called_corrupt(ckpt_dir, monkeypatch):
+    # A trainer that saves step 12 deletes its oldest checkpoint while an evaluation reads it.
+    ckpt = Checkpointer(ckpt_dir, create=False)
+    read = ckpt._manager.restore
+
+    def rotated_out_midway(step, **kwargs):
+        shutil.rmtree(ckpt_dir / str(step) / "state")  # Orbax's deleter removes the files, then the folder
+        (ckpt_dir / "12.orbax-checkpoint-tmp-1").mkdir()
+        return read(step, **kwargs)
+
+    monkeypatch.setattr(ckpt._manager, "restore", rotated_out_midway)
+    with pytest.raises(CheckpointRemovedError) as raised:
+        ckpt.restore(4, ABSTRACT)
+    message = str(raised.value)
+    assert message.startswith(f"checkpoint 4 in {ckpt_dir} was removed while it was being read")
+    assert "complete now: [8]; being written: [12]" in message
+    assert isinstance(raised.value, FileNotFoundError) and not isinstance(
+        raised.value, CorruptCheckpointError
+    )
+    again = pickle.loads(pickle.dumps(raised.value))
+    assert str(again) == message
+    # Files missing before the read started are corruption, as before (nothing went missing meanwhile).
+    monkeypatch.undo()
+    with pytest.raises(CorruptCheckpointError):
+        Checkpointer(ckpt_dir, create=False).restore(4, ABSTRACT)
+
+
+def test_a_step_older_than_the_kept_ones_says_why_it_is_gone(ckpt_dir):
+    ckpt = Checkpointer(ckpt_dir, create=False)
+    with pytest.raises(
+        FileNotFoundError, match=r"step 2 .* available: \[4, 8\] \(older than the oldest kept"
+    ):
+        ckpt.step_and_config(2)
+    with pytest.raises(FileNotFoundError, match=r"step 6 .* available: \[4, 8\]$"):
+        ckpt.step_and_config(6)

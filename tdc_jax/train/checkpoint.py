@@ -21,6 +21,13 @@ verified, from the same checkpoint. A checkpoint of another tree structure or sh
 ValueError (a caller's mistake), not corruption. Restore and read_config silence Orbax's logging for the
 call; see `_install_orphaned_read_filter` for what a failed read would otherwise print later.
 
+A reader (evaluate, predict) may run while a trainer writes the same run. A checkpoint being written is
+invisible (Orbax renames it into place when complete): the latest step is the newest complete one, and
+asking for the one in progress by number says that it is being written. A checkpoint that the trainer's
+rotation deletes while it is being read is a `CheckpointRemovedError` (a FileNotFoundError) that says so
+and lists what is there now, not a CorruptCheckpointError: a read that failed after files it had seen
+went missing was not reading a corrupt checkpoint.
+
 A failed save (a full disk or quota, a file-size limit, a permission change) is a `CheckpointSaveError`
 naming the step, the directory and the cause (with the free space and a checkpoint's size when space ran
 out); the partial temporary checkpoint is removed, and the earlier checkpoints are intact. Orbax's save
@@ -102,6 +109,24 @@ class CorruptCheckpointError(RuntimeError):
 
     def __reduce__(self):  # the default would call __init__ with the message alone
         return type(self), (self.where, self.problem)
+
+
+class CheckpointRemovedError(FileNotFoundError):
+    """Checkpoint `step` of `directory` was deleted while it was being read (a trainer writing the run
+    rotated it out); `now` says what the directory holds instead."""
+
+    def __init__(self, directory: str | Path, step: int, now: str):
+        self.directory = str(directory)
+        self.step = step
+        self.now = now
+        super().__init__(
+            f"checkpoint {step} in {directory} was removed while it was being read: a trainer writing this "
+            f"run deletes its oldest checkpoints as it saves new ones ({now}); rerun to use the newest, or "
+            "pick a kept one with --step"
+        )
+
+    def __reduce__(self):
+        return type(self), (self.directory, self.step, self.now)
 
 
 def print_to_stderr(message: str) -> None:
@@ -285,6 +310,21 @@ class Checkpointer:
     def latest_step(self) -> int | None:
         return self._manager.latest_step()
 
+    def _steps_on_disk(self) -> list[int]:
+        """The complete checkpoints on disk now (Orbax's own list is read once, when it is opened)."""
+        return sorted(int(p.name) for p in self.directory.iterdir() if p.name.isdigit())
+
+    def _in_progress(self) -> list[int]:
+        """Steps whose checkpoint is being written now (Orbax's temporary directories)."""
+        names = (p.name.split(".", 1)[0] for p in self.directory.glob("*.orbax-checkpoint-tmp*"))
+        return sorted({int(n) for n in names if n.isdigit()})
+
+    def _on_disk_now(self, removed: int) -> str:
+        """What the directory holds now, for a message: complete steps (not `removed`, which may be half
+        deleted) and any being written."""
+        kept, writing = [s for s in self._steps_on_disk() if s != removed], self._in_progress()
+        return f"complete now: {kept or 'none'}" + (f"; being written: {writing}" if writing else "")
+
     def all_steps(self) -> list[int]:
         return list(self._manager.all_steps())
 
@@ -363,13 +403,23 @@ class Checkpointer:
     def resolve_step(self, step: int | None) -> int:
         """`step` if a checkpoint has it, the latest step for None; FileNotFoundError otherwise."""
         steps = self.all_steps()
+        writing = self._in_progress()
+        if step in writing or (step is None and not steps and writing):
+            shown = step if step is not None else writing[-1]
+            available = f"complete ones: {sorted(steps)}" if steps else "there is no complete one yet"
+            raise FileNotFoundError(
+                f"checkpoint {shown} in {self.directory} is still being written by a trainer; wait until it "
+                f"is saved, or use a complete one ({available})"
+            )
         if not steps:
             raise FileNotFoundError(f"no checkpoint in {self.directory}")
         if step is None:
             return max(steps)
         if step not in steps:
+            rotated = " (older than the oldest kept: training keeps the newest keep_checkpoints)"
+            rotated = rotated if step < min(steps) else ""
             raise FileNotFoundError(
-                f"no checkpoint for step {step} in {self.directory}; available: {sorted(steps)}"
+                f"no checkpoint for step {step} in {self.directory}; available: {sorted(steps)}{rotated}"
             )
         return step
 
@@ -410,7 +460,7 @@ class Checkpointer:
             raise CheckpointSaveError(self.directory, step, self._save_problem(error)) from None
 
     def _save_problem(self, error: BaseException) -> str:
-        good = [int(p.name) for p in self.directory.iterdir() if p.name.isdigit()]  # finalized, on disk
+        good = self._steps_on_disk()
         kept = f"checkpoints up to step {max(good)} are intact" if good else "no earlier checkpoint exists"
         code = _out_of_space(error)
         if code is None:
@@ -457,12 +507,18 @@ class Checkpointer:
         the file when the error lets us find it, else the step directory."""
         step_dir = self.step_dir(step)
         _install_orphaned_read_filter()
+        try:
+            seen = {p for p in step_dir.rglob("*") if p.is_file()}
+        except FileNotFoundError:  # a folder went while it was listed
+            raise CheckpointRemovedError(self.directory, step, self._on_disk_now(step)) from None
         with _quiet_orbax():
             try:
                 return self._manager.restore(step, args=ocp.args.Composite(**items))
             except Exception as error:  # noqa: BLE001 -- Orbax, tensorstore and json raise many kinds
                 if isinstance(_root_cause(error), KeyboardInterrupt):  # Ctrl-C during the read: not corrupt
                     raise KeyboardInterrupt from None
+                if not step_dir.is_dir() or not all(p.is_file() for p in seen):  # files went during the read
+                    raise CheckpointRemovedError(self.directory, step, self._on_disk_now(step)) from None
                 if any(sign in str(_root_cause(error)) for sign in _MISMATCH_SIGNS):
                     raise ValueError(
                         f"checkpoint {step_dir} does not fit the requested state (another model or code "
