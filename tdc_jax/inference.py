@@ -1,8 +1,9 @@
-"""Inference on a trained run: load its network, run the jitted eval-mode forward pass.
+"""The jitted eval-mode forward pass of a network, and the maps it hands back to the host.
 
-`evaluate` (scoring a test set) and `predict` (the user's own frames) both stand on this module:
+`evaluate` (scoring a test set) and `predict` (the user's own frames) both stand on this module; it
+imports only the model, so it stands below training (a run's network comes from
+`tdc_jax.train.checkpoint.load_run`):
 
-    model, config, step = load_run(workdir)          # latest checkpoint, eval mode, first local device
     maps = forward_maps(model, batch)                # (B, H, W) numpy-able maps, MAP_KEYS
 
 `batch` is a dict of numeric arrays with a leading batch axis in the layout of `tdc_jax.data.schema`
@@ -14,16 +15,10 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Mapping
-from pathlib import Path
 
 import jax
 import numpy as np
 from flax import nnx
-
-from tdc_jax.model import TDCNet
-from tdc_jax.train.checkpoint import Checkpointer
-from tdc_jax.train.config import TrainConfig
-from tdc_jax.train.state import abstract_train_state, make_optimizer, merge_model, train_graphdef
 
 # The per-pixel maps the forward pass hands back to the host (not the (B, D, H, W) probability volumes).
 PRED_KEYS: tuple[str, ...] = ("depth", "depth_single", "depth_multi")
@@ -67,18 +62,4 @@ def forward_maps(
     return forward_split(graphdef, state, dict(batch), predicted_mask)
 
 
-def load_run(workdir: str | Path, step: int | None = None) -> tuple[TDCNet, TrainConfig, int]:
-    """The trained network of run directory `workdir` (latest checkpoint, or `step`) in eval mode on this
-    process's first device, the run's TrainConfig and the checkpoint step it came from."""
-    checkpointer = Checkpointer.of_run(workdir)
-    try:
-        step, config = checkpointer.step_and_config(step)
-        tx, _ = make_optimizer(config, config.steps)
-        sharding = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-        state = checkpointer.restore(step, abstract_train_state(config, tx, sharding))
-    finally:
-        checkpointer.close()
-    return merge_model(train_graphdef(config.model), state, train=False), config, step
-
-
-__all__ = ["MAP_KEYS", "MASK_KEYS", "PRED_KEYS", "eval_split", "forward_maps", "forward_split", "load_run"]
+__all__ = ["MAP_KEYS", "MASK_KEYS", "PRED_KEYS", "eval_split", "forward_maps", "forward_split"]

@@ -153,7 +153,7 @@ def _raw_kept_outside_mask(out_png, in_png, mask):
 
 def test_predict_cli_with_given_mask_and_pose(run_dir, tmp_path, capsys):
     from tdc_jax import predict as pred
-    from tdc_jax.inference import load_run
+    from tdc_jax.train.checkpoint import load_run
 
     d = _write_user_frame(tmp_path / "frame")
     out = tmp_path / "pred"
@@ -219,7 +219,7 @@ def test_predict_cli_estimates_the_pose_and_predicts_the_mask(run_dir, tmp_path,
 def test_predict_library_single_view_and_no_keep_raw(run_dir, tmp_path):
     from tdc_jax import composite
     from tdc_jax import predict as pred
-    from tdc_jax.inference import load_run
+    from tdc_jax.train.checkpoint import load_run
 
     s = two_view_scene(96, 128)
     model, _, _ = load_run(run_dir)

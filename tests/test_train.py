@@ -156,7 +156,7 @@ def test_load_run_gives_the_trained_network(reference):
     import jax
     from flax import nnx
 
-    from tdc_jax.inference import load_run
+    from tdc_jax.train.checkpoint import load_run
     from tdc_jax.train.config import load_config
 
     workdir, summary = reference

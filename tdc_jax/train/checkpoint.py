@@ -2,7 +2,7 @@
 
 A checkpoint `<workdir>/checkpoints/<step>/` holds four items: `state` (the TrainState arrays),
 `data` (the grain iterator position, so a resumed run sees exactly the next batch), `config`
-(TrainConfig as JSON, which makes a run directory self-describing for `tdc_jax.inference.load_run`) and
+(TrainConfig as JSON, which makes a run directory self-describing for `load_run`) and
 `integrity` (JSON: the SHA-256 of the state, see `state_sha256`).
 Orbax writes each checkpoint into a temporary directory and renames it when complete, so a process killed
 mid-save leaves the previous checkpoints intact (the leftover temporary directory is ignored and cleaned
@@ -58,8 +58,9 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
+from tdc_jax.model import TDCNet
 from tdc_jax.train.config import TrainConfig
-from tdc_jax.train.state import TrainState
+from tdc_jax.train.state import TrainState, abstract_train_state, make_optimizer, merge_model, train_graphdef
 
 CHECKPOINT_DIR = "checkpoints"
 INTEGRITY_ITEM = "integrity"
@@ -555,3 +556,17 @@ def check_same_model(saved: TrainConfig, current: TrainConfig, where: str | Path
             f"the checkpoints in {where} were trained with a different model config ({lines}); "
             "use the same config to resume, or another --workdir (or --overwrite) to start afresh"
         )
+
+
+def load_run(workdir: str | Path, step: int | None = None) -> tuple[TDCNet, TrainConfig, int]:
+    """The trained network of run directory `workdir` (latest checkpoint, or `step`) in eval mode on this
+    process's first device, the run's TrainConfig and the checkpoint step it came from."""
+    checkpointer = Checkpointer.of_run(workdir)  # read-only: a training run may be writing meanwhile
+    try:
+        step, config = checkpointer.step_and_config(step)
+        tx, _ = make_optimizer(config, config.steps)
+        sharding = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        state = checkpointer.restore(step, abstract_train_state(config, tx, sharding))
+    finally:
+        checkpointer.close()
+    return merge_model(train_graphdef(config.model), state, train=False), config, step

@@ -11,7 +11,8 @@ prediction:
                                         with a mask head); always scored on the ground-truth mask
 
 `evaluate_run` does what `tdc-jax evaluate` does: load a run, build its test source, score, write
-metrics.json and images. Used by the train loop for validation too.
+metrics.json and images. The train loop validates with `evaluate`. Evaluation stands in `train/`, above
+`tdc_jax.inference` (the forward) and below the command line: see docs/design.md, "Import direction".
 """
 
 from __future__ import annotations
@@ -301,7 +302,7 @@ def evaluate_run(
     Raises NothingScoredError when no image had a scored pixel."""
     from tdc_jax.data import sources
     from tdc_jax.data.clearpose import TEST_CATEGORIES
-    from tdc_jax.train.checkpoint import Checkpointer
+    from tdc_jax.train.checkpoint import Checkpointer, load_run
     from tdc_jax.train.inputs import eval_batches
 
     checkpointer = Checkpointer.of_run(workdir)
@@ -335,7 +336,7 @@ def evaluate_run(
                 stacklevel=2,
             )
         built = {c: s for c, s in built.items() if len(s)}
-    model, _, _ = inference.load_run(workdir, step)
+    model, _, _ = load_run(workdir, step)
     batch_size = batch_size or config.eval_batch_size
     out_dir = Path(out_dir)
     per_category = {}
