@@ -24,7 +24,8 @@ def listing() -> str:
     for name in BENCHMARKS:
         doc = ast.get_docstring(ast.parse((HERE / f"{name}.py").read_text()))
         takes = next((p for p in doc.split("\n\n") if p.startswith("Takes here")), "Takes here: not stated")
-        lines.append(f"{name}: {doc.splitlines()[0]}")
+        what = " ".join(doc.split("\n\n")[0].split())
+        lines += textwrap.wrap(f"{name}: {what}", 100, subsequent_indent="    ")
         lines += textwrap.wrap(" ".join(takes.split()), 100, initial_indent="    ", subsequent_indent="    ")
     return "\n".join(lines)
 

@@ -16,7 +16,7 @@ Measured on the 2-core AMD machine (`paper`, XLA's YNN fusions still on): conv3d
 5.12 s, inference 0.53 -> 0.48 s; bfloat16 train step 8.25 -> 6.04 s.
 
 Takes here: a few minutes for `paper` (two compiles of the train step, 4 rounds; estimated from the step
-and compile times, not timed as a whole); --quick (`tiny`, 2 rounds) well under a minute.
+and compile times, not timed as a whole); --quick: `tiny`, 2 rounds.
 """
 
 from __future__ import annotations

@@ -14,8 +14,8 @@ part's parameters and its floating-point inputs: JAX `jax.jit(jax.value_and_grad
 Both libraries use 2 threads; they run one after the other in this process, part by part, so a load
 change shows in both. Ratios: JAX / PyTorch (below 1: JAX is faster).
 
-Takes here: about 3 min for `paper` at batch 4 on the 2-core AMD machine; --quick (`tiny`, batch 1, 1
-repeat) well under a minute. Needs PyTorch: pip install -e '.[bench]'.
+Takes here: about 3 min for `paper` at batch 4 on the 2-core AMD machine (2026-12-17); --quick: `tiny`,
+batch 1, 1 repeat. Needs PyTorch: pip install -e '.[bench]'.
 """
 
 from __future__ import annotations

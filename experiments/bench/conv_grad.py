@@ -14,8 +14,8 @@ count-weighted sums of those times; the step itself also has everything else, an
 programs inside it, so they are a breakdown, not the step's wall time. `--top` rows are printed, the
 largest XLA weight gradients first; `--limit N` times only the first N distinct convolutions.
 
-Takes here: about 2-3 min for `paper` at batch 4 on the 2-core AMD machine; --quick (`tiny`, batch 1,
-1 repeat, 3 convolutions) a few seconds.
+Takes here: about 2-3 min for `paper` at batch 4 on the 2-core AMD machine (2026-12-17, 09:09-09:11
+UTC); --quick: `tiny`, batch 1, 1 repeat, 3 convolutions.
 """
 
 from __future__ import annotations

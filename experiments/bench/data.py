@@ -12,7 +12,8 @@
 The machine's load average is printed with each figure: on a shared machine it explains the spread.
 --quick: 2 perspectives per scene, 2 batches, renders at 32x24 and 2 spp.
 
-Takes here: about 2 min on the 2-core AMD machine; --quick about 10 s.
+Takes here: about a minute on the 2-core AMD machine, 38 s of it the two renders (data_amd.json);
+--quick: the tiny sizes above.
 """
 
 from __future__ import annotations

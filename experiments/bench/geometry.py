@@ -9,8 +9,9 @@ timed function, as a network does. On the CPU plane_sweep's gradient is tdc_jax.
 row times XLA's own gradient of the gathers (TDC_JAX_CPU_KERNELS=0) in the same run. PyTorch's row is
 left out, with a note, where it is not installed (pip install -e '.[bench]').
 
-Takes here: about a minute at 30 repeats on the 2-core AMD machine; --quick (4 planes x 4 channels x
-12x16, 1 repeat) a few seconds. Figures: docs/performance.md.
+Takes here: not recorded as a whole at 30 repeats (each timed call takes 3-100 ms on the 2-core AMD
+machine; compiling and the kernel's first build come on top); --quick (4 planes x 4 channels x 12x16, 1
+repeat) took 13 s beside a training job on 2026-12-17. Figures: docs/performance.md.
 """
 
 from __future__ import annotations

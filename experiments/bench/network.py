@@ -3,8 +3,9 @@
     python -m experiments.bench network --json experiments/results/bench_paper_amd.json
     python -m experiments.bench network --preset small --json experiments/results/bench_small_amd.json
 
-Takes here: about 7 min for `paper` (5 repeats), 2 min for `small`, on the 2-core AMD machine; --quick
-(the `tiny` preset, 1 repeat) well under a minute. Needs PyTorch: pip install -e '.[bench]'.
+Takes here: about 7 min for `paper` (5 repeats), 2 min for `small`, on the 2-core AMD machine (the
+workers' wall times in bench_paper_amd.json and bench_small_amd.json); --quick: the `tiny` preset, 1
+repeat. Needs PyTorch: pip install -e '.[bench]'.
 
 First the twin must give the Flax network's outputs (eval mode, float32, calibrated BatchNorm
 statistics): max |depth difference| <= 1e-4 m, else no speed is reported (exit status 2). Then each

@@ -9,8 +9,9 @@ so peak memory does not mix. Fits time ~ (pixels x planes)^a, per axis too, extr
 that fits 24 GiB at 640x480, and writes a log-log plot beside the JSON. The JSON is written after every
 point, so a cut-short grid keeps what it measured and `--resume` goes on from it.
 
-Takes here: about 32 min for the default grid at 1 repeat on the 2-core AMD machine; --quick (the `tiny`
-preset, one inference and one train point) well under a minute.
+Takes here: about 32 min for the default grid at 1 repeat on the 2-core AMD machine (the workers' wall
+times in scaling_amd.json); --quick (the `tiny` preset, one inference and one train point) took 2 min
+beside a training job on 2026-12-17, most of it two processes compiling.
 """
 
 from __future__ import annotations

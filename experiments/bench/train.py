@@ -9,8 +9,8 @@ an empty cache directory and fills it, "warm" is the same command again reading 
 random arrays of the preset's image size (data loading is not part of the step). The step is the real one
 (tdc_jax.train.step: forward, the paper's loss, backward, Adam), jitted with the state donated.
 
-Takes here: about 3.5 min for `small` and `paper` on the 2-core AMD machine; --quick (`tiny`, 2 steps)
-well under a minute.
+Takes here: about 3.5 min for `small` and `paper` on the 2-core AMD machine (the children's wall times
+in train_amd.json); --quick: `tiny`, 2 steps.
 """
 
 from __future__ import annotations

@@ -1,6 +1,7 @@
 """Spike (issue 13): a bfloat16 2D convolution through oneDNN (AMX) as an XLA FFI call, against XLA and torch.
 
-    python experiments/results/spike_onednn/bench_conv.py [--onednn PREFIX] [--repeats 7] [--quick] [--profile]
+    python experiments/results/spike_onednn/bench_conv.py [--onednn PREFIX] [--repeats 7] [--quick]
+        [--profile]
 
 Builds conv2d_onednn.cc against oneDNN under PREFIX (PREFIX/include, PREFIX/lib; default: this Python's
 prefix, where `pip install onednn onednn-devel` puts them), checks it against lax.conv_general_dilated in
