@@ -7,6 +7,7 @@ sets `handler`; handlers import the library lazily so `tdc-jax --help` stays ins
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from pathlib import Path
 
@@ -142,6 +143,14 @@ def _parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _allow_negative_sizes(p: argparse.ArgumentParser) -> None:
+    """Let a value such as -64x48 reach its type (which names the flag and what is wrong). argparse takes
+    an argument that starts with '-' for an option unless it looks like a negative number ('-64', '-6.4'),
+    and then says only "--size: expected one argument". No option of ours looks like a number, so here
+    every argument that starts with '-' and a digit is a value (as Python 3.13's argparse decides)."""
+    p._negative_number_matcher = re.compile(r"^-\.?\d")  # argparse has no public switch for it
+
+
 def _add_render(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "render",
@@ -150,6 +159,7 @@ def _add_render(sub: argparse._SubParsersAction) -> None:
         "TransCG layout (tdc_jax.data.TransCG reads it). Deterministic from --seed; rerunning the same "
         "command resumes an interrupted render. Writes OUT/contact_sheet.png to check the views by eye.",
     )
+    _allow_negative_sizes(p)
     p.add_argument("--out", required=True, help="dataset directory to create or resume")
     p.add_argument("--scenes", type=int, default=8, help="number of scenes (default: 8)")
     p.add_argument("--perspectives", type=int, default=4, help="rig poses per scene (default: 4)")
@@ -194,7 +204,8 @@ def _add_check_data(sub: argparse._SubParsersAction) -> None:
         help="scan a dataset and list every missing or malformed file",
         description="Read every file of a TransCG- or ClearPose-layout dataset and print each problem "
         "found (missing files, unreadable or truncated PNGs, non-16-bit depth, bad calibration, "
-        "mismatched sizes), then a summary. Exit status 1 when there are problems.",
+        "mismatched sizes, raw depth in other units, which train refuses too), then a summary. Exit "
+        "status 1 when there are problems.",
     )
     p.add_argument("root", help="dataset root directory")
     p.add_argument("--format", choices=("transcg", "clearpose"), default="transcg", help="dataset layout")
@@ -204,7 +215,8 @@ def _add_check_data(sub: argparse._SubParsersAction) -> None:
         nargs=2,
         metavar=("MIN", "MAX"),
         default=(0.3, 1.5),
-        help="the model's plane range in metres, to report ground truth it cannot reach (default: 0.3 1.5)",
+        help="the model's plane range in metres: some raw depth must lie in it, and ground truth outside "
+        "it is reported (default: 0.3 1.5)",
     )
     p.add_argument("--threads", type=int, help="parallel readers (default: one per CPU core)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -220,6 +232,9 @@ def _check_data(args: argparse.Namespace) -> int:
             f"error: --depth-range MIN MAX must satisfy 0 <= MIN < MAX (metres), got {lo:g} {hi:g}",
             file=sys.stderr,
         )
+        return 2
+    if args.threads is not None and args.threads < 1:
+        print(f"error: --threads must be >= 1, got {args.threads}", file=sys.stderr)
         return 2
     report = check_dataset(
         args.root, args.format, progress=not args.no_progress, threads=args.threads, depth_range=(lo, hi)
@@ -348,6 +363,7 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
         "later. Writes OUT/depth.png (uint16, the input's depth units), depth.npy (metres), points.ply, "
         "colour PNGs, mask_pred.png (a predicted mask) and prediction.json (which case ran).",
     )
+    _allow_negative_sizes(p)
     p.add_argument("--workdir", required=True, help="training run directory (holds checkpoints/)")
     p.add_argument("--step", type=int, help="checkpoint step (default: the latest)")
     p.add_argument("--rgb", help="reference colour image (PNG)")

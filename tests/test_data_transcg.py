@@ -482,6 +482,14 @@ def test_check_data_refuses_a_bad_depth_range_in_one_line(transcg_root, capsys, 
     )
 
 
+@pytest.mark.parametrize("threads", ["0", "-2"])
+def test_check_data_refuses_fewer_than_one_thread(transcg_root, capsys, threads):
+    from tdc_jax.cli import main
+
+    assert main(["check-data", str(transcg_root), "--threads", threads, "--no-progress"]) == 2
+    assert capsys.readouterr().err == f"error: --threads must be >= 1, got {threads}\n"
+
+
 def test_a_directory_where_a_file_belongs_and_a_non_npy_calibration_are_named(fresh_root):
     png = fresh_root / "scene1" / "0" / "depth1.png"
     png.unlink()
@@ -500,3 +508,54 @@ def test_missing_extrinsic_hint_names_the_option_of_each_command(fresh_root):
     assert "tdc-jax evaluate --extrinsic" in str(
         e.value
     ) and "tdc-jax train --set data.extrinsic_path=" in str(e.value)
+
+
+def _rescale_camera1_depth(root: Path, factor: float) -> None:
+    """Depth PNGs of camera 1 (raw and ground truth) written in other units: `factor` times TransCG's."""
+    for path in [*root.glob("scene*/*/depth1.png"), *root.glob("scene*/*/depth1-gt.png")]:
+        mm = cv2.imread(str(path), cv2.IMREAD_UNCHANGED).astype(np.float64)
+        cv2.imwrite(str(path), np.clip(mm * factor, 0, 65535).astype(np.uint16))
+
+
+@pytest.mark.parametrize(
+    "factor, fit",
+    [
+        # 40x: no common factor fits; the range of scales that puts the median in range is named.
+        (40, r"a scale between (\S+) and (\S+) units per metre \(\S+x to \S+x that\) would put its median"),
+        # 0.1 mm units: 10x fits (only the 1.7 m columns, 10 of 320, fall outside).
+        (10, r"at 10000 units per metre \(10x that\) 97% of it would be in range"),
+    ],
+)
+def test_check_data_fails_where_train_refuses_depth_in_other_units(fresh_root, capsys, factor, fit):
+    import dataclasses
+    import re
+
+    from tdc_jax.cli import main
+    from tdc_jax.train.config import TrainConfig
+    from tdc_jax.train.loop import _check_sources
+
+    config = TrainConfig()
+    config = config.replace(batch_size=2, data=dataclasses.replace(config.data, root=str(fresh_root)))
+    good = TransCG(fresh_root, "train")
+    _check_sources(config, good, good)  # the fixture trains
+    _rescale_camera1_depth(fresh_root, factor)
+    units = TransCG(fresh_root, "train")
+    with pytest.raises(
+        ValueError, match="none of the 2 training samples .* has raw depth inside the plane range"
+    ):
+        _check_sources(config, units, units)
+
+    assert main(["check-data", str(fresh_root), "--no-progress"]) == 1
+    out = capsys.readouterr().out
+    assert "OK" not in out
+    (problem,) = _check(fresh_root).problems
+    assert problem.startswith(
+        f"{fresh_root}: none of the 4 perspectives read has raw depth inside the plane range [0.3, 1.5] m"
+    )
+    assert problem in out
+    assert "read at TransCG's 1000 units per metre (camera 1) the raw depth lies between" in problem
+    assert "the PNGs are likely in other units" in problem
+    found = re.search(fit, problem)
+    assert found, problem
+    if found.groups():
+        assert float(found[1]) < factor * 1000 < float(found[2])

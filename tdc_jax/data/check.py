@@ -3,8 +3,10 @@
 The readers stop at the first bad file (which is what training wants); before a long run one wants the
 full list: missing files, unreadable or truncated PNGs, 8-bit depth, calibration of the wrong shape,
 mismatched image sizes, malformed metadata or metadata that disagrees with the folders, an empty split,
-no transparent pixel anywhere, raw depth that is 0 everywhere. A note says how much of the masked ground
-truth lies outside the model's plane range.
+no transparent pixel anywhere, raw depth that is 0 everywhere or nowhere inside the model's plane range
+(other units: `train` refuses such a set by the same test, `raw_depth_in_range_problem`; the problem
+names the depth's range and the scale that would fit). A note says how much of the masked ground truth
+lies outside the plane range.
 """
 
 from __future__ import annotations
@@ -15,6 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from tdc_jax.data import io
 
 PathLike = str | os.PathLike
@@ -22,6 +26,13 @@ PathLike = str | os.PathLike
 # The model's default plane range (ModelConfig.depth_min, depth_max), for the out-of-range note; a constant
 # here because importing the model would pull JAX into a numpy-only scan.
 DEFAULT_DEPTH_RANGE = (0.3, 1.5)
+# Quantiles of each view's valid raw depth kept for the units hint.
+RAW_SAMPLE_PER_VIEW = 64
+# Unit mix-ups the hint tries (PNG values per metre over what the reader assumes): powers of ten (m, cm, mm,
+# 0.1 mm) and the factor 4 between TransCG's cameras (mm and 1/4 mm). One is named as the fix when it puts
+# at least UNITS_FIT_SHARE of the raw depth in range.
+UNIT_FACTORS = (1e-3, 1e-2, 0.1, 0.25, 4.0, 10.0, 100.0, 1e3)
+UNITS_FIT_SHARE = 0.8
 
 
 @dataclass
@@ -42,7 +53,9 @@ class Report:
     masked_pixels: int = 0  # transparent mask & (gt > 0)
     masked_out_of_range: int = 0  # of those, ground truth outside the plane range
     raw_valid_pixels: int = 0  # raw depth > 0
+    raw_in_range_pixels: int = 0  # raw depth inside the plane range (what the readers keep)
     zero_raw_files: list[str] = field(default_factory=list)  # raw depth PNGs that are 0 everywhere
+    raw_sample: list = field(default_factory=list)  # per view, quantiles of its valid raw depth (metres)
 
     @property
     def ok(self) -> bool:
@@ -58,6 +71,7 @@ class Report:
         """Add a per-unit report (problems and counts; notes stay the caller's)."""
         self.problems += other.problems
         self.zero_raw_files += other.zero_raw_files
+        self.raw_sample += other.raw_sample
         for name in _COUNTS:
             setattr(self, name, getattr(self, name) + getattr(other, name))
 
@@ -69,7 +83,23 @@ _COUNTS = (
     "masked_pixels",
     "masked_out_of_range",
     "raw_valid_pixels",
+    "raw_in_range_pixels",
 )
+
+
+def raw_depth_in_range_problem(
+    in_range: int, views: int, what: str, depth_range: tuple[float, float]
+) -> str | None:
+    """The one test by which `train` (on samples spread over the training set) and `check-data` (on every
+    view) refuse data for its raw depth: None when some of the `views` views (`what` they are) has raw depth
+    inside the plane range (`in_range` pixels), else the line that says none has."""
+    if in_range:
+        return None
+    d_min, d_max = depth_range
+    return (
+        f"none of the {views} {what} has raw depth inside the plane range [{d_min:g}, {d_max:g}] m: the "
+        "network would see no depth"
+    )
 
 
 def _attempt(report: Report, fn: Callable[..., Any], *args: Any) -> Any:
@@ -95,21 +125,50 @@ def _read_view(report: Report, files: dict[str, Path], readers: dict[str, Callab
 
 
 def _count_pixels(
-    report: Report, raw_path: Path, raw, depth_gt, mask, depth_range: tuple[float, float]
+    report: Report, raw_path: Path, raw_m, depth_gt, mask, depth_range: tuple[float, float]
 ) -> None:
-    """Add one reference view's mask, ground-truth and raw-depth counts (depth_gt in metres)."""
+    """Add one reference view's mask, ground-truth and raw-depth counts (raw_m and depth_gt in metres)."""
     out, masked = io.masked_gt_out_of_range(depth_gt, mask, *depth_range)
-    valid_raw = int((raw > 0).sum())
+    valid = raw_m[raw_m > 0]
     report.views_read += 1
     report.masked_pixels += masked
     report.masked_out_of_range += out
-    report.raw_valid_pixels += valid_raw
-    if valid_raw == 0:
+    report.raw_valid_pixels += valid.size
+    report.raw_in_range_pixels += int((io.clip_depth_range(valid, *depth_range) > 0).sum())
+    if valid.size:  # its quantiles: a strided pick would alias with the image's columns
+        report.raw_sample.append(np.quantile(valid, np.linspace(0.0, 1.0, RAW_SAMPLE_PER_VIEW)))
+    if valid.size == 0:
         report.zero_raw_files.append(str(raw_path))
 
 
-def _dataset_findings(report: Report, depth_range: tuple[float, float]) -> None:
-    """Problems and notes about the data as a whole, once every unit is scanned."""
+def _units_hint(report: Report, depth_range: tuple[float, float], units: str, scale: float) -> str:
+    """What the raw depth of a set with none of it in the plane range looks like, read at `units` (`scale`
+    units per metre), and the scale that would fit (a common factor that puts most of it in range, else the
+    range of scales that puts its median there)."""
+    d_min, d_max = depth_range
+    metres = np.concatenate(report.raw_sample).astype(np.float64)
+    lo, med, hi = np.percentile(metres, [1, 50, 99])
+    share = {k: float(((metres / k >= d_min) & (metres / k <= d_max)).mean()) for k in UNIT_FACTORS}
+    best = max(share, key=share.get)
+    if share[best] >= UNITS_FIT_SHARE:
+        fit = (
+            f"at {best * scale:g} units per metre ({best:g}x that) {share[best]:.0%} of it would be in range"
+        )
+    else:
+        fit = (
+            f"a scale between {med * scale / d_max:.4g} and {med * scale / d_min:.4g} units per metre "
+            f"({med / d_max:.3g}x to {med / d_min:.3g}x that) would put its median in range"
+        )
+    return (
+        f"read at {units} the raw depth lies between {lo:.3g} and {hi:.3g} m (1st to 99th percentile; median "
+        f"{med:.3g} m): the PNGs are likely in other units, and {fit}; if these distances are right, the "
+        "plane range does not fit the scenes (--depth-range here; model.depth_min, depth_max in training)"
+    )
+
+
+def _dataset_findings(report: Report, depth_range: tuple[float, float], units: str, scale: float) -> None:
+    """Problems and notes about the data as a whole, once every unit is scanned (raw depth read at `units`,
+    `scale` units per metre)."""
     if report.views_read == 0:
         return  # nothing could be read: the file problems already say why
     unit = "perspective" if report.format == "transcg" else "frame"
@@ -125,6 +184,12 @@ def _dataset_findings(report: Report, depth_range: tuple[float, float]) -> None:
         )
     else:
         report.problems += [f"{path}: raw depth is 0 everywhere" for path in report.zero_raw_files]
+        what = f"{unit}s read"
+        problem = raw_depth_in_range_problem(report.raw_in_range_pixels, report.views_read, what, depth_range)
+        if problem is not None:
+            report.problems.append(
+                f"{report.root}: {problem}; {_units_hint(report, depth_range, units, scale)}"
+            )
     if report.masked_pixels:
         d_min, d_max = depth_range
         share = 100.0 * report.masked_out_of_range / report.masked_pixels
@@ -132,7 +197,12 @@ def _dataset_findings(report: Report, depth_range: tuple[float, float]) -> None:
             f"{report.masked_out_of_range} of {report.masked_pixels} masked ground-truth pixels "
             f"({share:.2f}%) lie outside the plane range {d_min:g}-{d_max:g} m: they are scored, but no "
             "plane reaches them"
-            + ("; if that share is large, widen the depth range" if report.masked_out_of_range else "")
+            + (
+                "; if that share is large, the plane range does not fit the scenes or the depth is in other "
+                "units"
+                if report.masked_out_of_range
+                else ""
+            )
         )
 
 
@@ -224,12 +294,13 @@ def check_transcg(
             files = transcg.view_files(persp_dir, cam)
             view = _read_view(r, files, readers)
             if view is not None and cam == 1:  # the reference view: what becomes mask and ground truth
-                depth_gt = view["gt"] / transcg.DEPTH_SCALE[cam]
-                _count_pixels(r, files["depth"], view["depth"], depth_gt, view["mask"], depth_range)
+                raw, depth_gt = (view[k] / transcg.DEPTH_SCALE[cam] for k in ("depth", "gt"))
+                _count_pixels(r, files["depth"], raw, depth_gt, view["mask"], depth_range)
         return r
 
     _scan(report, work, check_perspective, progress, "persp", threads or os.cpu_count() or 1)
-    _dataset_findings(report, depth_range)
+    scale = transcg.DEPTH_SCALE[1]
+    _dataset_findings(report, depth_range, f"TransCG's {scale:g} units per metre (camera 1)", scale)
     if T is not None and len(Ks) == 2 and all(K is not None for K in Ks.values()) and work:
         _check_extrinsic(report, root, work, Ks, T)
     return report
@@ -329,11 +400,13 @@ def check_clearpose(
         view = _read_view(r, files, readers)
         if view is not None:
             mask = transparent_mask(view["label"])
-            _count_pixels(r, files["depth"], view["depth"], view["gt"] / factor_depth, mask, depth_range)
+            raw, gt = (view[k] / factor_depth for k in ("depth", "gt"))
+            _count_pixels(r, files["depth"], raw, gt, mask, depth_range)
         return r
 
     _scan(report, work, check_frame, progress, "frame", threads or os.cpu_count() or 1)
-    _dataset_findings(report, depth_range)
+    scale = float(np.median([factor for _, _, factor in work])) if work else 1000.0
+    _dataset_findings(report, depth_range, f"the metadata's factor_depth ({scale:g} units per metre)", scale)
     return report
 
 

@@ -33,6 +33,7 @@ from tqdm import tqdm
 from tdc_jax import files
 from tdc_jax.cache import user_cache_dir
 from tdc_jax.data import sources
+from tdc_jax.data.check import raw_depth_in_range_problem
 from tdc_jax.data.schema import ARRAY_KEYS
 from tdc_jax.train import distributed, inputs, rundir, signals
 from tdc_jax.train.checkpoint import CHECKPOINT_DIR, Checkpointer, CorruptCheckpointError, check_same_model
@@ -122,11 +123,15 @@ def _check_sources(config: TrainConfig, train_source: Any, val_source: Any) -> N
             f"none of {len(probe)} training samples spread over the set has a transparent pixel with valid "
             "ground truth: the loss would be 0. Check the masks (tdc-jax check-data)."
         )
-    if not any((np.asarray(s["depth_raw"]) > 0).any() for s in samples):
+    # The readers set raw depth outside the plane range to 0: what is left lies in it.
+    in_range = sum(int((np.asarray(s["depth_raw"]) > 0).sum()) for s in samples)
+    d_range = (config.model.depth_min, config.model.depth_max)
+    what = "training samples spread over the set"
+    if (problem := raw_depth_in_range_problem(in_range, len(probe), what, d_range)) is not None:
+        fmt = " --format clearpose" if config.data.dataset == "clearpose" else ""
         raise ValueError(
-            f"none of {len(probe)} training samples spread over the set has raw depth inside the plane range "
-            f"[{config.model.depth_min}, {config.model.depth_max}] m (depth in other units, or all zero?): "
-            "the network would see no depth. Check the data (tdc-jax check-data --depth-range)."
+            f"{problem} (depth in other units, or all zero?). `tdc-jax check-data {config.data.root}{fmt} "
+            f"--depth-range {d_range[0]:g} {d_range[1]:g}` names the depth's range and a scale that fits."
         )
 
 
