@@ -24,6 +24,14 @@ MIN_IN_RANGE_FRACTION = 0.2
 # Depth units per metre of common sensors: mm (RealSense D4xx, Kinect), 1/4 mm (L515, as in TransCG),
 # 1/5 mm (TUM RGB-D), 0.1 mm, and metres.
 COMMON_DEPTH_SCALES = (1.0, 1000.0, 4000.0, 5000.0, 10000.0)
+# The scales of the RGB-D sensors the paper's data comes from, named first when they fit: 5000 can put
+# more of an L515 frame in range than its own 4000 (and give depth 20% short).
+SENSOR_DEPTH_SCALES = {1000.0: "RealSense D4xx", 4000.0: "RealSense L515"}
+# A sensor scale "fits" when it puts at least this share of what the best common scale puts in range.
+SENSOR_SCALE_FIT = 0.9
+# Focal lengths outside this many image widths (heights for fy) are no pinhole camera: a field of view
+# over 168 or under 1.1 degrees, or intrinsics of another unit or resolution.
+FOCAL_RANGE_PER_PX = (0.05, 50.0)
 
 
 def _matrix_from_json(obj: Any, p: Path, what: str) -> Any:
@@ -112,10 +120,28 @@ def depth_to_metres(depth: np.ndarray, depth_scale: float, name: str) -> np.ndar
     """Raw depth (H, W) -> float32 metres: integer arrays (a 16-bit PNG) are divided by `depth_scale`
     (units per metre), float arrays are taken as metres. NaN, inf and negative values become 0 (no value)."""
     arr = np.asarray(depth)
-    if arr.ndim != 2 or arr.dtype.kind not in "iuf":
+    floating = is_floating(arr.dtype)
+    if arr.ndim != 2 or not (floating or arr.dtype.kind in "iu"):
         raise io.DatasetError(name, f"depth must be a numeric (H, W) array, got {arr.dtype} {arr.shape}")
-    d = arr.astype(np.float32) if arr.dtype.kind == "f" else arr.astype(np.float32) / np.float32(depth_scale)
-    return np.where(np.isfinite(d) & (d > 0), d, 0.0).astype(np.float32)
+    d = arr.astype(np.float32) if floating else arr.astype(np.float32) / np.float32(depth_scale)
+    valid = np.isfinite(d) & (d > 0)
+    if not valid.any():
+        negative, nonfinite = int((d < 0).sum()), int((~np.isfinite(d)).sum())
+        if not (negative or nonfinite):
+            raise io.DatasetError(name, "the raw depth is all zero (no pixel has a measurement)")
+        raise io.DatasetError(
+            name,
+            f"the raw depth has no measurement: of its {d.size} pixels {negative} are negative, {nonfinite} "
+            "NaN or infinite and the rest zero (depth must be > 0; 0 = no measurement)",
+        )
+    return np.where(valid, d, 0.0).astype(np.float32)
+
+
+def is_floating(dtype: np.dtype) -> bool:
+    """numpy's floats and the ml_dtypes ones JAX hands over (bfloat16, float8_*), which numpy calls 'V'."""
+    return dtype.kind == "f" or (
+        dtype.kind == "V" and dtype.names is None and dtype.name.startswith(("bfloat", "float"))
+    )
 
 
 def read_depth_raw(path: str | Path) -> np.ndarray:
@@ -139,11 +165,14 @@ def check_depth_range(
     name: str,
     *,
     given_in_metres: bool = False,
+    flag: str = "--depth-scale",
 ) -> list[str]:
     """Refuse raw depth (metres) that is all zero or has no pixel in the model's plane range [d_min, d_max]
     (the network would see only holes: wrong units, or a wrong --depth-scale); the message gives the
     depth's range and the units-per-metre that would fit. A warning when under 20% of it is in range.
-    given_in_metres: the depth was floating point, read as metres (`depth_scale` did not apply to it)."""
+    given_in_metres: the depth was floating point, read as metres (`depth_scale` did not apply to it);
+    flag: the option that sets this depth's scale. A sensor's scale (SENSOR_DEPTH_SCALES) that fits is
+    named first, the other common scale that puts the most in range after it."""
     valid = depth[depth > 0]
     if valid.size == 0:
         raise io.DatasetError(name, "the raw depth is all zero (no pixel has a measurement)")
@@ -156,23 +185,31 @@ def check_depth_range(
     scale = 1.0 if given_in_metres else depth_scale
     units = valid.astype(np.float64) * scale
     share = {s: float(((units / s >= d_min) & (units / s <= d_max)).mean()) for s in COMMON_DEPTH_SCALES}
-    best = max(share, key=share.get)
+    top = max(share, key=share.get)
+    sensors = [
+        s for s in SENSOR_DEPTH_SCALES if share[s] > inside and share[s] >= SENSOR_SCALE_FIT * share[top]
+    ]
+    best = max(sensors, key=share.get) if sensors else top
+    also = ""
+    if best in SENSOR_DEPTH_SCALES:
+        other = f"; {top:g} would put {share[top]:.0%}" if best != top else ""
+        also = f" ({SENSOR_DEPTH_SCALES[best]}'s scale{other})"
     if given_in_metres:
         fit = (
-            f"divided by {best:g} it would put {share[best]:.0%} in range"
+            f"divided by {best:g} it would put {share[best]:.0%} in range{also}"
             if share[best] > inside
             else f"divided by {med / d_max:.4g} to {med / d_min:.4g} its median would be in range"
         )
-        units_text = "read as metres (floating-point depth; --depth-scale applies to integer depth only)"
-        fix = "convert it to metres, or save it as integers and set --depth-scale"
+        units_text = f"read as metres (floating-point depth; {flag} applies to integer depth only)"
+        fix = f"convert it to metres, or save it as integers and set {flag}"
     else:
         fit = (
-            f"{best:g} units per metre would put {share[best]:.0%} in range"
+            f"{best:g} units per metre would put {share[best]:.0%} in range{also}"
             if share[best] > inside
             else f"a scale between {med * depth_scale / d_max:.4g} and {med * depth_scale / d_min:.4g} units "
             "per metre would put its median in range"
         )
-        units_text, fix = f"at {depth_scale:g} units per metre", "set --depth-scale"
+        units_text, fix = f"at {depth_scale:g} units per metre", f"set {flag}"
     what = (
         f"the raw depth lies between {lo:.3g} and {hi:.3g} m (1st to 99th percentile; median {med:.3g} m) "
         f"{units_text}, and {inside:.0%} of it lies in the model's plane range [{d_min:g}, {d_max:g}] m; "
@@ -184,9 +221,21 @@ def check_depth_range(
 
 
 def check_intrinsics_fit(K: np.ndarray, image_hw: tuple[int, int], name: str) -> list[str]:
-    """A warning when the principal point lies outside the image: intrinsics for another resolution (or
-    cx, cy swapped / in the wrong place)."""
+    """Refuse a focal length no pinhole camera has at this image size (FOCAL_RANGE_PER_PX: the value and
+    the field of view it gives are named); a warning when the principal point lies outside the image:
+    intrinsics for another resolution (or cx, cy swapped / in the wrong place)."""
     h, w = image_hw
+    lo, hi = FOCAL_RANGE_PER_PX
+    for key, f, size, axis in (("fx", K[0, 0], w, "width"), ("fy", K[1, 1], h, "height")):
+        if not lo * size <= f <= hi * size:
+            fov = np.degrees(2 * np.arctan(size / (2 * f)))
+            raise io.DatasetError(
+                name,
+                f"{key} = {f:.6g} px is no focal length for a {w}x{h} image: a field of view of {fov:.3g} "
+                f"degrees across its {axis} (a pinhole camera's {key} lies between {lo:g} and {hi:g} times "
+                f"the image {axis}, {lo * size:.4g} to {hi * size:.4g} px here); are these intrinsics of "
+                "another resolution, or in other units?",
+            )
     cx, cy = float(K[0, 2]), float(K[1, 2])
     if -0.5 <= cx <= w - 0.5 and -0.5 <= cy <= h - 0.5:
         return []
@@ -210,11 +259,14 @@ def check_pose_plausible(T: np.ndarray, name: str) -> list[str]:
 
 __all__ = [
     "COMMON_DEPTH_SCALES",
+    "FOCAL_RANGE_PER_PX",
+    "SENSOR_DEPTH_SCALES",
     "check_depth_range",
     "check_depth_scale",
     "check_intrinsics_fit",
     "check_pose_plausible",
     "depth_to_metres",
+    "is_floating",
     "load_matrix",
     "read_depth",
     "read_depth_raw",

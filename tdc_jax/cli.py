@@ -255,6 +255,51 @@ def _refuse_existing_out(out: Path, overwrite: bool) -> None:
         )
 
 
+def _add_network_arguments(p: argparse.ArgumentParser) -> None:
+    """--workdir [--step] or --pretrained [NAME]: where the network comes from (see `_load_network`)."""
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--workdir", help="training run directory (holds checkpoints/)")
+    source.add_argument(
+        "--pretrained",
+        nargs="?",
+        const="",
+        metavar="NAME",
+        help="a pretrained network shipped with tdc-jax instead of --workdir (default NAME: the default one)",
+    )
+    p.add_argument("--step", type=int, help="with --workdir: checkpoint step (default: the latest)")
+
+
+def _load_network(args: argparse.Namespace, check=None) -> tuple:
+    """(model in eval mode, its TrainConfig, what the outputs say of it: {workdir, step, config} or
+    {pretrained, config}) from --pretrained or --workdir/--step; check(config), if given, runs before a
+    checkpoint is restored (cheap input checks fail before the slow load)."""
+    if args.pretrained is not None:
+        if args.step is not None:
+            raise ValueError("--step applies to --workdir, not to --pretrained")
+        from tdc_jax import pretrained
+
+        name = args.pretrained or pretrained.DEFAULT_NAME
+        model, config = pretrained.load(name)
+        if check is not None:
+            check(config)
+        return model, config, {"pretrained": name, "config": config.name}
+    from tdc_jax.train.checkpoint import Checkpointer, load_run
+
+    checkpointer = Checkpointer.of_run(args.workdir)
+    try:
+        step, config = checkpointer.step_and_config(args.step)
+    finally:
+        checkpointer.close()
+    if check is not None:
+        check(config)
+    model, config, step = load_run(args.workdir, step)
+    return model, config, {"workdir": str(Path(args.workdir).absolute()), "step": step, "config": config.name}
+
+
+def _network_label(run: dict) -> str:
+    return f"pretrained {run['pretrained']}" if "pretrained" in run else f"{run['config']} step {run['step']}"
+
+
 def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "evaluate",
@@ -360,13 +405,15 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
         "delivered, their poses T_src_ref (X_src = T @ X_ref, metres) given with --pose or estimated from "
         "--source-depth; without, the single-view depth. --frames DIR --gap K does this for every "
         "NNNNNN-color.png / NNNNNN-depth.png frame of a folder (ClearPose naming), paired with the frame K "
-        "later. Writes OUT/depth.png (uint16, the input's depth units), depth.npy (metres), points.ply, "
-        "colour PNGs, mask_pred.png (a predicted mask) and prediction.json (which case ran).",
+        "later (without --gap, single view; a frame whose pose cannot be estimated falls back to single "
+        "view, with a warning). The network runs at the camera's aspect ratio within its trained size "
+        "(--work-size overrides). Writes OUT/depth.png (uint16, the input's depth units), depth.npy "
+        "(metres), points.ply, colour PNGs, mask_pred.png (a predicted mask) and prediction.json (which "
+        "case ran).",
     )
     _allow_negative_sizes(p)
-    p.add_argument("--workdir", required=True, help="training run directory (holds checkpoints/)")
-    p.add_argument("--step", type=int, help="checkpoint step (default: the latest)")
-    p.add_argument("--rgb", help="reference colour image (PNG)")
+    _add_network_arguments(p)
+    p.add_argument("--rgb", help="reference colour image (PNG, JPEG or any format OpenCV reads)")
     p.add_argument("--depth", help="reference raw depth: 16-bit PNG (--depth-scale) or .npy")
     p.add_argument(
         "--intrinsics",
@@ -375,7 +422,7 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
         "RealSense dump with fx fy ppx ppy)",
     )
     p.add_argument("--mask", help="transparent-object mask PNG (non-zero = transparent; default: predicted)")
-    p.add_argument("--source", action="append", default=[], help="source colour image (PNG), repeatable")
+    p.add_argument("--source", action="append", default=[], help="source colour image, repeatable")
     p.add_argument(
         "--source-depth",
         action="append",
@@ -396,7 +443,14 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
         help="T_src_ref 4x4 (or 3x4) per --source, in the order of --source (.npy/.json/.txt)",
     )
     p.add_argument("--frames", help="folder of NNNNNN-color.png / NNNNNN-depth.png frames (instead of --rgb)")
-    p.add_argument("--gap", type=int, default=1, help="with --frames: pair frame i with frame i+GAP")
+    p.add_argument(
+        "--gap", type=int, help="with --frames: pair frame i with frame i+GAP (default: single view)"
+    )
+    p.add_argument(
+        "--work-size",
+        type=_parse_size,
+        help="WxH the network runs at (default: the camera's aspect ratio within the trained size)",
+    )
     p.add_argument(
         "--depth-scale",
         type=float,
@@ -444,12 +498,20 @@ def _predict(args: argparse.Namespace) -> int:
             jobs = [
                 (
                     out / color.name.split("-")[0],
-                    {"rgb": color, "depth": depth, "sources": [src], "source_depths": [src_depth], **common},
+                    {
+                        "rgb": color,
+                        "depth": depth,
+                        "sources": [src] if src else [],
+                        "source_depths": [src_depth] if src_depth else [],
+                        **common,
+                    },
                 )
                 for color, depth, src, src_depth in pred.frame_pairs(args.frames, args.gap)
             ]
         elif args.rgb is None or args.depth is None:
             raise ValueError("give --rgb and --depth (or --frames DIR)")
+        elif args.gap is not None:
+            raise ValueError("--gap applies to --frames")
         else:
             jobs = [
                 (
@@ -472,16 +534,11 @@ def _predict(args: argparse.Namespace) -> int:
         pred.refuse_out_holding_inputs(out, inputs)
         _refuse_existing_out(out, args.overwrite)
         first = pred.read_inputs(**jobs[0][1])  # the inputs are validated before the (slower) model load
-        from tdc_jax.inference import load_run
-        from tdc_jax.train.checkpoint import Checkpointer
-
-        checkpointer = Checkpointer.of_run(args.workdir)
-        try:
-            step, config = checkpointer.step_and_config(args.step)
-        finally:
-            checkpointer.close()
-        pred.check_inputs(**first, depth_range=(config.model.depth_min, config.model.depth_max))
-        model, config, step = load_run(args.workdir, step)
+        pred.enable_compilation_cache()
+        model, config, run = _load_network(
+            args,
+            lambda cfg: pred.check_inputs(**first, depth_range=(cfg.model.depth_min, cfg.model.depth_max)),
+        )
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -490,7 +547,6 @@ def _predict(args: argparse.Namespace) -> int:
         return 2
     from tqdm import tqdm
 
-    run = {"workdir": str(Path(args.workdir).absolute()), "step": step, "config": config.name}
     failed = []
     bar = tqdm(jobs, unit="frame", disable=args.no_progress or len(jobs) == 1)
     for i, (folder, job) in enumerate(bar):
@@ -502,6 +558,8 @@ def _predict(args: argparse.Namespace) -> int:
                 keep_raw=args.keep_raw,
                 ply_stride=args.ply_stride,
                 min_inliers=args.min_inliers,
+                work_size=args.work_size,
+                single_view_fallback=args.frames is not None,
                 warn=False,
             )
             inputs = {
@@ -521,7 +579,7 @@ def _predict(args: argparse.Namespace) -> int:
             tqdm.write(f"warning: {line}", file=sys.stderr)
     if len(jobs) > 1:
         print(
-            f"completed {len(jobs) - len(failed)} of {len(jobs)} frames with {config.name} step {step} "
+            f"completed {len(jobs) - len(failed)} of {len(jobs)} frames with {_network_label(run)} "
             f"into {out}/NNNNNN/" + (f"; failed: {', '.join(failed)}" if failed else "")
         )
         return 1 if failed else 0
@@ -531,7 +589,7 @@ def _predict(args: argparse.Namespace) -> int:
     inliers = [e["inliers"] for e in info["pose_estimates"] if e]
     print(
         f"completed depth {w}x{h} ({info['views']}-view, {info['mask_source']} mask{poses}"
-        f"{f', PnP inliers {inliers}' if inliers else ''}) with {config.name} step {step}; wrote "
+        f"{f', PnP inliers {inliers}' if inliers else ''}) with {_network_label(run)}; wrote "
         f"{out}/depth.png ({info['depth_units_per_metre']:g} units/m), depth.npy (m), points.ply "
         f"({info['num_points']} points)"
     )

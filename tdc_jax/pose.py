@@ -22,6 +22,11 @@ REPROJECTION_PX = 2.0  # RANSAC inlier threshold in source pixels
 MASK_MARGIN_PX = 3  # keypoints this close to the transparent mask are not used (mixed-depth edges)
 DEPTH_AGREEMENT = 0.05  # relative: an inlier's depth predicted in the source camera vs the source's raw depth
 REFINE_ROUNDS = 3
+# Features are found on images whose longer side is at most this (keypoints mapped back to full
+# resolution): SIFT and the matching on a 1280x720 frame took 3.6 s on the 2-core CPU, 0.6 s at 640x360.
+FEATURE_MAX_SIDE = 640
+# A source depth this many times the depth the RANSAC pose predicts (or its inverse) is in other units.
+UNITS_RATIO = 1.25
 
 
 class PoseEstimationError(ValueError):
@@ -51,6 +56,20 @@ class PoseEstimate:
 
 def _gray(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(rgb, np.uint8), cv2.COLOR_RGB2GRAY)
+
+
+def _features(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """SIFT keypoints (N, 2) at full-resolution pixel coordinates (pixel centres at integers) and their
+    descriptors, found at most FEATURE_MAX_SIDE px on the longer side."""
+    gray = _gray(rgb)
+    s = min(1.0, FEATURE_MAX_SIDE / max(gray.shape))
+    if s < 1.0:
+        size = (max(1, round(gray.shape[1] * s)), max(1, round(gray.shape[0] * s)))
+        gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+    kp, des = cv2.SIFT_create().detectAndCompute(gray, None)
+    scale = np.array([rgb.shape[1] / gray.shape[1], rgb.shape[0] / gray.shape[0]])
+    uv = (np.array([k.pt for k in kp], np.float64).reshape(-1, 2) + 0.5) * scale - 0.5
+    return uv, des
 
 
 def sample_depth(depth: np.ndarray, uv: np.ndarray, max_rel_step: float = 0.05) -> np.ndarray:
@@ -96,9 +115,8 @@ def estimate_pose(
     K_ref = np.asarray(K_ref, np.float64)
     K_src = np.asarray(K_src, np.float64)
     min_inliers = max(min_inliers, 6)  # the least PnP with RANSAC and its refinement work with
-    sift = cv2.SIFT_create()
-    kp_r, des_r = sift.detectAndCompute(_gray(rgb_ref), None)
-    kp_s, des_s = sift.detectAndCompute(_gray(rgb_src), None)
+    kp_r, des_r = _features(rgb_ref)
+    kp_s, des_s = _features(rgb_src)
     if des_r is None or des_s is None or len(kp_r) < 2 or len(kp_s) < 2:
         raise PoseEstimationError(
             f"{name}: too few features to estimate the pose ({len(kp_r)} in the reference, {len(kp_s)} in "
@@ -106,8 +124,8 @@ def estimate_pose(
         )
     pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(des_r, des_s, k=2)
     good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < RATIO * m[1].distance]
-    uv_r = np.array([kp_r[m.queryIdx].pt for m in good], np.float64).reshape(-1, 2)
-    uv_s = np.array([kp_s[m.trainIdx].pt for m in good], np.float64).reshape(-1, 2)
+    uv_r = kp_r[[m.queryIdx for m in good]].reshape(-1, 2)
+    uv_s = kp_s[[m.trainIdx for m in good]].reshape(-1, 2)
     z = sample_depth(np.asarray(depth_ref, np.float64), uv_r)
     if exclude is not None and exclude.any():
         near = cv2.dilate(exclude.astype(np.uint8), np.ones((2 * MASK_MARGIN_PX + 1,) * 2, np.uint8)) > 0
@@ -133,6 +151,7 @@ def estimate_pose(
     )
     count = 0 if inl is None else len(inl)
     z_src = sample_depth(np.asarray(depth_src, np.float64), img) if depth_src is not None else None
+    units = ""
     if ok and count >= 6:  # refine whenever RANSAC found a pose; the count is checked after
         keep = np.zeros(n, bool)
         keep[inl[:, 0]] = True
@@ -140,18 +159,21 @@ def estimate_pose(
         # source depth exposes those points (their depth in the source camera disagrees), and the refined
         # pose then re-selects the inliers by reprojection.
         for _ in range(REFINE_ROUNDS):
+            if keep.sum() < 6:  # too few left to refine on (the count is refused below)
+                break
             rvec, tvec = cv2.solvePnPRefineLM(obj[keep], img[keep], K_src, None, rvec, tvec)
             R, _ = cv2.Rodrigues(rvec)
             proj = (obj @ R.T + tvec[:, 0]) @ K_src.T
             err = np.linalg.norm(proj[:, :2] / proj[:, 2:] - img, axis=1)
             keep = err < REPROJECTION_PX
             if z_src is not None:
+                units = units or _units_hint(proj[keep, 2], z_src[keep])
                 keep &= (z_src == 0) | (np.abs(proj[:, 2] - z_src) < DEPTH_AGREEMENT * z_src)
         count = int(keep.sum())
     if not ok or count < min_inliers:
         raise PoseEstimationError(
             f"{name}: only {count} PnP inliers of {n} matches (need at least {min_inliers}); the pose cannot "
-            "be trusted: give it with --pose, or use frames closer together"
+            f"be trusted: {units or 'give it with --pose, or use frames closer together'}"
         )
     rvec, tvec = cv2.solvePnPRefineLM(obj[keep], img[keep], K_src, None, rvec, tvec)
     R, _ = cv2.Rodrigues(rvec)
@@ -167,6 +189,56 @@ def estimate_pose(
     return PoseEstimate(T, n, count, rms, residual)
 
 
+def _units_hint(z_pred: np.ndarray, z_src: np.ndarray) -> str:
+    """What to say when the source's raw depth is UNITS_RATIO or more times the depth the pose predicts
+    at the matches that reproject well (median over those with source depth), else ""."""
+    has = z_src > 0
+    if has.sum() < 6:
+        return ""
+    ratio = float(np.median(z_src[has] / z_pred[has]))
+    if 1 / UNITS_RATIO < ratio < UNITS_RATIO:
+        return ""
+    return (
+        f"the source depth is {ratio:.3g} times the depth the matches put there, so it is likely in other "
+        "units than the reference depth: set --source-depth-scale (units per metre of --source-depth)"
+    )
+
+
+def sweep_fit(
+    rgb_ref: np.ndarray,
+    K_ref: np.ndarray,
+    rgb_src: np.ndarray,
+    K_src: np.ndarray,
+    poses: list[np.ndarray],
+    depth_range: tuple[float, float],
+    planes: int = 32,
+    window: int = 5,
+) -> list[float]:
+    """How well each pose in `poses` (T_src_ref) explains the source image by a plane sweep: the source's
+    grey image warped onto the reference through `planes` fronto-parallel planes (uniform in inverse depth
+    over depth_range), absolute differences averaged over `window` x `window` px, the best plane per pixel,
+    then the mean over the pixels every pose sees in the source. Lower is better (0 = exact). rgb float in
+    [0, 1] or uint8, (H, W, 3) each at its K's size."""
+    gray_r, gray_s = (np.asarray(x, np.float32).mean(axis=-1) for x in (rgb_ref, rgb_src))
+    h, w = gray_r.shape
+    K_ref, K_src = np.asarray(K_ref, np.float64), np.asarray(K_src, np.float64)
+    K_inv, n = np.linalg.inv(K_ref), np.array([[0.0, 0.0, 1.0]])
+    inv_depths = np.linspace(1.0 / depth_range[1], 1.0 / depth_range[0], planes)
+    best = []
+    for T in poses:
+        R, t = T[:3, :3], T[:3, 3:]
+        cost = np.full((h, w), np.inf, np.float32)
+        for inv_d in inv_depths:  # reference pixel -> source pixel through the plane z = d
+            H = K_src @ (R + t @ n * inv_d) @ K_inv
+            flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+            warped = cv2.warpPerspective(gray_s, H, (w, h), flags=flags, borderValue=np.nan)
+            c = cv2.blur(np.abs(warped - gray_r), (window, window))
+            cost = np.fmin(cost, c)  # NaN (outside the source) loses to any value
+        best.append(cost)
+    seen = np.all([np.isfinite(c) for c in best], axis=0)
+    return [float(c[seen].mean()) if seen.any() else float("nan") for c in best]
+
+
 def rotation_angle_deg(R: np.ndarray) -> float:
     """Angle (degrees) of a rotation matrix (3, 3)."""
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
@@ -180,4 +252,5 @@ __all__ = [
     "estimate_pose",
     "rotation_angle_deg",
     "sample_depth",
+    "sweep_fit",
 ]

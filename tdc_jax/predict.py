@@ -42,10 +42,27 @@ from tdc_jax import pose as pose_mod
 from tdc_jax import visualize as vis
 from tdc_jax.data import io
 from tdc_jax.inference import forward_maps
+from tdc_jax.model.network import FEATURE_SCALE
 
 DEFAULT_DEPTH_SCALE = 1000.0  # depth units per metre (millimetres)
 # A predicted mask over more of the image than this is not trusted to say where the raw depth is wrong.
 MAX_EXCLUDED_FRACTION = 0.5
+# A source whose planes lie less than this far apart in the cost volume (`sweep_parallax_px`) gives the
+# plane sweep nothing to tell them by: its cost volume is flat (an identical frame, a pure rotation). With
+# TransCG's D435 at 320 px wide (fx 229 px) and the 0.3-1.5 m planes that is a baseline under 6.5 mm.
+MIN_SWEEP_PARALLAX_PX = 1.0
+# A given pose whose inverse explains the source this many times better (`pose.sweep_fit`) is likely
+# inverted: on the plane scene of the tests the right pose fits 2.4-3.1 times better than its inverse.
+INVERTED_POSE_RATIO = 1.5
+PNG16_MAX = int(np.iinfo(np.uint16).max)
+_VIEW_KEYS = ("rgb_src", "K_src", "T_src_ref")  # the per-source-view entries of a network sample
+# Every file `write_outputs` may write: an earlier run's are removed first, so none is left beside
+# another run's prediction.json.
+OUTPUT_FILES = (
+    "prediction.json", "depth.png", "depth.npy", "depth_color.png", "raw_depth_color.png", "points.ply",
+    "depth_single.npy", "depth_single_color.png", "depth_multi.npy", "depth_multi_color.png",
+    "conf_multi.npy", "confidence_color.png", "mask_prob.npy", "mask_pred.png",
+)  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -118,6 +135,15 @@ def run_network(model: nnx.Module, sample: Mapping[str, np.ndarray]) -> dict[str
     return {k: np.asarray(v[0]) for k, v in jax.device_get(forward_maps(model, batch)).items()}
 
 
+def enable_compilation_cache() -> str:
+    """JAX's persistent compilation cache, where training keeps it (`tdc_jax.train.loop`), so that a second
+    process on the same camera shape loads the network's program instead of compiling it. Returns the
+    directory."""
+    from tdc_jax.train.loop import enable_compilation_cache as enable
+
+    return enable()
+
+
 # ----------------------------------------------------------------------------------------------------------
 # Arrays in, completed depth out
 
@@ -143,6 +169,23 @@ def _rgb(img: np.ndarray, name: str) -> np.ndarray:
     if a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8:
         raise io.DatasetError(name, f"colour image must be uint8 (H, W, 3) RGB, got {a.dtype} {a.shape}")
     return a
+
+
+def _mask(mask: np.ndarray, name: str) -> np.ndarray:
+    """A transparent mask as bool: bool, or integers holding only 0/1 or only 0/255; else DatasetError
+    naming the values found (a probability map or labels would otherwise all become True)."""
+    a = np.asarray(mask)
+    if a.dtype == np.bool_:
+        return a
+    values = np.unique(a) if a.dtype.kind in "iuf" or camera.is_floating(a.dtype) else None
+    if a.dtype.kind in "iu" and (set(values.tolist()) <= {0, 1} or set(values.tolist()) <= {0, 255}):
+        return a > 0
+    found = "" if values is None else " values " + ", ".join(f"{float(v):g}" for v in values[:8])
+    more = f" ... ({len(values)} distinct)" if values is not None and len(values) > 8 else ""
+    raise io.DatasetError(
+        name,
+        f"a mask must be bool, or integers 0/1 or 0/255 (non-zero: transparent); got {a.dtype}{found}{more}",
+    )
 
 
 @dataclasses.dataclass(frozen=True)
@@ -200,12 +243,16 @@ def check_inputs(
     raw = camera.depth_to_metres(depth, depth_scale, nm("depth"))
     _check_size(raw, hw, nm("depth"), nm("rgb"))
     if mask is not None:
-        mask = np.asarray(mask).astype(bool)
+        mask = _mask(mask, nm("mask"))
         _check_size(mask, hw, nm("mask"), nm("rgb"))
     K = io.validate_intrinsics(K, nm("K"))
     notes += camera.check_intrinsics_fit(K, hw, nm("K"))
     notes += camera.check_depth_range(
-        raw, *depth_range, depth_scale, nm("depth"), given_in_metres=np.asarray(depth).dtype.kind == "f"
+        raw,
+        *depth_range,
+        depth_scale,
+        nm("depth"),
+        given_in_metres=camera.is_floating(np.asarray(depth).dtype),
     )
 
     srcs = [_rgb(s, nm(f"source[{i}]")) for i, s in enumerate(_as_list(source_rgb, 3))]
@@ -216,8 +263,12 @@ def check_inputs(
     src_depths = [
         camera.depth_to_metres(d, src_scale, nm(f"source_depth[{i}]")) for i, d in enumerate(src_depths)
     ]
-    for i, d in enumerate(src_depths):
+    for i, (d, given) in enumerate(zip(src_depths, _as_list(source_depth, 2), strict=True)):
         _check_size(d, srcs[i].shape, nm(f"source_depth[{i}]"), nm(f"source[{i}]"))
+        notes += camera.check_depth_range(
+            d, *depth_range, src_scale, nm(f"source_depth[{i}]"),
+            given_in_metres=camera.is_floating(np.asarray(given).dtype), flag="--source-depth-scale",
+        )  # fmt: skip
     Ks = _as_list(source_K, 2)
     if not Ks:
         for i, s in enumerate(srcs):
@@ -254,35 +305,111 @@ def check_inputs(
     return CameraInputs(rgb, raw, mask, K, srcs, src_depths, Ks, Ts, float(depth_scale), notes, names)
 
 
-def _estimate_poses(model: nnx.Module, x: CameraInputs, min_inliers: int, notes: list[str]) -> list:
-    """T_src_ref of every source of `x` from the two RGB-D frames (`pose.estimate_pose`), leaving the
-    transparent mask (given, else the network's) out of the matches; plausibility notes go to `notes`."""
+def fit_work_size(camera_wh: tuple[int, int], trained_wh: tuple[int, int]) -> tuple[int, int]:
+    """The size the network runs at for a camera image of camera_wh = (W, H): the largest with the camera's
+    aspect ratio that fits in the trained size (1280x720 in 320x240: 320x180), so 16:9 is never
+    stretched into 4:3 and no frame costs more than a trained-size one."""
+    (cw, ch), (tw, th) = camera_wh, trained_wh
+    s = min(tw / cw, th / ch)
+    return max(1, round(cw * s)), max(1, round(ch * s))
+
+
+def _exclusion_mask(
+    model: nnx.Module, x: CameraInputs, size: tuple[int, int], notes: list[str]
+) -> tuple[dict[str, np.ndarray] | None, np.ndarray | None]:
+    """The pixels the pose estimation leaves out: the given mask, else the network's (from a single-view
+    pass, returned too; None when it covers too much, said in `notes`)."""
+    if x.mask is not None:
+        return None, x.mask
     cfg = model.config
     d_range = (float(cfg.depth_min), float(cfg.depth_max))
-    rgb, raw, K, hw = x.rgb, x.raw, x.K, x.rgb.shape[:2]
-    exclude = x.mask
-    if exclude is None:  # the network's mask, from a single-view pass (same shapes: no extra compile)
-        first = run_network(
-            model, model_sample(rgb, raw, None, K, [(rgb, K, np.eye(4))], cfg.image_size, d_range)
+    first = run_network(
+        model, model_sample(x.rgb, x.raw, None, x.K, [(x.rgb, x.K, np.eye(4))], size, d_range)
+    )
+    exclude = composite.upsample_mask(first["mask_prob"], x.rgb.shape[:2])
+    if exclude.mean() > MAX_EXCLUDED_FRACTION:
+        notes.append(
+            f"{x.name('rgb')}: the predicted transparent mask covers {exclude.mean():.0%} of the "
+            "image, too much to leave out of the pose estimation; all matches were used (RANSAC and "
+            "the source depth reject those whose raw depth is wrong)"
         )
-        exclude = composite.upsample_mask(first["mask_prob"], hw)
-        if exclude.mean() > MAX_EXCLUDED_FRACTION:
-            notes.append(
-                f"{x.name('rgb')}: the predicted transparent mask covers {exclude.mean():.0%} of the "
-                "image, too much to leave out of the pose estimation; all matches were used (RANSAC and "
-                "the source depth reject those whose raw depth is wrong)"
+        exclude = None
+    return first, exclude
+
+
+def _estimate_poses(
+    x: CameraInputs, exclude: np.ndarray | None, min_inliers: int, fallback: bool, notes: list[str]
+) -> list[pose_mod.PoseEstimate | None]:
+    """The pose estimate of every source of `x` (`pose.estimate_pose`), leaving `exclude` out of the
+    matches; with `fallback`, None for a source whose pose cannot be estimated (said in `notes`)."""
+    estimates: list[pose_mod.PoseEstimate | None] = []
+    for i, (s, k, d) in enumerate(zip(x.srcs, x.Ks, x.src_depths, strict=True)):
+        name = x.name(f"source[{i}]")
+        try:
+            e = pose_mod.estimate_pose(
+                x.rgb, x.raw, x.K, s, k, exclude=exclude, depth_src=d, min_inliers=min_inliers, name=name
             )
-            exclude = None
-    estimates = [
-        pose_mod.estimate_pose(
-            rgb, raw, K, s, k, exclude=exclude, depth_src=d, min_inliers=min_inliers,
-            name=x.name(f"source[{i}]"),
-        )
-        for i, (s, k, d) in enumerate(zip(x.srcs, x.Ks, x.src_depths, strict=True))
-    ]  # fmt: skip
-    for i, e in enumerate(estimates):
-        notes += camera.check_pose_plausible(e.T_src_ref, f"estimated pose of {x.name(f'source[{i}]')}")
+        except pose_mod.PoseEstimationError as err:
+            if not fallback:
+                raise
+            notes.append(f"{err}; this source is left out")
+            estimates.append(None)
+            continue
+        notes += camera.check_pose_plausible(e.T_src_ref, f"estimated pose of {name}")
+        estimates.append(e)
     return estimates
+
+
+def sweep_parallax_px(K_work: np.ndarray, T: np.ndarray, depth_range: tuple[float, float]) -> float:
+    """About how far (cost-volume pixels) a reference pixel's match moves in the source between the
+    nearest and the farthest plane: fx / 4 * |t| * (1/d_min - 1/d_max), K_work at the working size."""
+    t = float(np.linalg.norm(np.asarray(T)[:3, 3]))
+    return float(K_work[0, 0]) / FEATURE_SCALE * t * (1.0 / depth_range[0] - 1.0 / depth_range[1])
+
+
+def _single_view(sample: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """`sample` with the reference as its own source (identity pose): the network's single-view input."""
+    return {
+        **sample,
+        "rgb_src": sample["rgb_ref"][None],
+        "K_src": sample["K_ref"][None],
+        "T_src_ref": np.eye(4, dtype=np.float32)[None],
+    }
+
+
+def _usable_views(
+    sample: dict[str, np.ndarray], views: list[int], x: CameraInputs, given: bool, d_range, notes: list[str]
+) -> list[int]:
+    """Of `views` (the sources in `sample`, in order), those with enough baseline for the plane sweep
+    (MIN_SWEEP_PARALLAX_PX), the rest named in `notes`; a given pose whose inverse fits the source clearly
+    better (`pose.sweep_fit`) gets a warning."""
+    kept = []
+    for j, i in enumerate(views):
+        T, name = sample["T_src_ref"][j].astype(np.float64), x.name(f"source[{i}]")
+        what = f"{x.name(f'pose[{i}]')}: the pose of {name}" if given else f"{name}: the estimated pose"
+        parallax = sweep_parallax_px(sample["K_ref"], T, d_range)
+        if parallax < MIN_SWEEP_PARALLAX_PX:
+            notes.append(
+                f"{what} moves the camera by {np.linalg.norm(T[:3, 3]) * 1000:.1f} mm, so the plane sweep's "
+                f"{d_range[0]:g}-{d_range[1]:g} m planes lie at most {parallax:.2f} px apart at its "
+                f"resolution (under {MIN_SWEEP_PARALLAX_PX:g}): no depth to be had from it; this source is "
+                "left out"
+            )
+            continue
+        kept.append(i)
+        if given:
+            fit, fit_inv = pose_mod.sweep_fit(
+                sample["rgb_ref"], sample["K_ref"], sample["rgb_src"][j], sample["K_src"][j],
+                [T, np.linalg.inv(T)], d_range,
+            )  # fmt: skip
+            if fit_inv * INVERTED_POSE_RATIO < fit:
+                notes.append(
+                    f"{x.name(f'pose[{i}]')}: its inverse explains {name} {fit / fit_inv:.2g} times better "
+                    f"(plane-sweep photometric error {fit_inv:.3g} against {fit:.3g}); the pose is likely "
+                    "inverted: --pose takes T_src_ref, which maps reference-camera points into the source "
+                    "camera (X_src = T @ X_ref)"
+                )
+    return kept
 
 
 def complete(
@@ -301,25 +428,33 @@ def complete(
     keep_raw: bool = True,
     ply_stride: int = 1,
     min_inliers: int = pose_mod.MIN_INLIERS,
+    work_size: tuple[int, int] | None = None,
+    single_view_fallback: bool = False,
     names: Mapping[str, str] | None = None,
     warn: bool = True,
 ) -> Completion:
     """Complete the depth of one RGB-D frame with a trained TDCNet `model`.
 
     rgb: uint8 (H, W, 3) RGB; depth: (H, W) raw depth, integer units (`depth_scale` per metre, e.g. a
-    16-bit PNG) or float metres; K (3, 3) at (H, W); mask: bool (H, W), or None for the predicted mask
-    (the network needs a mask head); source_rgb: V uint8 images (or one); source_depth: their raw depth
-    (`source_depth_scale`, default `depth_scale`), needed to estimate poses; source_K: V matrices, one
-    shared, or None for K (only when the sources have the reference's size); T_src_ref: V 4x4 (X_src =
-    T @ X_ref, metres), or None to estimate them. keep_raw: the raw depth outside the mask is delivered as
-    is. names: how messages call the inputs ("rgb", "depth", "mask", "K", "source[i]", "source_depth[i]",
-    "source_K[i]", "pose[i]"), e.g. file paths. Warnings (implausible pose or intrinsics, little depth in
-    the plane range) go to info["warnings"] and, with warn=True, through `warnings.warn`.
+    16-bit PNG) or float metres; K (3, 3) at (H, W); mask: bool (H, W), or integers 0/1 or 0/255, or None
+    for the predicted mask (the network needs a mask head); source_rgb: V uint8 images (or one);
+    source_depth: their raw depth (`source_depth_scale`, default `depth_scale`), needed to estimate poses;
+    source_K: V matrices, one shared, or None for K (only when the sources have the reference's size);
+    T_src_ref: V 4x4 (X_src = T @ X_ref, metres), or None to estimate them. keep_raw: the raw depth
+    outside the mask is delivered as is. work_size: (W, H) the network runs at (default `fit_work_size`:
+    the camera's aspect ratio in the trained size). single_view_fallback: a source whose pose cannot be
+    estimated is left out (a warning) instead of raising. A source too close to the reference for the
+    plane sweep (MIN_SWEEP_PARALLAX_PX) is always left out, with a warning; with none left the single-view
+    depth is delivered. names: how messages call the inputs ("rgb", "depth", "mask", "K", "source[i]",
+    "source_depth[i]", "source_K[i]", "pose[i]"), e.g. file paths. Warnings (implausible pose or
+    intrinsics, a likely inverted pose, little depth in the plane range, depth.png clipping, sources left
+    out) go to info["warnings"] and, with warn=True, through `warnings.warn`.
 
     info: views, delivered (the network map delivered), mask_source, pose_source (None for single view),
-    T_src_ref (V lists 4x4), pose_estimates (per view: matches, inliers, reprojection_px,
-    depth_residual_m; None for a given pose), image_size [W, H], K, K_src, depth_units_per_metre,
-    keep_raw, model_image_size, depth_range, num_points, ply_stride, warnings.
+    T_src_ref and pose_estimates (per source used: 4x4 lists; matches, inliers, reprojection_px,
+    depth_residual_m, or None for a given pose), sources_left_out (their names), image_size [W, H],
+    work_size [W, H], K, K_src, depth_units_per_metre, keep_raw, model_image_size (trained), depth_range,
+    num_points, ply_stride, depth_png_clipped (pixels over 65535 units), warnings.
     Raises DatasetError / ValueError naming the input, PoseEstimationError naming the count.
     """
     cfg = model.config
@@ -337,46 +472,69 @@ def complete(
             "mask with --mask"
         )
     rgb, raw, mask, K, hw, v = x.rgb, x.raw, x.mask, x.K, x.rgb.shape[:2], len(x.srcs)
+    size = fit_work_size((hw[1], hw[0]), cfg.image_size) if work_size is None else work_size
+    size = io.validate_image_size(size, "work_size")
     notes = list(x.notes)
-    estimates: list[pose_mod.PoseEstimate | None] = [None] * v
-    Ts = x.Ts
-    if Ts is None:
-        estimates = _estimate_poses(model, x, min_inliers, notes)
-        Ts = [e.T_src_ref for e in estimates]
-    views = list(zip(x.srcs, x.Ks, Ts, strict=True)) if v else [(rgb, K, np.eye(4))]
-    sample = model_sample(rgb, raw, mask, K, views, cfg.image_size, d_range)
-    out = run_network(model, sample)
-    delivered_key = "depth" if v else "depth_single"
+    first = None  # the maskless single-view pass, when the pose estimation needed the predicted mask
+    if x.Ts is None:
+        first, exclude = _exclusion_mask(model, x, size, notes) if v else (None, None)
+        estimates = _estimate_poses(x, exclude, min_inliers, single_view_fallback, notes)
+        Ts = [e.T_src_ref if e is not None else None for e in estimates]
+    else:
+        estimates, Ts = [None] * v, list(x.Ts)
+    posed = [i for i in range(v) if Ts[i] is not None]
+    views = [(x.srcs[i], x.Ks[i], Ts[i]) for i in posed] or [(rgb, K, np.eye(4))]
+    sample = model_sample(rgb, raw, mask, K, views, size, d_range)
+    kept = _usable_views(sample, posed, x, x.Ts is not None, d_range, notes) if posed else []
+    left_out = [x.name(f"source[{i}]") for i in range(v) if i not in kept]
+    if kept != posed:
+        sample = {**sample, **{k: sample[k][[posed.index(i) for i in kept]] for k in _VIEW_KEYS}}
+    if not kept:
+        sample = _single_view(sample)
+    if v and not kept:
+        notes.append(f"{x.name('rgb')}: no source view left; the single-view depth is delivered")
+    out = first if first is not None and not kept else run_network(model, sample)
+    delivered_key = "depth" if kept else "depth_single"
     net_mask = out["mask_input"] if "mask_input" in out else sample["mask"]
     used_mask = mask if mask is not None else composite.upsample_mask(out["mask_prob"], hw)
     depth_full = composite.composite_depth(out[delivered_key], net_mask, raw, used_mask, keep_raw)
     map_keys = (
         ["depth_single"]
-        + (["depth_multi", "conf_multi"] if v else [])
+        + (["depth_multi", "conf_multi"] if kept else [])
         + (["mask_prob"] if "mask_prob" in out else [])
     )
     maps = {k: composite.upsample_bilinear(out[k], hw) for k in map_keys}
     points, colors = pointcloud.depth_to_points(depth_full, K, rgb, ply_stride)
+    clipped = int((depth_full * x.depth_scale > PNG16_MAX + 0.5).sum())
+    if clipped:
+        notes.append(
+            f"depth.png: {clipped} pixels ({clipped / depth_full.size:.2%}) are deeper than {PNG16_MAX} "
+            f"units ({PNG16_MAX / x.depth_scale:.5g} m at {x.depth_scale:g} units per metre) and are clipped "
+            f"to {PNG16_MAX} there; depth.npy holds their depth (up to {float(depth_full.max()):.4g} m)"
+        )
 
     if warn:
         for line in notes:
             warnings.warn(line, stacklevel=2)
     info = {
-        "views": "multi" if v else "single",
+        "views": "multi" if kept else "single",
         "delivered": delivered_key,
         "mask_source": "given" if mask is not None else "predicted",
-        "pose_source": None if not v else ("estimated" if estimates[0] is not None else "given"),
-        "T_src_ref": [np.asarray(T, np.float64).tolist() for T in Ts],
-        "pose_estimates": [e.summary() if e is not None else None for e in estimates],
+        "pose_source": None if not kept else ("given" if x.Ts is not None else "estimated"),
+        "T_src_ref": [np.asarray(Ts[i], np.float64).tolist() for i in kept],
+        "pose_estimates": [estimates[i].summary() if estimates[i] is not None else None for i in kept],
+        "sources_left_out": left_out,
         "image_size": [hw[1], hw[0]],
+        "work_size": list(size),
         "K": K.tolist(),
-        "K_src": [k.tolist() for k in x.Ks],
+        "K_src": [x.Ks[i].tolist() for i in kept],
         "depth_units_per_metre": x.depth_scale,
         "keep_raw": bool(keep_raw),
         "model_image_size": list(cfg.image_size),
         "depth_range": list(d_range),
         "num_points": len(points),
         "ply_stride": ply_stride,
+        "depth_png_clipped": clipped,
         "warnings": notes,
     }
     return Completion(depth_full, used_mask, rgb, raw, K, maps, points, colors, info)
@@ -389,13 +547,14 @@ def complete(
 def depth_to_png16(depth: np.ndarray, scale: float = DEFAULT_DEPTH_SCALE) -> np.ndarray:
     """Depth (H, W) metres -> uint16 in 1/scale metres (mm by default), rounded, clipped to [0, 65535]."""
     d = np.nan_to_num(np.asarray(depth, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
-    return np.clip(np.round(d * scale), 0, np.iinfo(np.uint16).max).astype(np.uint16)
+    return np.clip(np.round(d * scale), 0, PNG16_MAX).astype(np.uint16)
 
 
 def write_outputs(
     out_dir: str | Path, result: Completion, extra_info: Mapping[str, Any] | None = None
 ) -> list[Path]:
-    """Write `result` into out_dir (created; every file atomically). Returns the paths.
+    """Write `result` into out_dir (created; every file atomically; OUTPUT_FILES of an earlier run are
+    removed first). Returns the paths.
 
     depth.png (uint16 in the input's depth units), depth.npy (float32 metres), points.ply, colour PNGs
     (depth_color, raw_depth_color, depth_single_color, and for multi-view depth_multi_color and
@@ -403,6 +562,8 @@ def write_outputs(
     prediction.json (result.info plus `extra_info`).
     """
     out = Path(out_dir)
+    for name in OUTPUT_FILES:  # prediction.json first: a folder without one holds no complete result
+        (out / name).unlink(missing_ok=True)
     info = result.info
     d_min, d_max = info["depth_range"]
     paths = [
@@ -465,7 +626,7 @@ def read_inputs(
         raise ValueError("give either --pose (known poses) or --source-depth (poses estimated), not both")
     names = {"rgb": str(rgb), "depth": str(depth), "K": str(intrinsics)}
     kw: dict[str, Any] = {
-        "rgb": io.read_rgb(rgb),
+        "rgb": io.read_color(rgb),
         "depth": camera.read_depth_raw(depth),
         "K": camera.read_intrinsics(intrinsics),
         "depth_scale": depth_scale,
@@ -475,7 +636,7 @@ def read_inputs(
         names["mask"] = str(mask)
         kw["mask"] = io.read_mask(mask)
     if n:
-        kw["source_rgb"] = [io.read_rgb(s) for s in sources]
+        kw["source_rgb"] = [io.read_color(s) for s in sources]
         names.update({f"source[{i}]": str(s) for i, s in enumerate(sources)})
     if source_depths:
         kw["source_depth"] = [camera.read_depth_raw(p) for p in source_depths]
@@ -506,39 +667,46 @@ def refuse_out_holding_inputs(out: str | Path, inputs: Sequence[str | Path]) -> 
 _FRAME = re.compile(r"^(\d+)-color\.png$")
 
 
-def frame_pairs(frames_dir: str | Path, gap: int) -> list[tuple[Path, Path, Path, Path]]:
+def frame_pairs(frames_dir: str | Path, gap: int | None) -> list[tuple[Path, Path, Path | None, Path | None]]:
     """ClearPose-style frames (NNNNNN-color.png with NNNNNN-depth.png) of `frames_dir`, in index order,
     each paired with the frame `gap` indices later (the last ones, which have none, with the one `gap`
-    earlier). Returns (color, depth, source color, source depth) per frame."""
-    if gap < 1:
+    earlier), or with none for gap None (single view). Returns (color, depth, source color, source depth)
+    per frame."""
+    if gap is not None and gap < 1:
         raise ValueError(f"--gap must be >= 1, got {gap}")
     d = Path(frames_dir)
     if not d.is_dir():
         raise FileNotFoundError(f"--frames directory not found: {d}")
     ids = sorted((int(m.group(1)), m.group(1)) for f in d.iterdir() if (m := _FRAME.match(f.name)))
-    if len(ids) <= gap:
-        raise ValueError(f"{d}: {len(ids)} NNNNNN-color.png frames, need more than --gap {gap} to pair them")
+    if not ids or (gap is not None and len(ids) <= gap):
+        need = "at least one" if gap is None else f"more than --gap {gap} to pair them"
+        raise ValueError(f"{d}: {len(ids)} NNNNNN-color.png frames, need {need}")
     by_index = {i: s for i, s in ids}
-    pairs = []
+    pairs: list[tuple[Path, Path, Path | None, Path | None]] = []
     for i, s in ids:
+        color, depth = d / f"{s}-color.png", io.require_file(d / f"{s}-depth.png", "depth frame")
+        if gap is None:
+            pairs.append((color, depth, None, None))
+            continue
         j = i + gap if i + gap in by_index else i - gap
         if j not in by_index:
             raise ValueError(f"{d}: frame {s} has no frame {gap} indices before or after it (--gap {gap})")
         t = by_index[j]
-        color, depth = d / f"{s}-color.png", d / f"{s}-depth.png"
-        pairs.append(
-            (color, io.require_file(depth, "depth frame"), d / f"{t}-color.png", d / f"{t}-depth.png")
-        )
+        pairs.append((color, depth, d / f"{t}-color.png", d / f"{t}-depth.png"))
     return pairs
 
 
 __all__ = [
     "DEFAULT_DEPTH_SCALE",
+    "MIN_SWEEP_PARALLAX_PX",
+    "OUTPUT_FILES",
     "CameraInputs",
     "Completion",
     "check_inputs",
     "complete",
     "depth_to_png16",
+    "enable_compilation_cache",
+    "fit_work_size",
     "frame_pairs",
     "model_sample",
     "read_inputs",

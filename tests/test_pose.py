@@ -68,3 +68,37 @@ def test_sample_depth_is_bilinear_and_refuses_edges_and_holes():
     # bilinear inside a smooth 2x2 block; 0 for a block with a hole or a depth edge
     np.testing.assert_allclose(pose.sample_depth(depth, uv), [1.0225, 1.005, 0.0, 0.0])
     assert pose.sample_depth(np.ones((3, 3)), np.array([[0.25, 0.75]]))[0] == pytest.approx(1.0)
+
+
+def test_a_source_depth_in_other_units_is_named_in_the_refusal(scene):
+    """Issue 27.13: depth of the source in other units than the reference's (here 1.5 times: still in the
+    plane range, so the range check lets it through) made every depth-agreement check fail, and the refusal
+    said "use frames closer together"."""
+    with pytest.raises(pose.PoseEstimationError, match=r"src\.png: only \d+ PnP inliers.*the source depth is "
+                       r"1\.5 times the depth the matches put there.*--source-depth-scale"):  # fmt: skip
+        _estimate(dict(scene, depth_src=scene["depth_src"] * 1.5), name="src.png")
+
+
+def test_the_plane_sweep_fit_tells_a_pose_from_its_inverse(scene):
+    """Issue 27.7: an inverted --pose was accepted silently. The right pose explains the source image 2.4
+    to 3.1 times better than its inverse on this scene (at 128x96 and 320x240)."""
+    s, T = scene, scene["T_src_ref"]
+    fit, fit_inv = pose.sweep_fit(
+        s["rgb_ref"], s["K"], s["rgb_src"], s["K"], [T, np.linalg.inv(T)], (0.3, 1.5)
+    )
+    assert fit_inv > 2.0 * fit
+    # Float images in [0, 1] give the same fits / 255; the reference as its own source fits exactly.
+    poses = [T, np.linalg.inv(T)]
+    again = pose.sweep_fit(s["rgb_ref"] / 255.0, s["K"], s["rgb_src"] / 255.0, s["K"], poses, (0.3, 1.5))
+    np.testing.assert_allclose(again, [fit / 255.0, fit_inv / 255.0], rtol=1e-4)
+    assert pose.sweep_fit(s["rgb_ref"], s["K"], s["rgb_ref"], s["K"], [np.eye(4)], (0.3, 1.5)) == [0.0]
+
+
+def test_features_are_found_at_most_640_px_and_mapped_back(scene):
+    """1280x720 SIFT took 3.6 s on the 2-core CPU: features come from a copy at most 640 px wide, their
+    positions mapped back to full resolution (pixel centres at integers)."""
+    big = np.repeat(np.repeat(scene["rgb_ref"], 4, axis=0), 4, axis=1)  # 1280x960, each pixel 4x4
+    uv_big, _ = pose._features(big)
+    uv, _ = pose._features(np.repeat(np.repeat(scene["rgb_ref"], 2, axis=0), 2, axis=1))  # 640x480
+    assert len(uv_big) == len(uv) > 100
+    np.testing.assert_allclose(uv_big, (uv + 0.5) * 2 - 0.5, atol=1e-3)

@@ -7,6 +7,7 @@ checkpointed run; the pose estimation in test_pose.py.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import cv2
@@ -302,3 +303,176 @@ def test_malformed_matrix_files_are_one_error_naming_the_file(tmp_path):
     dump = {"fx": 60.0, "fy": 58.0, "ppx": 31.5, "ppy": 23.5, "width": 64, "height": 48, "flip": True}
     (tmp_path / "rs.json").write_text(json.dumps(dump))
     np.testing.assert_allclose(camera.read_intrinsics(tmp_path / "rs.json"), K)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Issue 25 (what cameras write) and the red-team pass of issue 27 (at 4a76fdd), without a network
+
+
+def test_colour_images_in_any_format_opencv_reads(tmp_path, scene):
+    """Issue 25.1: a JPEG colour image was refused ("not a PNG file")."""
+    from tdc_jax.data import io
+
+    bgr = scene["rgb_ref"][..., ::-1]
+    cv2.imwrite(str(tmp_path / "c.jpg"), bgr, [cv2.IMWRITE_JPEG_QUALITY, 98])
+    cv2.imwrite(str(tmp_path / "c.bmp"), bgr)
+    cv2.imwrite(str(tmp_path / "c.png"), bgr)
+    jpeg = io.read_color(tmp_path / "c.jpg")
+    assert jpeg.shape == scene["rgb_ref"].shape and jpeg.dtype == np.uint8
+    np.testing.assert_array_equal(jpeg, cv2.imread(str(tmp_path / "c.jpg"))[..., ::-1])  # RGB order
+    np.testing.assert_array_equal(io.read_color(tmp_path / "c.bmp"), scene["rgb_ref"])
+    np.testing.assert_array_equal(io.read_color(tmp_path / "c.png"), scene["rgb_ref"])
+    data = (tmp_path / "c.jpg").read_bytes()
+    (tmp_path / "cut.jpg").write_bytes(data[: len(data) * 3 // 4])
+    with pytest.raises(DatasetError, match=r"cut\.jpg: truncated JPEG"):
+        io.read_color(tmp_path / "cut.jpg")
+    (tmp_path / "notes.jpg").write_text("not an image")
+    with pytest.raises(DatasetError, match=r"notes\.jpg: not an image OpenCV can read"):
+        io.read_color(tmp_path / "notes.jpg")
+    cv2.imwrite(str(tmp_path / "grey.jpg"), bgr[..., 0])
+    with pytest.raises(DatasetError, match=r"grey\.jpg: colour image must have 3 channels"):
+        io.read_color(tmp_path / "grey.jpg")
+    # The command line reads a JPEG reference and a JPEG source.
+    d = write_scene(tmp_path / "in", scene)
+    kw = pred.read_inputs(tmp_path / "c.jpg", d / "depth.png", d / "K.json", sources=[tmp_path / "c.jpg"],
+                          poses=[d / "T.npy"])  # fmt: skip
+    assert kw["rgb"].shape == kw["source_rgb"][0].shape == scene["rgb_ref"].shape
+
+
+def test_work_size_keeps_the_cameras_aspect_and_scales_the_intrinsics_per_axis(scene):
+    """Issue 25.3: 1280x720 ran at 320x240, stretched."""
+    assert pred.fit_work_size((1280, 720), (320, 240)) == (320, 180)
+    assert pred.fit_work_size((640, 480), (320, 240)) == (320, 240)
+    assert pred.fit_work_size((720, 1280), (320, 240)) == (135, 240)  # portrait: no more pixels
+    assert pred.fit_work_size((128, 96), (32, 24)) == (32, 24)
+    # A 16:9 frame and its 4:3 centre crop at the same scale: the same intrinsics up to the crop's shift.
+    s = two_view_scene(72, 128)
+    x0, K_crop = 16, s["K"].copy()
+    K_crop[0, 2] -= x0
+    view = [(s["rgb_src"], s["K"], s["T_src_ref"])]
+    full = pred.model_sample(s["rgb_ref"], s["depth_ref_raw"], None, s["K"], view, (64, 36), RANGE)
+    crop = [(s["rgb_src"][:, x0:-x0], K_crop, s["T_src_ref"])]
+    part = pred.model_sample(s["rgb_ref"][:, x0:-x0], s["depth_ref_raw"][:, x0:-x0], None, K_crop, crop,
+                             (48, 36), RANGE)  # fmt: skip
+    shift = np.zeros((3, 3))
+    shift[0, 2] = x0 / 2  # the crop's offset at the working scale
+    np.testing.assert_allclose(full["K_ref"], part["K_ref"] + shift, atol=1e-5)
+    assert full["K_ref"][0, 0] == full["K_ref"][1, 1] == pytest.approx(s["K"][0, 0] / 2)  # not stretched
+    np.testing.assert_array_equal(full["rgb_ref"][:, x0 // 2 : -x0 // 2], part["rgb_ref"])
+    np.testing.assert_array_equal(full["depth_raw"][:, x0 // 2 : -x0 // 2], part["depth_raw"])
+
+
+def test_intrinsics_are_validated_entry_by_entry(scene):
+    """Issue 27.3: K[1][0] != 0 was accepted (points.ply ignored it); fx = 1e300 overflowed."""
+    rgb, raw = scene["rgb_ref"], scene["depth_ref_raw"]
+    for entry, value, message in (
+        ((1, 0), 5.0, r"K\.json: not a pinhole intrinsics matrix: K\[1\]\[0\] = 5, not 0"),
+        ((2, 1), 0.1, r"K\[2\]\[1\] = 0\.1, not 0"),
+        ((0, 0), np.nan, r"K\.json: camera intrinsics must be finite, got K\[0\]\[0\] = nan"),
+        ((1, 1), -60.0, r"fy = K\[1\]\[1\] = -60, not > 0"),
+        ((0, 0), 1e300, r"K\.json: fx = 1e\+300 px is no focal length for a 128x96 image.*6\.4 to "
+         r"6400 px here"),
+        ((1, 1), 2.0, r"fy = 2 px is no focal length for a 128x96 image: a field of view of 175 degrees"),
+    ):  # fmt: skip
+        K_bad = scene["K"].copy()
+        K_bad[entry] = value
+        with np.errstate(all="raise"), pytest.raises(DatasetError, match=message):
+            pred.check_inputs(rgb, raw, K_bad, depth_range=RANGE, names={"K": "K.json"})
+    K_skew = scene["K"].copy()
+    K_skew[0, 1] = 0.5  # skew, in its place: accepted
+    assert pred.check_inputs(rgb, raw, K_skew, depth_range=RANGE).notes == []
+
+
+def test_mask_values_bool_or_0_1_or_0_255_else_refused(scene):
+    """Issue 27.10: mask=0.3 everywhere was cast to bool: every pixel transparent."""
+    rgb, raw, Kc, m = scene["rgb_ref"], scene["depth_ref_raw"], scene["K"], scene["mask"]
+    for ok in (m, m.astype(np.uint8), m.astype(np.uint8) * 255, m.astype(np.int64)):
+        np.testing.assert_array_equal(pred.check_inputs(rgb, raw, Kc, mask=ok, depth_range=RANGE).mask, m)
+    for bad, found in (
+        (np.full(m.shape, 0.3), "float64 values 0.3"),
+        (m.astype(np.float32), "float32 values 0, 1"),
+        (m.astype(np.uint8) * 2 + (np.arange(m.shape[1]) % 2).astype(np.uint8), "uint8 values 0, 1, 2, 3"),
+        (
+            np.arange(m.size).reshape(m.shape) % 20,
+            r"int64 values 0, 1, 2, 3, 4, 5, 6, 7 \.\.\. \(20 distinct\)",
+        ),
+    ):
+        with pytest.raises(
+            DatasetError, match=rf"m\.png: a mask must be bool, or integers 0/1 or 0/255.*{found}"
+        ):
+            pred.check_inputs(rgb, raw, Kc, mask=bad, depth_range=RANGE, names={"mask": "m.png"})
+
+
+def test_the_hint_names_a_sensors_scale_first_when_it_fits():
+    """Issue 27.12: L515 depth (4000 units per metre) was told "5000 units per metre would put 99% in
+    range", which gives depth 20% short."""
+    true_m = np.linspace(0.4, 1.6, 1200).reshape(30, 40)  # at 5000 units per metre all of it fits
+    with pytest.raises(DatasetError, match=r"4000 units per metre would put 92% in range \(RealSense L515's "
+                       r"scale; 5000 would put 100%\)"):  # fmt: skip
+        camera.check_depth_range(true_m * 4000 / 1000, *RANGE, 1000.0, "d.png")
+    # No sensor scale close: the best common one.
+    units = np.linspace(0.35, 1.4, 1200).reshape(30, 40) * 10000  # 0.1 mm units, read at 1000 per metre
+    with pytest.raises(DatasetError, match=r"10000 units per metre would put 100% in range \(set --depth"):
+        camera.check_depth_range(units / 1000, *RANGE, 1000.0, "d.png")
+
+
+def test_source_depth_in_other_units_is_named_as_such(scene):
+    """Issue 27.13: "only 10 PnP inliers of 198 matches ... use frames closer together"."""
+    src_units = np.round(scene["depth_src"] * 4000).astype(np.uint16)  # L515 units, read at 1000 per metre
+    base = dict(depth_range=RANGE, source_rgb=[scene["rgb_src"]], source_depth=[src_units])
+    args = (scene["rgb_ref"], scene["depth_ref_raw"], scene["K"])
+    with pytest.raises(DatasetError, match=r"src_depth\.png: no raw depth pixel is usable.*4000 units per "
+                       r"metre would put 100% in range.*set --source-depth-scale"):  # fmt: skip
+        pred.check_inputs(*args, **base, names={"source_depth[0]": "src_depth.png"})
+    x = pred.check_inputs(*args, **base, source_depth_scale=4000.0)
+    np.testing.assert_allclose(x.src_depths[0], scene["depth_src"], atol=2e-4)
+
+
+def test_negative_and_bfloat16_depth(scene):
+    """Issue 27.14: all-negative depth was called "all zero"; bfloat16 depth "non-numeric"."""
+    import ml_dtypes
+
+    rgb, raw, Kc = scene["rgb_ref"], scene["depth_ref_raw"], scene["K"]
+    negative = -np.ones_like(raw)
+    negative[0, :5] = np.nan
+    with pytest.raises(DatasetError, match=r"d\.npy: the raw depth has no measurement: of its 12288 pixels "
+                       r"12283 are negative, 5 NaN or infinite"):  # fmt: skip
+        pred.check_inputs(rgb, negative, Kc, depth_range=RANGE, names={"depth": "d.npy"})
+    x = pred.check_inputs(rgb, raw.astype(ml_dtypes.bfloat16), Kc, depth_range=RANGE)
+    np.testing.assert_allclose(x.raw, raw, rtol=1e-2)  # bfloat16 metres: 8 bits of mantissa
+    with pytest.raises(DatasetError, match="depth must be a numeric"):
+        pred.check_inputs(rgb, raw > 0, Kc, depth_range=RANGE)
+
+
+def test_frames_without_gap_are_single_view(tmp_path):
+    for i in (0, 1, 4):
+        (tmp_path / f"{i:06d}-color.png").write_bytes(b"")
+        (tmp_path / f"{i:06d}-depth.png").write_bytes(b"")
+    pairs = pred.frame_pairs(tmp_path, None)
+    assert [(c.name[:6], s) for c, _, s, _ in pairs] == [("000000", None), ("000001", None), ("000004", None)]
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="0 NNNNNN-color.png frames, need at least one"):
+        pred.frame_pairs(tmp_path / "empty", None)
+
+
+def test_overwrite_removes_an_earlier_runs_files(tmp_path):
+    """Issue 27.5: a single-view run into a multi-view output kept depth_multi.npy, conf_multi.npy, their
+    PNGs and mask_pred.png beside a prediction.json saying views: single."""
+    h, w = 6, 8
+    depth = np.full((h, w), 0.8, np.float32)
+    info = {"depth_range": [0.3, 1.5], "depth_units_per_metre": 1000.0, "views": "multi",
+            "mask_source": "predicted"}  # fmt: skip
+    maps = {k: depth for k in ("depth_single", "depth_multi", "conf_multi", "mask_prob")}
+    rgb = np.zeros((h, w, 3), np.uint8)
+    points, colors = pointcloud.depth_to_points(depth, K, rgb)
+    multi = pred.Completion(depth, np.zeros((h, w), bool), rgb, depth, K, maps, points, colors, info)
+    first = {p.name for p in pred.write_outputs(tmp_path, multi)}
+    assert {"depth_multi.npy", "conf_multi.npy", "confidence_color.png", "mask_pred.png"} <= first
+    assert first <= set(pred.OUTPUT_FILES)  # the list of what predict writes is complete
+    (tmp_path / "notes.txt").write_text("the user's")
+    single = dataclasses.replace(
+        multi, maps={"depth_single": depth}, info={**info, "views": "single", "mask_source": "given"}
+    )
+    second = {p.name for p in pred.write_outputs(tmp_path, single)}
+    assert {p.name for p in tmp_path.iterdir()} == second | {"notes.txt"}
+    assert "depth_multi.npy" not in second and "mask_pred.png" not in second

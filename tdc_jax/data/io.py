@@ -24,6 +24,7 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # The IEND chunk (length 0, type, CRC) closes every complete PNG: its absence means the file was cut short.
 _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 _NPY_MAGIC = b"\x93NUMPY"
+_JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"  # start and end of image
 
 
 class DatasetError(ValueError):
@@ -66,7 +67,11 @@ def load_npy(path: PathLike) -> np.ndarray:
 def _decode_png(path: PathLike) -> np.ndarray:
     """Read a PNG exactly as stored (bit depth and channels unchanged; colour channels in cv2's BGR)."""
     p = require_file(path, "PNG file")
-    data = p.read_bytes()
+    return _png_from_bytes(p, p.read_bytes())
+
+
+def _png_from_bytes(p: Path, data: bytes) -> np.ndarray:
+    """`_decode_png` of a file's bytes, already read."""
     if not data.startswith(_PNG_SIGNATURE):
         raise DatasetError(p, "not a PNG file (bad signature)")
     if _PNG_IEND not in data[-64:]:
@@ -79,12 +84,32 @@ def _decode_png(path: PathLike) -> np.ndarray:
 
 def read_rgb(path: PathLike) -> np.ndarray:
     """Colour PNG -> uint8 (H, W, 3) in RGB order (cv2 decodes BGR; the flip happens here, once)."""
-    img = _decode_png(path)
+    return _rgb_channels(_decode_png(path), path)
+
+
+def _rgb_channels(img: np.ndarray, path: PathLike) -> np.ndarray:
+    """cv2's 8-bit BGR(A) decode -> uint8 (H, W, 3) RGB, or DatasetError naming the file."""
     if img.dtype != np.uint8:
         raise DatasetError(path, f"colour image must be 8-bit, got {img.dtype}")
     if img.ndim != 3 or img.shape[2] not in (3, 4):
         raise DatasetError(path, f"colour image must have 3 channels, got shape {img.shape}")
     return np.ascontiguousarray(img[..., 2::-1])
+
+
+def read_color(path: PathLike) -> np.ndarray:
+    """A camera's colour image in any format OpenCV reads (PNG, JPEG, BMP, TIFF, WebP, ...) -> uint8
+    (H, W, 3) RGB. PNGs are checked as `read_rgb` checks them; a JPEG without its end marker is refused
+    (cut short, it would decode with a grey lower part)."""
+    p = require_file(path, "colour image")
+    data = p.read_bytes()
+    if data.startswith(_PNG_SIGNATURE):
+        return _rgb_channels(_png_from_bytes(p, data), p)
+    if data.startswith(_JPEG_SOI) and _JPEG_EOI not in data[-64:]:
+        raise DatasetError(p, "truncated JPEG (no end-of-image marker at the end of the file)")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    if img is None or img.size == 0:
+        raise DatasetError(p, "not an image OpenCV can read (PNG, JPEG, BMP, TIFF, WebP, ...)")
+    return _rgb_channels(img, p)
 
 
 def read_depth16(path: PathLike) -> np.ndarray:
@@ -133,14 +158,24 @@ def _numeric(a: Any, source: PathLike, what: str) -> np.ndarray:
 
 
 def validate_intrinsics(K: np.ndarray, source: PathLike) -> np.ndarray:
-    """Check a pinhole matrix [[fx,0,cx],[0,fy,cy],[0,0,1]] (fx, fy > 0); returns float64 (3, 3)."""
+    """Check a pinhole matrix [[fx,s,cx],[0,fy,cy],[0,0,1]] (finite, fx, fy > 0, the skew s in its place);
+    returns float64 (3, 3). The error names the entry that is wrong."""
     K = _numeric(K, source, "camera intrinsics")
     if K.shape != (3, 3):
         raise DatasetError(source, f"camera intrinsics must be a 3x3 matrix, got shape {K.shape}")
-    if not np.all(np.isfinite(K)) or not np.allclose(K[2], [0.0, 0.0, 1.0]) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise DatasetError(
-            source, f"not a pinhole intrinsics matrix (need fx, fy > 0, last row 0 0 1): {K.tolist()}"
-        )
+    layout = "a pinhole intrinsics matrix is [[fx, skew, cx], [0, fy, cy], [0, 0, 1]]"
+    bad = [f"K[{i}][{j}] = {K[i, j]:g}" for i, j in np.argwhere(~np.isfinite(K))]
+    if bad:
+        raise DatasetError(source, f"camera intrinsics must be finite, got {', '.join(bad)} ({layout})")
+    expected = {(1, 0): 0.0, (2, 0): 0.0, (2, 1): 0.0, (2, 2): 1.0}
+    bad = [
+        f"K[{i}][{j}] = {K[i, j]:g}, not {v:g}"
+        for (i, j), v in expected.items()
+        if not np.isclose(K[i, j], v)
+    ]
+    bad += [f"{k} = K[{i}][{i}] = {K[i, i]:g}, not > 0" for i, k in enumerate(("fx", "fy")) if K[i, i] <= 0]
+    if bad:
+        raise DatasetError(source, f"not a pinhole intrinsics matrix: {'; '.join(bad)} ({layout})")
     return K
 
 
