@@ -23,8 +23,11 @@ MASK_MARGIN_PX = 3  # keypoints this close to the transparent mask are not used 
 DEPTH_AGREEMENT = 0.05  # relative: an inlier's depth predicted in the source camera vs the source's raw depth
 REFINE_ROUNDS = 3
 # Features are found on images whose longer side is at most this (keypoints mapped back to full
-# resolution): SIFT and the matching on a 1280x720 frame took 3.6 s on the 2-core CPU, 0.6 s at 640x360.
+# resolution), the MAX_FEATURES strongest of each: the whole estimate on two textured 1280x720 frames took
+# 5.9-6.5 s at full resolution with every feature (5,300 per image), 1.4-1.6 s so (the 2-core CPU at a
+# load average of 7; the translation 0.04 mm further off, of 20 mm).
 FEATURE_MAX_SIDE = 640
+MAX_FEATURES = 2000
 # A source depth this many times the depth the RANSAC pose predicts (or its inverse) is in other units.
 UNITS_RATIO = 1.25
 
@@ -59,14 +62,14 @@ def _gray(rgb: np.ndarray) -> np.ndarray:
 
 
 def _features(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-    """SIFT keypoints (N, 2) at full-resolution pixel coordinates (pixel centres at integers) and their
-    descriptors, found at most FEATURE_MAX_SIDE px on the longer side."""
+    """The MAX_FEATURES strongest SIFT keypoints (N, 2) at full-resolution pixel coordinates (pixel
+    centres at integers) and their descriptors, found at most FEATURE_MAX_SIDE px on the longer side."""
     gray = _gray(rgb)
     s = min(1.0, FEATURE_MAX_SIDE / max(gray.shape))
     if s < 1.0:
         size = (max(1, round(gray.shape[1] * s)), max(1, round(gray.shape[0] * s)))
         gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
-    kp, des = cv2.SIFT_create().detectAndCompute(gray, None)
+    kp, des = cv2.SIFT_create(nfeatures=MAX_FEATURES).detectAndCompute(gray, None)
     scale = np.array([rgb.shape[1] / gray.shape[1], rgb.shape[0] / gray.shape[0]])
     uv = (np.array([k.pt for k in kp], np.float64).reshape(-1, 2) + 0.5) * scale - 0.5
     return uv, des
