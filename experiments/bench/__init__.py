@@ -6,7 +6,7 @@
 
 Each benchmark module declares, besides its docstring (what it measures and how long it takes here):
 - `QUICK`: the option defaults of `--quick`, tiny shapes and one repeat, so the tests can run every
-  benchmark end to end in seconds (`tests/test_bench.py`); its figures mean nothing;
+  benchmark end to end (`tests/test_bench.py`); its figures mean nothing;
 - `NEEDS`: the modules it needs beyond tdc_jax's own (`torch`: `pip install -e '.[bench]'`);
 - `add_arguments(parser)` and `run(args) -> dict`, the figures; the entry point puts the run record
   (`common.run_record`: date, command, machine, commit, load) at the head of the JSON.
