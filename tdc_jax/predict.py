@@ -139,7 +139,7 @@ def enable_compilation_cache() -> str:
     """JAX's persistent compilation cache, where training keeps it (`tdc_jax.train.loop`), so that a second
     process on the same camera shape loads the network's program instead of compiling it. Returns the
     directory."""
-    from tdc_jax.train.loop import enable_compilation_cache as enable
+    from tdc_jax.cache import enable_compilation_cache as enable
 
     return enable()
 

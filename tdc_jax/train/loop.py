@@ -31,7 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from tdc_jax import files
-from tdc_jax.cache import user_cache_dir
+from tdc_jax.cache import enable_compilation_cache
 from tdc_jax.data import sources
 from tdc_jax.data.check import raw_depth_in_range_problem
 from tdc_jax.data.schema import ARRAY_KEYS
@@ -73,16 +73,6 @@ def itstime(step: int, every: int, total: int, *, last: bool = True) -> bool:
     """Whether a periodic action is due after `step` (big_vision's `itstime`): every `every` steps
     (0 = never periodically) and, with `last`, after the final step."""
     return (every > 0 and step % every == 0) or (last and step == total)
-
-
-def enable_compilation_cache() -> str:
-    """Turn on JAX's persistent compilation cache (kept if already configured, e.g. by
-    $JAX_COMPILATION_CACHE_DIR); default `<user cache>/jax`. Returns the directory."""
-    current = jax.config.jax_compilation_cache_dir
-    if not current:
-        current = str(user_cache_dir() / "jax")
-        jax.config.update("jax_compilation_cache_dir", current)
-    return current
 
 
 def _sync(name: str) -> None:
