@@ -21,9 +21,9 @@ test rows, mask IoU, curves, timings). std is the sample standard deviation over
 seed). Each run has its own directory under --workdir, so an interrupted study resumes where it stopped
 (a finished run is only reported, a scored one not scored again).
 
-Time on the 2-core project machine (tdc_jax.configs.study has the full study's): --quick took 6.1 min of
-CPU (21 min of wall time while the machine was shared, load 8-16); the test scale (tests/test_study.py)
-1.5 min of CPU.
+Time on the 2-core project machine: the full study took 62.7 min after a 7.3-min render (2026-12-15,
+shared, load 4-10; tdc_jax.configs.study); --quick took 6.1 min of CPU (21 min of wall time while the
+machine was shared, load 8-16); the test scale (tests/test_study.py) 1.5 min of CPU.
 """
 
 from __future__ import annotations
@@ -441,7 +441,9 @@ def run_study(
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--quick", action="store_true", help="the quick scale: 1 seed, tiny sizes, minutes")
     parser.add_argument("--scale", choices=sorted(recipe.SCALES), help="full (default), quick or test")
     parser.add_argument("--json", type=Path, default=Path("experiments/results/study.json"), help="output")
