@@ -59,6 +59,8 @@ def test_every_benchmark_runs_quick_through_the_entry_point(name, tmp_path):
             pytest.skip(f"needs {needed} (pip install -e '.[bench]')")
     out = tmp_path / f"{name}.json"
     args = [name, *POSITIONAL.get(name, []), "--quick", "--json", str(out)]
+    if name == "data":
+        args += ["--out", str(tmp_path / "work")]  # its working files, kept by default
     proc = subprocess.run(
         [sys.executable, "-m", "experiments.bench", *args], cwd=ROOT, capture_output=True, text=True
     )
