@@ -13,7 +13,7 @@ The machine's load average is printed with each figure: on a shared machine it e
 --quick: 2 perspectives per scene, 2 batches, renders at 32x24 and 2 spp.
 
 Takes here: about a minute on the 2-core AMD machine, 38 s of it the two renders (data_amd.json);
---quick: the tiny sizes above.
+--quick (the tiny sizes above) took 51 s beside a training job on 2026-12-17.
 """
 
 from __future__ import annotations
