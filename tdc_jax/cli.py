@@ -476,6 +476,7 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
 
 def _predict(args: argparse.Namespace) -> int:
     from tdc_jax import predict as pred
+    from tdc_jax.cache import enable_compilation_cache
     from tdc_jax.train.checkpoint import CorruptCheckpointError
 
     out = Path(args.out)
@@ -534,7 +535,7 @@ def _predict(args: argparse.Namespace) -> int:
         pred.refuse_out_holding_inputs(out, inputs)
         _refuse_existing_out(out, args.overwrite)
         first = pred.read_inputs(**jobs[0][1])  # the inputs are validated before the (slower) model load
-        pred.enable_compilation_cache()
+        enable_compilation_cache()  # a second process on the same camera shape loads the network's program
         model, config, run = _load_network(
             args,
             lambda cfg: pred.check_inputs(**first, depth_range=(cfg.model.depth_min, cfg.model.depth_max)),

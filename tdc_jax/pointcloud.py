@@ -27,15 +27,21 @@ def depth_to_points(
     depth = np.asarray(depth)
     if rgb.shape[:2] != depth.shape:
         raise ValueError(f"rgb {rgb.shape[:2]} and depth {depth.shape} differ in size")
-    v, u = np.mgrid[0 : depth.shape[0] : stride, 0 : depth.shape[1] : stride]
-    z = depth[v, u].astype(np.float64)
+    z = depth[::stride, ::stride]
     valid = np.isfinite(z) & (z > 0)
-    u, v, z = u[valid], v[valid], z[valid]
+    v, u = np.nonzero(valid)  # row-major; in the strided grid, stride * v is the pixel row
     K = np.asarray(K, np.float64)
-    y = (v - K[1, 2]) / K[1, 1]
-    x = (u - K[0, 2] - K[0, 1] * y) / K[0, 0]
-    points = np.stack([x * z, y * z, z], axis=1).astype(np.float32)
-    return points, np.ascontiguousarray(rgb[v, u], np.uint8)
+    # Each row's y and each column's x part in float64, then per point only float32 products.
+    ys = ((np.arange(z.shape[0]) * stride - K[1, 2]) / K[1, 1]).astype(np.float32)
+    xs = ((np.arange(z.shape[1]) * stride - K[0, 2]) / K[0, 0]).astype(np.float32)
+    skew = np.float32(K[0, 1] / K[0, 0])
+    zf = z[valid].astype(np.float32)
+    y = ys[v]
+    points = np.empty((len(zf), 3), np.float32)
+    points[:, 0] = (xs[u] - skew * y) * zf
+    points[:, 1] = y * zf
+    points[:, 2] = zf
+    return points, np.ascontiguousarray(rgb[::stride, ::stride][valid], np.uint8)
 
 
 def ply_bytes(points: np.ndarray, colors: np.ndarray) -> bytes:

@@ -41,7 +41,7 @@ from tdc_jax import camera, composite, files, pointcloud
 from tdc_jax import pose as pose_mod
 from tdc_jax import visualize as vis
 from tdc_jax.data import io
-from tdc_jax.inference import forward_maps
+from tdc_jax.inference import eval_split, forward_split
 from tdc_jax.model.network import FEATURE_SCALE
 
 DEFAULT_DEPTH_SCALE = 1000.0  # depth units per metre (millimetres)
@@ -129,19 +129,15 @@ def model_sample(
     return sample
 
 
-def run_network(model: nnx.Module, sample: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """Eval-mode forward of one unbatched sample -> (h, w) numpy maps (inference.forward_maps' keys)."""
+def run_network(
+    network: tuple[nnx.GraphDef, nnx.State], sample: Mapping[str, np.ndarray]
+) -> dict[str, np.ndarray]:
+    """Eval-mode forward of one unbatched sample -> (h, w) numpy maps (inference.forward_maps' keys);
+    network: `inference.eval_split(model)`, split once per frame (it took 0.25-0.55 s on the paper
+    network, each time)."""
     batch = {k: np.asarray(v)[None] for k, v in sample.items()}
-    return {k: np.asarray(v[0]) for k, v in jax.device_get(forward_maps(model, batch)).items()}
-
-
-def enable_compilation_cache() -> str:
-    """JAX's persistent compilation cache, where training keeps it (`tdc_jax.train.loop`), so that a second
-    process on the same camera shape loads the network's program instead of compiling it. Returns the
-    directory."""
-    from tdc_jax.cache import enable_compilation_cache as enable
-
-    return enable()
+    maps = forward_split(*network, batch, False)
+    return {k: np.asarray(v[0]) for k, v in jax.device_get(maps).items()}
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -315,16 +311,14 @@ def fit_work_size(camera_wh: tuple[int, int], trained_wh: tuple[int, int]) -> tu
 
 
 def _exclusion_mask(
-    model: nnx.Module, x: CameraInputs, size: tuple[int, int], notes: list[str]
+    network: tuple[nnx.GraphDef, nnx.State], x: CameraInputs, size: tuple[int, int], d_range, notes: list[str]
 ) -> tuple[dict[str, np.ndarray] | None, np.ndarray | None]:
     """The pixels the pose estimation leaves out: the given mask, else the network's (from a single-view
     pass, returned too; None when it covers too much, said in `notes`)."""
     if x.mask is not None:
         return None, x.mask
-    cfg = model.config
-    d_range = (float(cfg.depth_min), float(cfg.depth_max))
     first = run_network(
-        model, model_sample(x.rgb, x.raw, None, x.K, [(x.rgb, x.K, np.eye(4))], size, d_range)
+        network, model_sample(x.rgb, x.raw, None, x.K, [(x.rgb, x.K, np.eye(4))], size, d_range)
     )
     exclude = composite.upsample_mask(first["mask_prob"], x.rgb.shape[:2])
     if exclude.mean() > MAX_EXCLUDED_FRACTION:
@@ -475,9 +469,10 @@ def complete(
     size = fit_work_size((hw[1], hw[0]), cfg.image_size) if work_size is None else work_size
     size = io.validate_image_size(size, "work_size")
     notes = list(x.notes)
+    network = eval_split(model)
     first = None  # the maskless single-view pass, when the pose estimation needed the predicted mask
     if x.Ts is None:
-        first, exclude = _exclusion_mask(model, x, size, notes) if v else (None, None)
+        first, exclude = _exclusion_mask(network, x, size, d_range, notes) if v else (None, None)
         estimates = _estimate_poses(x, exclude, min_inliers, single_view_fallback, notes)
         Ts = [e.T_src_ref if e is not None else None for e in estimates]
     else:
@@ -493,7 +488,7 @@ def complete(
         sample = _single_view(sample)
     if v and not kept:
         notes.append(f"{x.name('rgb')}: no source view left; the single-view depth is delivered")
-    out = first if first is not None and not kept else run_network(model, sample)
+    out = first if first is not None and not kept else run_network(network, sample)
     delivered_key = "depth" if kept else "depth_single"
     net_mask = out["mask_input"] if "mask_input" in out else sample["mask"]
     used_mask = mask if mask is not None else composite.upsample_mask(out["mask_prob"], hw)
@@ -705,7 +700,6 @@ __all__ = [
     "check_inputs",
     "complete",
     "depth_to_png16",
-    "enable_compilation_cache",
     "fit_work_size",
     "frame_pairs",
     "model_sample",
