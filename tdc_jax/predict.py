@@ -12,16 +12,21 @@ The cases:
 - views: with source images the fused multi-view depth is delivered ("multi"). Without one ("single"),
   the single-view branch's depth is: the network still takes a source tensor, so the reference is fed as
   its own source with the identity pose (its cost volume is then flat, and the fused depth, which mixes
-  that uninformed branch in, is not delivered); prediction.json's T_src_ref is then an empty list.
+  that uninformed branch in, is not delivered); prediction.json's T_src_ref is then an empty list. A
+  source is left out (a warning, `sources_left_out`) when it is too close to the reference for the plane
+  sweep (MIN_SWEEP_PARALLAX_PX) or, with single_view_fallback (`--frames`), when its pose cannot be
+  estimated; with none left the single-view depth is delivered.
 - mask_source: a given mask, or ("predicted") the network's own mask head (probability > 0.5), which the
   network is then also fed.
 - pose_source: given T_src_ref, or ("estimated") estimated per source view from the two RGB-D frames
   (tdc_jax.pose), leaving the mask's raw depth out of the 3D points. Without a given mask that is the
   predicted one, from a first single-view pass; a predicted mask over half the image or more is not
   used (a warning says so): RANSAC and the source-depth check then reject the wrong points.
-- The network runs at its trained size (inputs resized as the training data is: RGB by area, depth and
-  mask by nearest at pixel centres, intrinsics scaled); its depth comes back to the camera's size through
-  tdc_jax.composite (raw depth kept outside the mask unless keep_raw=False).
+- A given pose whose inverse explains the source clearly better (`pose.sweep_fit`) gets a warning.
+- The network runs at the camera's aspect ratio within its trained size (`fit_work_size`: 1280x720 at
+  320x180 for 320x240), or at work_size; inputs are resized as the training data is (RGB by area, depth
+  and mask by nearest at pixel centres, intrinsics scaled per axis); its depth comes back to the camera's
+  size through tdc_jax.composite (raw depth kept outside the mask unless keep_raw=False).
 """
 
 from __future__ import annotations
@@ -471,8 +476,8 @@ def complete(
     notes = list(x.notes)
     network = eval_split(model)
     first = None  # the maskless single-view pass, when the pose estimation needed the predicted mask
-    if x.Ts is None:
-        first, exclude = _exclusion_mask(network, x, size, d_range, notes) if v else (None, None)
+    if x.Ts is None:  # (only with sources: check_inputs)
+        first, exclude = _exclusion_mask(network, x, size, d_range, notes)
         estimates = _estimate_poses(x, exclude, min_inliers, single_view_fallback, notes)
         Ts = [e.T_src_ref if e is not None else None for e in estimates]
     else:
