@@ -34,7 +34,7 @@ from tdc_jax.losses import LossWeights
 from tdc_jax.model.config import ModelConfig
 from tdc_jax.model.features import RGB_MEAN, RGB_STD
 from tdc_jax.model.layers import same_padding
-from tdc_jax.model.mask_head import DEPTH_CUES
+from tdc_jax.model.mask_head import DEPTH_CUES, FULL_RES_WIDTH
 from tdc_jax.model.network import FEATURE_SCALE
 from tdc_jax.model.single_view import BOTTLENECK
 
@@ -362,14 +362,27 @@ class MaskHead(nn.Module):
         c = cfg.feat_channels
         self.cfg = cfg
         self.net = Seq(ConvBN(c + DEPTH_CUES, c, 3), ConvBN(c, c, 3))
-        self.logits = Conv(c, 1, 1, bias=True)
+        if not cfg.mask_rgb:
+            self.logits = Conv(c, 1, 1, bias=True)
+            return
+        w = FULL_RES_WIDTH
+        self.coarse = ConvBN(c, w, 1)
+        self.fine = Seq(ConvBN(3 + DEPTH_CUES, w, 3), ConvBN(w, w, 3))
+        self.joint = ConvBN(2 * w, w, 3)
+        self.logits = Conv(w, 1, 1, bias=True)
 
-    def forward(self, ref_feat, depth_raw):
+    def forward(self, ref_feat, depth_raw, rgb):
         s = FEATURE_SCALE
-        valid = F.avg_pool2d((depth_raw > 0).float()[:, None], s)
-        depth = F.avg_pool2d(normalize_depth(depth_raw, self.cfg.depth_min, self.cfg.depth_max), s)
+        valid_full = (depth_raw > 0).float()[:, None]
+        depth_full = normalize_depth(depth_raw, self.cfg.depth_min, self.cfg.depth_max)
+        valid, depth = F.avg_pool2d(valid_full, s), F.avg_pool2d(depth_full, s)
         x = torch.cat([ref_feat, valid.to(ref_feat.dtype), depth.to(ref_feat.dtype)], 1)
-        return upsample_bilinear(self.logits(self.net(x)).float(), s)[:, 0]
+        if not self.cfg.mask_rgb:
+            return upsample_bilinear(self.logits(self.net(x)).float(), s)[:, 0]
+        coarse = upsample_bilinear(self.coarse(self.net(x)), s)
+        fine = self.fine(torch.cat([rgb, valid_full, depth_full], 1).to(ref_feat.dtype))
+        y = self.joint(torch.cat([coarse.to(ref_feat.dtype), fine], 1))
+        return self.logits(y).float()[:, 0]
 
 
 def variance_cost(ref: torch.Tensor, warped: torch.Tensor) -> torch.Tensor:
@@ -408,7 +421,7 @@ class TorchTDCNet(nn.Module):
         feats = feats.reshape(b, v + 1, *feats.shape[1:])
         outputs = {}
         if self.mask_head is not None:
-            outputs["mask_logits"] = self.mask_head(feats[:, 0], batch["depth_raw"])
+            outputs["mask_logits"] = self.mask_head(feats[:, 0], batch["depth_raw"], rgb_ref)
         logits_s = self.single_view(rgb_ref, batch["depth_raw"], batch["mask"])
         prob_single = torch.softmax(logits_s, 1)
         depth_single = (prob_single * depths[:, None, None]).sum(1)

@@ -167,6 +167,22 @@ def _add_render(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--spp", type=int, default=16, help="path-tracing samples per pixel (default: 16)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     p.add_argument("--test-fraction", type=float, default=0.2, help="share of scenes in the test split")
+    p.add_argument(
+        "--aspects",
+        default=None,
+        help="image shapes drawn per scene, comma-separated from 4:3,16:9 (e.g. 4:3,16:9: a 320-wide "
+        "--size gives 320x240 and 320x180 scenes); default: every image at --size",
+    )
+    p.add_argument(
+        "--variant",
+        choices=("auto", "scalar_rgb", "llvm_ad_rgb"),
+        default="auto",
+        help="Mitsuba variant; auto (default): the vectorised llvm_ad_rgb where libLLVM >= 16 is installed "
+        "(about 2x faster per core; Debian 12: apt install libllvm19), else scalar_rgb",
+    )
+    p.add_argument(
+        "--workers", type=int, default=None, help="render processes (default: one per core); same output"
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(handler=_render)
 
@@ -174,7 +190,7 @@ def _add_render(sub: argparse._SubParsersAction) -> None:
 def _render(args: argparse.Namespace) -> int:
     import time
 
-    from tdc_jax.data.render import render_dataset
+    from tdc_jax.data.render import default_workers, render_dataset
 
     t0 = time.perf_counter()
     try:
@@ -186,6 +202,9 @@ def _render(args: argparse.Namespace) -> int:
             seed=args.seed,
             perspectives_per_scene=args.perspectives,
             test_fraction=args.test_fraction,
+            aspects=tuple(a.strip() for a in args.aspects.split(",")) if args.aspects else None,
+            variant=args.variant,
+            workers=args.workers or default_workers(),
             progress=not args.no_progress,
         )
     except (ValueError, OSError) as e:
@@ -219,6 +238,13 @@ def _add_check_data(sub: argparse._SubParsersAction) -> None:
         "it is reported (default: 0.3 1.5)",
     )
     p.add_argument("--threads", type=int, help="parallel readers (default: one per CPU core)")
+    p.add_argument(
+        "--stats",
+        action="store_true",
+        help="also print the depth sensor's statistics (holes, see-through and correct returns in the "
+        "mask, holes outside it and around it) beside the ranges measured on real RealSense D435 frames",
+    )
+    p.add_argument("--stats-figure", metavar="PNG", help="with --stats: their histograms over the views")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(handler=_check_data)
 
@@ -242,6 +268,17 @@ def _check_data(args: argparse.Namespace) -> int:
     for line in report.problems + report.notes:
         print(line)
     print(report.summary())
+    if args.stats or args.stats_figure:
+        from tdc_jax.data import stats
+
+        if args.format != "transcg":
+            print("error: --stats reads the TransCG layout only", file=sys.stderr)
+            return 2
+        rows = stats.transcg_view_stats(args.root, progress=not args.no_progress)
+        print(f"sensor statistics over {len(rows)} camera views:")
+        print(stats.format_table(stats.summarize(rows)))
+        if args.stats_figure:
+            print(f"wrote {stats.sensor_stats_figure(rows, args.stats_figure, title=str(args.root))}")
     return 0 if report.ok else 1
 
 

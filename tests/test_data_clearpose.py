@@ -18,7 +18,7 @@ import scipy.io
 from tdc_jax.data import io
 from tdc_jax.data.check import check_dataset
 from tdc_jax.data.clearpose import ClearPose, split_scenes
-from tdc_jax.data.render import look_at
+from tdc_jax.data.synth.scene import look_at
 
 W, H = 640, 480
 K = np.array([[601.5, 0, 319.7], [0, 601.9, 241.3], [0, 0, 1.0]])

@@ -16,6 +16,7 @@ PACKAGE = Path(__file__).resolve().parents[1] / "tdc_jax"
 # import each other freely.
 LAYERS: list[list[tuple[str, ...]]] = [
     [("tdc_jax.__main__", "tdc_jax.cli")],
+    [("tdc_jax.pretrained",)],
     [
         ("tdc_jax.predict", "tdc_jax.camera", "tdc_jax.pose", "tdc_jax.pointcloud"),
         ("tdc_jax.train", "tdc_jax.configs"),

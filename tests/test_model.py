@@ -386,3 +386,55 @@ def test_ynn_fusions_are_turned_off_unless_asked_or_already_named(monkeypatch):
     jax.devices()
     with pytest.warns(UserWarning, match="imported after JAX started its backends"):
         assert not _xla_flags.turn_off_ynn_fusions()
+
+
+def _flat_scene(w: int, h: int) -> dict:
+    """A grey, constant-depth scene seen by two cameras 10 cm apart: nothing in it has a period."""
+    K = np.array([[0.8 * w, 0, (w - 1) / 2], [0, 0.8 * w, (h - 1) / 2], [0, 0, 1]], np.float32)
+    T = np.eye(4, dtype=np.float32)
+    T[0, 3] = 0.1
+    grey = np.full((1, h, w, 3), 0.5, np.float32)
+    return {
+        "rgb_ref": grey,
+        "rgb_src": grey[:, None],
+        "depth_raw": np.full((1, h, w), 0.8, np.float32),
+        "mask": np.zeros((1, h, w), bool),
+        "K_ref": K[None],
+        "K_src": K[None, None],
+        "T_src_ref": T[None, None],
+    }
+
+
+def _spectral_peak(m: np.ndarray, period: int) -> float:
+    """Power at the frequency of `period` pixels over the median power of its neighbours (the larger of
+    the x and y spectra): about 1 for a map with no pattern at that period."""
+    m = np.asarray(m, np.float64) - np.mean(m)
+    ratios = []
+    for axis in (1, 0):
+        n = m.shape[axis]
+        power = (np.abs(np.fft.rfft(m, axis=axis)) ** 2).mean(axis=1 - axis)
+        f = round(n / period)
+        neighbours = np.r_[power[max(1, f - 4) : f - 1], power[f + 2 : f + 5]]
+        ratios.append(power[f] / (np.median(neighbours) + 1e-30))
+    return float(max(ratios))
+
+
+@pytest.mark.parametrize("upsampling", ["icnr", "resize", "subpixel"])
+def test_untrained_maps_have_no_grid_at_the_upsampling_periods(upsampling):
+    """The sub-pixel upsamplings' periods at full resolution: 2 and 4 px (the single-view DUC levels) and
+    8 px (the cost volume's 1/8 -> 1/4 step, then x4). Measured at seeds 0-2 (`tiny` at 64x48): plain
+    sub-pixel init peaks at 18-280x there; ICNR and resize-then-conv stay under 2.6x (`small` at 128x96:
+    the same, 11-400x against <= 2.4x). The test checks both sides."""
+    from tdc_jax.inference import forward_maps
+
+    cfg = ModelConfig.preset("tiny", image_size=(64, 48), upsampling=upsampling)
+    maps = forward_maps(TDCNet(cfg, rngs=nnx.Rngs(0)), _flat_scene(64, 48))
+    peaks = {
+        (k, p): _spectral_peak(np.asarray(maps[k][0]), p)
+        for k in ("depth_single", "depth_multi")
+        for p in (2, 4, 8)
+    }
+    if upsampling == "subpixel":
+        assert max(peaks.values()) > 10, peaks  # the artefact the other two remove
+    else:
+        assert max(peaks.values()) < 4, peaks

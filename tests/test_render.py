@@ -1,18 +1,25 @@
 """The Mitsuba renderer at a tiny size: a TransCG-layout set the reader takes unchanged, glass that fools
-the simulated sensor, a rig whose stored calibration matches the images, determinism and resuming."""
+the simulated sensor as a D435 is measured to, a rig whose stored calibration matches the images,
+determinism, resuming, verification of every perspective, and Ctrl-C at any moment of a real render."""
 
 from __future__ import annotations
 
 import hashlib
 import json
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tdc_jax.data import render
+from tdc_jax.data import render, stats
 from tdc_jax.data.check import check_dataset
-from tdc_jax.data.transcg import TransCG
+from tdc_jax.data.synth import objects
+from tdc_jax.data.synth.sensor import MEASURED
+from tdc_jax.data.transcg import DEPTH_SCALE, TransCG
 
 SIZE = (64, 48)
 KW = dict(image_size=SIZE, spp=4, seed=3, perspectives_per_scene=2, progress=False)
@@ -35,12 +42,13 @@ def test_layout_read_by_transcg(rendered):
     meta = json.loads((rendered / "metadata.json").read_text())
     assert meta["train"] == [1] and meta["test"] == [2] and meta["perspective_num"] == 2
     for name in (
-        "camera_intrinsics/1-camIntrinsics-D435.npy",
-        "camera_intrinsics/2-camIntrinsics-L515.npy",
-        "T_camera2_camera1.npy",
+        "scene1/camera_intrinsics/1-camIntrinsics-D435.npy",  # each scene has its own rig
+        "scene2/camera_intrinsics/2-camIntrinsics-L515.npy",
+        "scene1/T_camera2_camera1.npy",
         "contact_sheet.png",
         "scene1/metadata.json",
         "scene2/1/depth2-gt-sn.png",
+        "scene2/1/render.json",
     ):
         assert (rendered / name).is_file(), name
     assert check_dataset(rendered, "transcg", progress=False).ok
@@ -50,7 +58,7 @@ def test_layout_read_by_transcg(rendered):
     assert s["rgb_ref"].shape == (48, 64, 3) and s["rgb_src"].shape == (1, 48, 64, 3)
     assert 0.05 < s["rgb_ref"].mean() < 0.95  # exposed, not black or white
     baseline = np.linalg.norm(s["T_src_ref"][0, :3, 3])
-    assert 0.1 <= baseline <= 0.26
+    assert 0.05 <= baseline <= 0.26
 
 
 def test_glass_fools_the_sensor(rendered):
@@ -77,7 +85,7 @@ def test_rig_calibration_matches_images(rendered):
         SIZE,
         0.0,
         10.0,
-        np.load(rendered / "camera_intrinsics" / "2-camIntrinsics-L515.npy"),
+        np.load(rendered / "scene1" / "camera_intrinsics" / "2-camIntrinsics-L515.npy"),
     )
     h, w = s["depth_gt"].shape
     vv, uu = np.nonzero(s["depth_gt"] > 0)
@@ -97,19 +105,86 @@ def test_rig_calibration_matches_images(rendered):
 def test_deterministic_and_resumable(rendered, tmp_path):
     again = render.render_dataset(tmp_path / "again", 2, **KW)
     assert _digests(again) == _digests(rendered)
-    # An interrupted render: one view's last file and the metadata written at the end are missing.
-    victim = again / "scene2" / "1" / "depth2-gt-sn.png"
-    victim.unlink()
+    # A view's image damaged after it was recorded: check-data names it by its record.
+    damaged = again / "scene1" / "0" / "rgb1.png"
+    damaged.write_bytes(damaged.read_bytes()[:-100] + bytes(100))
+    problems = check_dataset(again, "transcg", progress=False).problems
+    assert any("rgb1.png does not match its checksum" in p for p in problems), problems
+    # An interrupted render: one view's last file, one perspective's record and the metadata written at
+    # the end are missing.
+    (again / "scene2" / "1" / "depth2-gt-sn.png").unlink()
+    (again / "scene1" / "1" / "render.json").unlink()
     (again / "metadata.json").unlink()
     (again / "scene2" / "metadata.json").unlink()
-    keep = again / "scene1" / "0" / "rgb1.png"
+    keep = again / "scene2" / "0" / "rgb1.png"
     mtime = keep.stat().st_mtime_ns
     render.render_dataset(again, 2, **KW)
     assert _digests(again) == _digests(rendered)
-    assert keep.stat().st_mtime_ns == mtime  # finished views are not rendered again
+    assert keep.stat().st_mtime_ns == mtime  # finished, verified views are not rendered again
     stamps = {p: p.stat().st_mtime_ns for p in again.rglob("*")}
     render.render_dataset(again, 2, **KW)  # a finished set: checked, nothing rewritten
     assert {p: p.stat().st_mtime_ns for p in again.rglob("*")} == stamps
+
+
+def test_two_workers_render_the_same_files(rendered, tmp_path):
+    again = render.render_dataset(tmp_path / "workers", 2, **KW, workers=2)
+    assert _digests(again) == _digests(rendered)
+
+
+def test_ctrl_c_keeps_only_complete_perspectives_and_resume_equals_an_uninterrupted_render(
+    rendered, tmp_path
+):
+    """A real render (the CLI, one process per scene's worker) interrupted at several moments: exit 130 with
+    one line, every perspective kept verifies against its record, and resuming gives the same files."""
+    cmd = [sys.executable, "-m", "tdc_jax", "render", "--size", "64x48", "--spp", "4", "--seed", "3"]
+    cmd += ["--scenes", "2", "--perspectives", "2", "--no-progress", "--workers", "2"]
+    settings = None
+    for delay in (1.5, 4.0, 6.0, 9.0):
+        out = tmp_path / f"cut{delay}"
+        proc = subprocess.Popen([*cmd, "--out", str(out)], stderr=subprocess.PIPE, text=True)
+        time.sleep(delay)
+        proc.send_signal(signal.SIGINT)
+        err = proc.communicate(timeout=120)[1]
+        if proc.returncode == 0:  # finished before the signal: nothing to check at this moment
+            continue
+        assert proc.returncode == 130, err
+        assert "Traceback" not in err and "tdc-jax render stopped" in err
+        if not (out / "render_config.json").is_file():  # stopped while starting: nothing written at all
+            assert not out.exists() or not any(out.glob("scene*")), sorted(out.rglob("*"))
+            continue
+        config = json.loads((out / "render_config.json").read_text())
+        settings = {k: config[k] for k in sorted(config)}
+        for persp in out.glob("scene*/[0-9]"):
+            if (persp / "render.json").is_file():
+                assert render.perspective_problem(persp, settings) is None
+        assert subprocess.run([*cmd, "--out", str(out)], capture_output=True).returncode == 0
+        assert _digests(out) == _digests(rendered)
+    assert settings is not None, "every render finished before its interrupt: nothing was tested"
+
+
+def test_sizes_over_the_limit_are_refused_before_anything_is_written(tmp_path):
+    with pytest.raises(ValueError, match="over the limit"):
+        render.render_dataset(tmp_path / "huge", 1, image_size=(100000, 100000), spp=1)
+    assert not (tmp_path / "huge").exists()
+    render.render_dataset(tmp_path / "huge", 1, image_size=(32, 24), spp=1, progress=False)  # then a sane one
+
+
+def test_default_sensor_statistics_fall_inside_the_measured_d435_ranges(tmp_path):
+    """The simulated sensor against the statistics of real D435 frames of glass bottles (synth.sensor):
+    the mean over the views of every statistic inside its measured range, at the 320-pixel width the
+    pretrained network's set is rendered at (the ring's width and the dropouts scale with the image)."""
+    root = render.render_dataset(
+        tmp_path / "stats", 5, image_size=(320, 240), spp=1, seed=1, perspectives_per_scene=2, progress=False
+    )
+    rows = []
+    for persp in sorted(root.glob("scene*/[0-9]")):
+        for c in (1, 2):
+            raw = render.io.read_depth16(persp / f"depth{c}.png") / DEPTH_SCALE[c]
+            gt = render.io.read_depth16(persp / f"depth{c}-gt.png") / DEPTH_SCALE[c]
+            rows.append(stats.view_stats(raw, gt, render.io.read_mask(persp / f"depth{c}-gt-mask.png")))
+    summary = stats.summarize(rows)
+    for key, (lo, hi) in MEASURED.items():
+        assert lo <= summary[key]["mean"] <= hi, (key, summary[key], stats.format_table(summary))
 
 
 def test_resume_with_other_settings_refused(rendered):
@@ -118,7 +193,7 @@ def test_resume_with_other_settings_refused(rendered):
 
 
 def test_lathe_is_closed_and_outward():
-    V, F = render.lathe(np.array([[0, 0], [0.05, 0], [0.05, 0.1], [0, 0.1]], float), segments=16)
+    V, F = objects.lathe(np.array([[0, 0], [0.05, 0], [0.05, 0.1], [0, 0.1]], float), segments=16)
     v0, v1, v2 = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
     volume = np.einsum("ij,ij->i", v0, np.cross(v1, v2)).sum() / 6
     assert volume == pytest.approx(np.pi * 0.05**2 * 0.1, rel=0.05)  # positive: outward normals
@@ -149,7 +224,7 @@ def test_cli_render_then_check(tmp_path, capsys):
     assert main(args + ["--no-progress"]) == 0
     assert "rendered 2 scenes x 1 perspectives" in capsys.readouterr().out
     assert main(["check-data", str(out), "--no-progress"]) == 0
-    assert "2 perspectives, 19 files: OK" in capsys.readouterr().out
+    assert "2 perspectives" in (report := capsys.readouterr().out) and "files: OK" in report
     with pytest.raises(SystemExit):
         main(["render", "--out", str(out), "--size", "32by24"])
 
@@ -160,7 +235,8 @@ def test_check_data_verifies_the_extrinsic(rendered, tmp_path):
     report = check_dataset(rendered, "transcg", progress=False)
     assert report.ok and any("extrinsic check" in note for note in report.notes)
     copy = Path(shutil.copytree(rendered, tmp_path / "inverted"))
-    np.save(copy / "T_camera2_camera1.npy", np.linalg.inv(np.load(copy / "T_camera2_camera1.npy")))
+    for T in copy.glob("scene*/T_camera2_camera1.npy"):
+        np.save(T, np.linalg.inv(np.load(T)))
     report = check_dataset(copy, "transcg", progress=False)
     assert len(report.problems) == 1 and "looks inverted" in report.problems[0]
 

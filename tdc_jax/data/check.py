@@ -241,19 +241,14 @@ def check_transcg(
         return report
     meta_path = root / "metadata.json"
     meta = _attempt(report, io.read_json, meta_path, "TransCG root metadata.json")
-    Ks = {}
-    for cam in transcg.CAMERAS:
-        path = _attempt(report, transcg.find_intrinsics, root, cam)
-        if path is not None:
-            report.files_checked += 1
-            Ks[cam] = _attempt(report, io.read_npy_matrix, path, "intrinsics")
-    path = _attempt(report, transcg.find_extrinsic, root)
-    T = None
-    if path is not None:
-        report.files_checked += 1
-        T = _attempt(report, io.read_npy_matrix, path, "rigid")
     if meta is None:
         return report
+    # Our renders record their settings and each perspective's checksums: verify them too.
+    render_settings = None
+    if (root / "render_config.json").is_file():
+        config = _attempt(report, io.read_json, root / "render_config.json", "render config")
+        render_settings = None if config is None else {k: config[k] for k in sorted(config)}
+    calibration: dict[int, tuple] = {}  # scene id -> ({camera: K}, T_camera2_camera1)
 
     work: list[tuple[int, int]] = []
     for split in ("train", "test"):
@@ -274,6 +269,10 @@ def check_transcg(
                     f"{scene_dir / 'metadata.json'}: split '{smeta['split']}' but the root "
                     f"metadata lists the scene under '{split}'"
                 )
+            calib = _attempt(report, transcg.scene_calibration, root, scene_dir)
+            if calib is not None:
+                calibration[sid] = calib
+                report.files_checked += 3
             samples += len(transcg.sample_perspectives(smeta))
             work += [(sid, p) for p in sorted(set().union(*smeta["perspectives"].values()))]
         if samples == 0:
@@ -290,6 +289,12 @@ def check_transcg(
         if not persp_dir.is_dir():
             r.problems.append(f"perspective folder not found: {persp_dir}")
             return r
+        if render_settings is not None:
+            from tdc_jax.data.render import RECORD_NAME, perspective_problem
+
+            problem = perspective_problem(persp_dir, render_settings)
+            if problem is not None:
+                r.problems.append(f"{persp_dir / RECORD_NAME}: {problem}; rerun the render to finish it")
         for cam in transcg.CAMERAS:
             files = transcg.view_files(persp_dir, cam)
             view = _read_view(r, files, readers)
@@ -301,12 +306,13 @@ def check_transcg(
     _scan(report, work, check_perspective, progress, "persp", threads or os.cpu_count() or 1)
     scale = transcg.DEPTH_SCALE[1]
     _dataset_findings(report, depth_range, f"TransCG's {scale:g} units per metre (camera 1)", scale)
-    if T is not None and len(Ks) == 2 and all(K is not None for K in Ks.values()) and work:
-        _check_extrinsic(report, root, work, Ks, T)
+    work = [(sid, p) for sid, p in work if sid in calibration]
+    if work:
+        _check_extrinsic(report, root, work, calibration)
     return report
 
 
-def _check_extrinsic(report: Report, root: Path, work: list[tuple[int, int]], Ks: dict, T) -> None:
+def _check_extrinsic(report: Report, root: Path, work: list[tuple[int, int]], calibration: dict) -> None:
     """Does T_camera2_camera1 (and its direction) agree with what the two depth cameras measured?"""
     import numpy as np
 
@@ -316,6 +322,7 @@ def _check_extrinsic(report: Report, root: Path, work: list[tuple[int, int]], Ks
     fwd, inv = [], []
     for sid, p in picks:
         d = root / f"scene{sid}" / str(p)
+        Ks, T = calibration[sid]
         try:
             fwd.append(extrinsic_disagreement(d, Ks, T))
             inv.append(extrinsic_disagreement(d, Ks, np.linalg.inv(T)))

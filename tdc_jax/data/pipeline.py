@@ -16,6 +16,7 @@ import os
 from collections.abc import Sequence
 from typing import Any
 
+import cv2
 import grain
 import numpy as np
 
@@ -30,23 +31,32 @@ def process_shard(shard_by_process: bool) -> tuple[int, int]:
 
 
 class Augment(grain.transforms.RandomMap):
-    """Random photometric jitter of every view's RGB (if `photometric`) and a consistent horizontal flip
-    (with probability `flip_prob`).
+    """Random photometric jitter of every view's RGB (if `photometric`), a random crop (if `crop_size`) and
+    a consistent horizontal flip (with probability `flip_prob`).
 
     Photometric (each view independently, as two cameras differ): brightness x U(0.75, 1.25), contrast
-    x U(0.75, 1.25) about the image mean, saturation x U(0.7, 1.3), additive Gaussian noise sigma U(0, 0.02);
-    result clipped to [0, 1]. Depth, mask and geometry are untouched.
+    x U(0.75, 1.25) about the image mean, saturation x U(0.7, 1.3); with probability 0.3 a Gaussian blur
+    (sigma U(0.3, 1.2) px: focus and motion); additive Gaussian noise sigma U(0, 0.02); result clipped to
+    [0, 1]. Depth, mask and geometry are untouched.
+
+    Crop (W, H) <= the sample's size: one random window, the same for every view, at the native scale
+    (no resampling): each K's principal point moves by the window's corner, so the plane sweep stays
+    exact (a source pixel outside its window is simply not seen). Random crops teach a fully
+    convolutional network positions and image borders it would otherwise see in one place only.
 
     Flip (probability `flip_prob`): every image and map is mirrored left-right together with the geometry:
     cx' = W - 1 - cx in every K, and T_src_ref' = F T F with F = diag(-1, 1, 1, 1) (the mirrored world), so
     plane-sweep correspondences stay exact.
     """
 
-    def __init__(self, photometric: bool = True, flip_prob: float = 0.0):
+    def __init__(
+        self, photometric: bool = True, flip_prob: float = 0.0, crop_size: tuple[int, int] | None = None
+    ):
         if not 0.0 <= flip_prob <= 1.0:
             raise ValueError(f"flip_prob must be in [0, 1], got {flip_prob}")
         self.photometric = bool(photometric)
         self.flip_prob = float(flip_prob)
+        self.crop_size = None if crop_size is None else (int(crop_size[0]), int(crop_size[1]))
 
     @staticmethod
     def _jitter(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -55,17 +65,44 @@ class Augment(grain.transforms.RandomMap):
         img = (img - mean) * rng.uniform(0.75, 1.25) + mean
         gray = img.mean(axis=-1, keepdims=True)
         img = (img - gray) * rng.uniform(0.7, 1.3) + gray
+        if rng.random() < 0.3:
+            img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), rng.uniform(0.3, 1.2))
         img = img + rng.normal(0.0, rng.uniform(0.0, 0.02), img.shape)
         return np.clip(img, 0.0, 1.0).astype(np.float32)
 
     def random_map(self, element: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
         out = dict(element)
+        if self.crop_size is not None:
+            out = crop_sample(out, self.crop_size, rng)
         if self.photometric:
-            out["rgb_ref"] = self._jitter(element["rgb_ref"], rng)
-            out["rgb_src"] = np.stack([self._jitter(v, rng) for v in element["rgb_src"]])
+            out["rgb_ref"] = self._jitter(out["rgb_ref"], rng)
+            out["rgb_src"] = np.stack([self._jitter(v, rng) for v in out["rgb_src"]])
         if self.flip_prob > 0 and rng.random() < self.flip_prob:
             out = flip_sample(out)
         return out
+
+
+def crop_sample(
+    sample: dict[str, Any], crop_size: tuple[int, int], rng: np.random.Generator
+) -> dict[str, Any]:
+    """The same random (W, H) window of every view of a sample, intrinsics moved to match."""
+    h, w = sample["rgb_ref"].shape[:2]
+    cw, ch = crop_size
+    if cw > w or ch > h or sample["rgb_src"].shape[1:3] != (h, w):
+        raise ValueError(
+            f"crop {cw}x{ch} needs reference and source views of at least that size, got {w}x{h} and "
+            f"{sample['rgb_src'].shape[2]}x{sample['rgb_src'].shape[1]}"
+        )
+    x0, y0 = int(rng.integers(0, w - cw + 1)), int(rng.integers(0, h - ch + 1))
+    out = dict(sample)
+    for k in ("rgb_ref", "depth_raw", "depth_gt", "mask"):
+        out[k] = np.ascontiguousarray(sample[k][y0 : y0 + ch, x0 : x0 + cw])
+    out["rgb_src"] = np.ascontiguousarray(sample["rgb_src"][:, y0 : y0 + ch, x0 : x0 + cw])
+    shift = np.array([x0, y0], dtype=sample["K_ref"].dtype)
+    out["K_ref"], out["K_src"] = sample["K_ref"].copy(), sample["K_src"].copy()
+    out["K_ref"][:2, 2] -= shift
+    out["K_src"][:, :2, 2] -= shift
+    return out
 
 
 def flip_sample(sample: dict[str, Any]) -> dict[str, Any]:
@@ -101,6 +138,7 @@ def make_dataset(
     shard_by_process: bool = True,
     num_workers: int = 0,
     flip_prob: float = 0.0,
+    crop_size: tuple[int, int] | None = None,
     read_threads: int | None = None,
 ) -> grain.IterDataset:
     """Batched grain IterDataset over a random-access `source` (len + getitem of sample dicts).
@@ -112,6 +150,7 @@ def make_dataset(
         shuffle: False for evaluation (source order).
         augment: photometric jitter of the RGB (see Augment).
         flip_prob: probability of a left-right flip with intrinsics and poses transformed to match.
+        crop_size: (W, H) of a random window of every sample (intrinsics moved to match; see Augment).
         num_epochs: passes over the data; None = repeat forever (training).
         drop_remainder: drop a last partial batch (keep it for evaluation).
         shard_by_process: each JAX process reads a disjoint equal-size slice (grain ShardByJaxProcess).
@@ -130,8 +169,8 @@ def make_dataset(
         ds = ds.shuffle(seed=seed)
     if num_epochs != 1:
         ds = ds.repeat(num_epochs)
-    if augment or flip_prob > 0:
-        ds = ds.random_map(Augment(augment, flip_prob), seed=seed + 1)
+    if augment or flip_prob > 0 or crop_size is not None:
+        ds = ds.random_map(Augment(augment, flip_prob, crop_size), seed=seed + 1)
     threads = read_threads or min(4, os.cpu_count() or 1)
     # A small prefetch buffer: grain's default of 500 samples would hold gigabytes of 640x480 views.
     it = ds.to_iter_dataset(

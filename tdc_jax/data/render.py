@@ -17,11 +17,13 @@ viewpoints (`tdc_jax.data.synth`). Rendered with Mitsuba 3:
 Layout: TransCG's, with each scene's own calibration (sceneN/camera_intrinsics/, sceneN/T_camera2_camera1.npy:
 the rig is drawn per scene), which `TransCG` reads before the root's.
 
-Everything is a function of `seed` (scene s uses generator seed (seed, s)) and the Mitsuba variant. Scenes
-render in `workers` processes (one per core by default), each in its own process group, so a Ctrl-C
-reaches only the parent, which stops the workers (no partial image can be written: Mitsuba would catch
-the signal and return one) and exits 130. Files are written atomically, and each perspective ends with
-`render.json`: the render settings and the SHA-256 of its ten files. A perspective counts as done only
+Everything is a function of `seed` (scene s uses generator seed (seed, s)), the version and the Mitsuba
+variant. With `workers` > 1 scenes render in that many processes, each in its own process group, so a
+Ctrl-C reaches only the parent, which stops the workers (the CLI and the built-in set use one per core; a
+script that asks for several needs multiprocessing's `if __name__ == "__main__":` guard). Mitsuba
+catches SIGINT itself and returns a partial image: every render pass checks `should_stop()` and
+discards it, so the command exits 130 with nothing partial written. Files are written atomically, and
+each perspective ends with `render.json`: the render settings and the SHA-256 of its ten files. A perspective counts as done only
 when its record matches its files and settings; a resumed render verifies every record and re-renders
 what does not match. The root metadata.json, written last, is what makes the folder a dataset.
 """
@@ -45,13 +47,14 @@ import numpy as np
 from tdc_jax.data import io
 from tdc_jax.data.synth import mitsuba_scene as mis
 from tdc_jax.data.synth.scene import image_shape, sample_perspective, sample_rig, sample_scene
-from tdc_jax.data.synth.sensor import simulate_sensor
+from tdc_jax.data.synth.sensor import SENSOR_PARAMS, simulate_sensor
 from tdc_jax.data.transcg import DEPTH_SCALE, EXTRINSIC_NAME, INTRINSICS_NAMES
 from tdc_jax.files import write_bytes
 
 PathLike = str | os.PathLike
 
-RENDER_VERSION = 4  # bump when the scene generator changes: a resumed render must not mix versions
+RENDER_VERSION = 5  # bump when the scene generator changes: a resumed render must not mix versions
+VERSIONS = tuple(SENSOR_PARAMS)  # the versions this code renders (4 and 5 differ in the sensor only)
 VIEW_FILES = ("rgb{c}.png", "depth{c}.png", "depth{c}-gt.png", "depth{c}-gt-mask.png", "depth{c}-gt-sn.png")
 RECORD_NAME = "render.json"
 MAX_PIXELS = (
@@ -173,7 +176,16 @@ def _render_view(mi_scenes, owners, idx: int, C: np.ndarray, K: np.ndarray, scen
     glass_ids = np.array([i for i, o in enumerate(objs) if o["glass"]], int)
     metal_ids = np.array([i for i, o in enumerate(objs) if not o["glass"] and o["look"] == "metal"], int)
     raw = simulate_sensor(
-        z_gt, z_bg, obj, glass_ids, metal_ids, rgb8.mean(-1) / 255.0, n_cam, float(K[0, 0]), vrng
+        z_gt,
+        z_bg,
+        obj,
+        glass_ids,
+        metal_ids,
+        rgb8.mean(-1) / 255.0,
+        n_cam,
+        float(K[0, 0]),
+        vrng,
+        cfg["version"],
     )
     mask = np.isin(obj, glass_ids) & (z_gt > 0)
     return rgb8, raw, z_gt, mask, n_cam
@@ -329,7 +341,8 @@ def render_dataset(
     *,
     aspects: tuple[str, ...] | None = None,
     variant: str = "auto",
-    workers: int | None = None,
+    workers: int = 1,
+    version: int = RENDER_VERSION,
     test_fraction: float = 0.2,
     max_depth: int = 8,
     progress: bool = True,
@@ -348,7 +361,8 @@ def render_dataset(
         perspectives_per_scene: rig poses per scene (folders 0..P-1).
         aspects: image shapes drawn per scene, e.g. ("4:3", "16:9"); None: all at image_size.
         variant: Mitsuba variant, "auto" (llvm_ad_rgb where libLLVM >= 16 is found, else scalar_rgb).
-        workers: render processes (default: one per core); the result does not depend on it.
+        workers: render processes (1: in this process); the result does not depend on it.
+        version: the generator's version, one of VERSIONS (an older one re-renders an older set exactly).
         max_depth: path length limit (glass needs several bounces).
         progress: show a tqdm bar (views, with rate and ETA).
         contact_sheet: write ROOT/contact_sheet.png (RGB, raw, ground truth, mask of the first views).
@@ -360,8 +374,10 @@ def render_dataset(
 
     w, h = io.validate_image_size(image_size)
     num_scenes_ok = isinstance(num_scenes, int) and not isinstance(num_scenes, bool) and num_scenes >= 1
+    if version not in VERSIONS:
+        raise ValueError(f"render version {version!r}: this code renders versions {VERSIONS}")
     config = {
-        "version": RENDER_VERSION,
+        "version": version,
         "num_scenes": num_scenes,
         "image_size": [w, h],
         "spp": spp,
@@ -393,11 +409,11 @@ def render_dataset(
         disable=not progress or not todo_scenes,  # a complete set shows no bar on every reuse
         dynamic_ncols=True,
     )
-    n_workers = max(1, min(int(workers or default_workers()), len(todo_scenes) or 1))
-    ctx = multiprocessing.get_context("spawn")
-    pool = (
-        ctx.Pool(n_workers, initializer=_worker_init, initargs=(config["variant"],)) if todo_scenes else None
-    )
+    n_workers = max(1, min(int(workers), len(todo_scenes) or 1))
+    pool = None
+    if todo_scenes and n_workers > 1:
+        ctx = multiprocessing.get_context("spawn")  # fork would copy the caller's threads (JAX's) half-alive
+        pool = ctx.Pool(n_workers, initializer=_worker_init, initargs=(config["variant"],))
     try:
         if pool is not None:
             tasks = [(str(root), s, config) for s in todo_scenes]
@@ -405,6 +421,9 @@ def render_dataset(
                 bar.update(n)
             pool.close()
             pool.join()
+        else:
+            for s in todo_scenes:
+                render_scene(root, s, config, on_view=lambda: bar.update(1))
     except BaseException:
         if pool is not None:
             pool.terminate()

@@ -23,12 +23,17 @@ DATASETS = ("synthetic", "transcg", "clearpose")
 
 def synthetic_render_params(data: Any, model: Any) -> dict[str, Any]:
     """The arguments of `render_dataset` for the synthetic set of `data` (rendered at the model's size)."""
+    from tdc_jax.data.render import RENDER_VERSION
+
     return {
         "num_scenes": data.synthetic_scenes,
-        "image_size": tuple(model.image_size),
+        "image_size": tuple(data.synthetic_size or model.image_size),
         "spp": data.synthetic_spp,
         "seed": data.synthetic_seed,
         "perspectives_per_scene": data.synthetic_perspectives,
+        "aspects": data.synthetic_aspects,
+        "test_fraction": data.synthetic_test_fraction,
+        "version": data.synthetic_version or RENDER_VERSION,
     }
 
 
@@ -40,17 +45,17 @@ def synthetic_root(data: Any, model: Any) -> Path:
     """
     import jax
 
-    from tdc_jax.data.render import RENDER_VERSION, render_dataset
+    from tdc_jax.data.render import default_workers, render_dataset
 
     params = synthetic_render_params(data, model)
     if data.root:
         root = Path(data.root)
     else:
-        key = json.dumps({**params, "render_version": RENDER_VERSION}, sort_keys=True)
+        key = json.dumps(params, sort_keys=True)  # holds the render version
         root = user_cache_dir() / "synthetic" / hashlib.sha1(key.encode()).hexdigest()[:12]
     if jax.process_index() == 0:
-        # Resumable: a finished set is only checked, an interrupted one is completed.
-        render_dataset(root, **params)
+        # Resumable: a finished set is only checked, an interrupted one is completed; one process per core.
+        render_dataset(root, **params, workers=default_workers())
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
@@ -104,7 +109,14 @@ def build(
 
     if extrinsic_path is None and own:
         extrinsic_path = data.extrinsic_path
-    return TransCG(root, split=split, extrinsic_path=extrinsic_path, **common)
+    return TransCG(
+        root,
+        split=split,
+        extrinsic_path=extrinsic_path,
+        resize=data.resize,
+        both_cameras=data.both_cameras,
+        **common,
+    )
 
 
 __all__ = ["DATASETS", "build", "synthetic_render_params", "synthetic_root"]

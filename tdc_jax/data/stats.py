@@ -118,3 +118,34 @@ def sensor_stats_figure(per_view: list[dict[str, float]], path: str | Path, titl
     fig.savefig(buf, format="png", dpi=90)
     plt.close(fig)
     return write_bytes(path, buf.getvalue())
+
+
+def transcg_view_stats(root: str | Path, progress: bool = True, max_views: int | None = None) -> list[dict]:
+    """`view_stats` of every camera view of a TransCG-layout dataset (both splits, both cameras), or of
+    `max_views` of them spread evenly."""
+    from tqdm.auto import tqdm
+
+    from tdc_jax.data import io
+    from tdc_jax.data.transcg import (
+        CAMERAS,
+        DEPTH_SCALE,
+        read_scene_metadata,
+        sample_perspectives,
+        view_files,
+    )
+
+    root = Path(root)
+    meta = io.read_json(root / "metadata.json", "TransCG root metadata.json")
+    views = []
+    for sid in list(meta.get("train", [])) + list(meta.get("test", [])):
+        smeta = read_scene_metadata(root / f"scene{sid}" / "metadata.json")
+        views += [(root / f"scene{sid}" / str(p), c) for p in sample_perspectives(smeta) for c in CAMERAS]
+    if max_views is not None and len(views) > max_views:
+        views = [views[i] for i in np.linspace(0, len(views) - 1, max_views).round().astype(int)]
+    rows = []
+    for persp, cam in tqdm(views, desc="stats", unit="view", disable=not progress, dynamic_ncols=True):
+        f = view_files(persp, cam)
+        raw = io.read_depth16(f["depth"]) / DEPTH_SCALE[cam]
+        gt = io.read_depth16(f["gt"]) / DEPTH_SCALE[cam]
+        rows.append(view_stats(raw, gt, io.read_mask(f["mask"])))
+    return rows

@@ -110,6 +110,22 @@ def find_intrinsics(root: Path, cam: int) -> Path:
     )
 
 
+def scene_calibration(
+    root: Path, scene_dir: Path, extrinsic_path: PathLike | None = None
+) -> tuple[dict[int, np.ndarray], np.ndarray]:
+    """({camera: K at full resolution}, T_camera2_camera1) of one scene: the scene folder's own
+    calibration (our renders draw a rig per scene: scene_dir/camera_intrinsics/, scene_dir/
+    T_camera2_camera1.npy) where it has one, else the dataset's (ROOT/camera_intrinsics/, ...)."""
+    own = scene_dir / "camera_intrinsics"
+    K = {
+        c: io.read_npy_matrix(find_intrinsics(scene_dir if own.is_dir() else root, c), "intrinsics")
+        for c in CAMERAS
+    }
+    T_own = scene_dir / EXTRINSIC_NAME
+    T_path = T_own if extrinsic_path is None and T_own.is_file() else find_extrinsic(root, extrinsic_path)
+    return K, io.read_npy_matrix(T_path, "rigid")
+
+
 def find_extrinsic(root: Path, extrinsic_path: PathLike | None = None) -> Path:
     """Path of T_camera2_camera1.npy: the explicit path, else the first of ROOT/, ROOT/calibration/,
     ROOT/camera_intrinsics/ that holds it."""
@@ -127,10 +143,45 @@ def find_extrinsic(root: Path, extrinsic_path: PathLike | None = None) -> Path:
     )
 
 
+RESIZE_MODES = ("stretch", "crop")
+
+
+def aspect_crop(size: tuple[int, int], target: tuple[int, int]) -> tuple[int, int, int, int]:
+    """(x0, y0, w, h): the centred window of an image of `size` (W, H) with `target`'s aspect ratio."""
+    w, h = size
+    tw, th = target
+    if w * th > h * tw:  # wider than the target: crop the width
+        cw = max(1, round(h * tw / th))
+        return (w - cw) // 2, 0, cw, h
+    ch = max(1, round(w * th / tw))
+    return 0, (h - ch) // 2, w, ch
+
+
+def _window(img: np.ndarray, win: tuple[int, int, int, int]) -> np.ndarray:
+    x0, y0, w, h = win
+    return img[y0 : y0 + h, x0 : x0 + w]
+
+
+def _crop_K(K: np.ndarray, win: tuple[int, int, int, int]) -> np.ndarray:
+    K = np.array(K, dtype=np.float64)
+    K[0, 2] -= win[0]
+    K[1, 2] -= win[1]
+    return K
+
+
 def load_view(
-    persp_dir: Path, cam: int, image_size: tuple[int, int], d_min: float, d_max: float, K_full: np.ndarray
+    persp_dir: Path,
+    cam: int,
+    image_size: tuple[int, int],
+    d_min: float,
+    d_max: float,
+    K_full: np.ndarray,
+    resize: str = "stretch",
 ) -> dict[str, np.ndarray]:
     """Read, validate and resize one camera's view.
+
+    resize: "stretch" brings the whole view to image_size (TransCG's protocol: 1280x720 -> 320x240);
+    "crop" first takes the centred window of image_size's aspect ratio, so nothing is stretched.
 
     Returns rgb (H, W, 3) float32 in [0, 1] RGB order, depth_raw (H, W) float32 metres with 0 where invalid
     or outside [d_min, d_max], depth_gt (H, W) float32 metres with 0 only where invalid (not clipped),
@@ -149,6 +200,10 @@ def load_view(
             files["mask"]: gt_mask.shape,
         }
     )
+    if resize == "crop":
+        win = aspect_crop((w, h), image_size)
+        rgb8, raw, gt, gt_mask = (_window(x, win) for x in (rgb8, raw, gt, gt_mask))
+        K_full, (h, w) = _crop_K(K_full, win), rgb8.shape[:2]
     # Area-averaging the uint8 image is 3x faster than in float; it costs at most half a grey level.
     rgb = io.resize_area(rgb8, image_size).astype(np.float32) * (1.0 / 255.0)
     scale = DEPTH_SCALE[cam]
@@ -168,11 +223,14 @@ def load_view(
 
 
 def load_source_rgb(
-    persp_dir: Path, cam: int, image_size: tuple[int, int], K_full: np.ndarray
+    persp_dir: Path, cam: int, image_size: tuple[int, int], K_full: np.ndarray, resize: str = "stretch"
 ) -> dict[str, np.ndarray]:
     """Only what a source view needs: rgb (H, W, 3) float32 [0, 1] and K (3, 3) scaled to (W, H)."""
     path = view_files(persp_dir, cam)["rgb"]
     rgb8 = io.read_rgb(path)
+    if resize == "crop":
+        win = aspect_crop((rgb8.shape[1], rgb8.shape[0]), image_size)
+        rgb8, K_full = _window(rgb8, win), _crop_K(K_full, win)
     rgb = io.resize_area(rgb8, image_size).astype(np.float32) * (1.0 / 255.0)
     K = io.scale_intrinsics(K_full, image_size[0] / rgb8.shape[1], image_size[1] / rgb8.shape[0])
     return {"rgb": rgb, "K": K.astype(np.float32)}
@@ -211,9 +269,16 @@ class TransCG:
         extrinsic_path: explicit T_camera2_camera1.npy when it is not under root.
         scenes: optional subset of scene ids (must belong to the split).
         include_isolated: keep scenes whose metadata type is "isolated" (TransCG keeps them).
+        resize: "stretch" (TransCG's protocol) or "crop" (the centred window of image_size's aspect
+            first; for sets that mix 4:3 and 16:9 views).
+        both_cameras: two samples per perspective, each camera once the reference (the other its
+            source, T inverted); False: camera 1 (D435) is the reference, as in TransCG.
+
+    Each scene's calibration is its own folder's where it has one (`scene_calibration`).
 
     Sample keys: rgb_ref (H, W, 3), rgb_src (1, H, W, 3), depth_raw, depth_gt (H, W) metres, mask (H, W) bool,
-    K_ref (3, 3), K_src (1, 3, 3), T_src_ref (1, 4, 4) (= T_camera2_camera1), sample_id "sceneN/P".
+    K_ref (3, 3), K_src (1, 3, 3), T_src_ref (1, 4, 4) (= T_camera2_camera1), sample_id "sceneN/P" (with
+    both_cameras: "sceneN/P/camC").
     """
 
     def __init__(
@@ -225,6 +290,8 @@ class TransCG:
         extrinsic_path: PathLike | None = None,
         scenes: list[int] | None = None,
         include_isolated: bool = True,
+        resize: str = "stretch",
+        both_cameras: bool = False,
     ):
         if split not in ("train", "test"):
             raise ValueError(f"TransCG split must be 'train' or 'test', got {split!r}")
@@ -244,13 +311,13 @@ class TransCG:
                 raise ValueError(f"scenes {unknown} are not in the {split!r} split of {meta_path}")
             split_scenes = [s for s in split_scenes if s in set(int(x) for x in scenes)]
 
-        self.K_full = {c: io.read_npy_matrix(find_intrinsics(self.root, c), "intrinsics") for c in CAMERAS}
-        self.T_src_ref = io.read_npy_matrix(find_extrinsic(self.root, extrinsic_path), "rigid").astype(
-            np.float32
-        )
+        if resize not in RESIZE_MODES:
+            raise ValueError(f"TransCG resize must be one of {RESIZE_MODES}, got {resize!r}")
+        self.resize, self.both_cameras = resize, bool(both_cameras)
+        self.calibration: dict[int, tuple[dict[int, np.ndarray], np.ndarray]] = {}
 
         self.scene_types: dict[int, str] = {}
-        self._items: list[tuple[int, int]] = []
+        self._items: list[tuple[int, int, int]] = []  # (scene, perspective, reference camera)
         for sid in split_scenes:
             scene_dir = self.root / f"scene{sid}"
             if not scene_dir.is_dir():
@@ -262,6 +329,7 @@ class TransCG:
                     smeta_path,
                     f"scene is listed under '{split}' in {meta_path} but its own split is '{smeta['split']}'",
                 )
+            self.calibration[sid] = scene_calibration(self.root, scene_dir, extrinsic_path)
             self.scene_types[sid] = smeta["type"]
             if smeta["type"] == "isolated" and not include_isolated:
                 continue
@@ -273,7 +341,7 @@ class TransCG:
                     f"{smeta_path} lists perspectives whose folders are missing in {scene_dir}: "
                     f"{missing[:10]}" + (" ..." if len(missing) > 10 else "")
                 )
-            self._items.extend((sid, p) for p in persps)
+            self._items.extend((sid, p, c) for p in persps for c in ((1, 2) if both_cameras else (1,)))
 
     def __len__(self) -> int:
         return len(self._items)
@@ -281,10 +349,15 @@ class TransCG:
     def __getitem__(self, index: int) -> dict[str, Any]:
         if not -len(self) <= index < len(self):
             raise IndexError(f"TransCG index {index} out of range for {len(self)} samples")
-        sid, p = self._items[index]
+        sid, p, ref_cam = self._items[index]
+        src_cam = 3 - ref_cam
         persp_dir = self.root / f"scene{sid}" / str(p)
-        ref = load_view(persp_dir, 1, self.image_size, self.d_min, self.d_max, self.K_full[1])
-        src = load_source_rgb(persp_dir, 2, self.image_size, self.K_full[2])
+        K_full, T_21 = self.calibration[sid]
+        T = T_21 if ref_cam == 1 else np.linalg.inv(T_21)
+        ref = load_view(
+            persp_dir, ref_cam, self.image_size, self.d_min, self.d_max, K_full[ref_cam], self.resize
+        )
+        src = load_source_rgb(persp_dir, src_cam, self.image_size, K_full[src_cam], self.resize)
         return {
             "rgb_ref": ref["rgb"],
             "rgb_src": src["rgb"][None],
@@ -293,8 +366,8 @@ class TransCG:
             "mask": ref["mask"],
             "K_ref": ref["K"],
             "K_src": src["K"][None],
-            "T_src_ref": self.T_src_ref[None],
-            "sample_id": f"scene{sid}/{p}",
+            "T_src_ref": T.astype(np.float32)[None],
+            "sample_id": f"scene{sid}/{p}" + (f"/cam{ref_cam}" if self.both_cameras else ""),
         }
 
     def __repr__(self) -> str:

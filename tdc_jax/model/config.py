@@ -51,6 +51,11 @@ class ModelConfig:
       conv3d_impl: "auto" (depth-folded 2D convs on CPU, native 3D conv elsewhere), "folded" or "native".
       mask_head: predict transparent-mask logits from the reference view (not in the paper), so the
         network can run without a given mask; False = the paper's network exactly.
+      mask_rgb: the mask head also sees the full-resolution RGB and raw-depth cues (`model.mask_head`);
+        every preset sets it, the default False keeps checkpoints made before it loadable.
+      upsampling: the 2x upsampling of the single-view decoder (DFNet's DUC) and the cost-volume
+        decoder (`layers.SubPixelUp`): "icnr" (sub-pixel conv, ICNR initialisation), "resize" (bilinear
+        resize + conv) or "subpixel" (sub-pixel conv, plain initialisation: the grid artefact).
     """
 
     image_size: tuple[int, int] = (320, 240)
@@ -75,6 +80,8 @@ class ModelConfig:
     fusion_width: int = 32
     conv3d_impl: str = "auto"
     mask_head: bool = True
+    mask_rgb: bool = False
+    upsampling: str = "icnr"
 
     def __post_init__(self) -> None:
         # JSON round trips give lists: store tuples so the config stays hashable (it is a jit static).
@@ -104,6 +111,10 @@ class ModelConfig:
             raise ValueError(f"ModelConfig.dtype={self.dtype!r}: expected one of {_DTYPES}")
         if self.conv3d_impl not in _CONV3D_IMPLS:
             raise ValueError(f"ModelConfig.conv3d_impl={self.conv3d_impl!r}: expected one of {_CONV3D_IMPLS}")
+        if self.upsampling not in ("icnr", "resize", "subpixel"):
+            raise ValueError(
+                f"ModelConfig.upsampling={self.upsampling!r}: expected 'icnr', 'resize' or 'subpixel'"
+            )
         if len(self.feat_widths) != 4 or len(self.feat_blocks) != 4:
             raise ValueError("ModelConfig.feat_widths and feat_blocks need 4 entries (PSMNet's stages)")
         if len(self.cost_widths) < 2:
@@ -167,10 +178,11 @@ class ModelConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {},
+    "paper": dict(mask_rgb=True),
     # Same modules, about 1/15 of the paper's FLOPs per pixel: for the built-in demo, notebooks and tests on
     # a CPU. At 64x48 by default; any size works (multiples of 8, e.g. 128x96, need no padding).
     "small": dict(
+        mask_rgb=True,
         image_size=(64, 48),
         num_planes=16,
         sv_width=16,
@@ -188,6 +200,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # layers that concatenate, two cost-volume scales, fusion, mask head): each compile takes seconds.
     # 32x24 works because the total downsampling is 4 (sv_levels=2).
     "tiny": dict(
+        mask_rgb=True,
         image_size=(32, 24),
         num_planes=8,
         sv_width=8,

@@ -88,7 +88,15 @@ class CostRegularizer(nnx.Module):
             )
             self.dec = nnx.List(
                 [
-                    SubPixelUp(widths[i + 1], widths[i], ndim=3, dtype=dt, impl=impl, rngs=rngs)
+                    SubPixelUp(
+                        widths[i + 1],
+                        widths[i],
+                        ndim=3,
+                        dtype=dt,
+                        impl=impl,
+                        mode=config.upsampling,
+                        rngs=rngs,
+                    )
                     for i in reversed(range(len(widths) - 1))
                 ]
             )

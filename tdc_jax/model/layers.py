@@ -264,9 +264,20 @@ def pixel_shuffle(x: jax.Array, factor: int = 2) -> jax.Array:
     return y.reshape(b, *[n * factor for n in sp], cout)
 
 
+UPSAMPLING_MODES = ("icnr", "resize", "subpixel")
+
+
 class SubPixelUp(nnx.Module):
-    """2x upsampling by a 3x3(x3) conv to 2**k times the channels + pixel shuffle, then BN + ReLU, cropped
-    to `out_shape` (sizes that were odd before a stride-2 conv come back one larger)."""
+    """2x upsampling, then BN + ReLU, cropped to `out_shape` (sizes that were odd before a stride-2 conv
+    come back one larger). Modes:
+
+    - "icnr": a 3x3(x3) conv to 2**k times the channels + pixel shuffle, the conv initialised ICNR-style
+      (Aitken et al. 2017: every sub-position's kernel a copy of one), so at initialisation it is a
+      nearest-neighbour upsampling of one conv and has no checkerboard;
+    - "resize": bilinear 2x resize, then a 3x3(x3) conv (Odena et al. 2016): no sub-pixel phases at all;
+    - "subpixel": the pixel shuffle with independently initialised sub-position kernels (the layout before
+      either fix, whose untrained and trained outputs showed a grid at the shuffle's period).
+    """
 
     def __init__(
         self,
@@ -276,17 +287,27 @@ class SubPixelUp(nnx.Module):
         ndim: int = 2,
         dtype: Any = jnp.float32,
         impl: str = "auto",
+        mode: str = "icnr",
         rngs: nnx.Rngs,
     ):
-        mult = 2**ndim
+        if mode not in UPSAMPLING_MODES:
+            raise ValueError(f"SubPixelUp: mode={mode!r}, expected one of {UPSAMPLING_MODES}")
+        mult = 1 if mode == "resize" else 2**ndim
         if ndim == 3:
             self.conv = Conv3D(in_features, out_features * mult, 3, dtype=dtype, impl=impl, rngs=rngs)
         else:
             self.conv = Conv2D(in_features, out_features * mult, 3, dtype=dtype, rngs=rngs)
+        if mode == "icnr":  # channel index = sub-position * out_features + output channel (pixel_shuffle)
+            k = self.conv.kernel.get_value()
+            self.conv.kernel.set_value(jnp.tile(k[..., :out_features], mult))
         self.bn = batch_norm(out_features, dtype=dtype, rngs=rngs)
+        self.mode, self.ndim = mode, ndim
 
     def __call__(self, x: jax.Array, out_shape: Sequence[int]) -> jax.Array:
-        y = pixel_shuffle(self.conv(x), 2)
+        if self.mode == "resize":
+            y = self.conv(upsample_bilinear(x, 2, axes=tuple(range(1, 1 + self.ndim))))
+        else:
+            y = pixel_shuffle(self.conv(x), 2)
         y = y[(slice(None), *[slice(0, n) for n in out_shape])]
         return jax.nn.relu(self.bn(y))
 

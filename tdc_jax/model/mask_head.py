@@ -5,6 +5,12 @@ resolution, the fraction of valid raw depth in each 4x4 cell and the cell's mean
 at -1): depth sensors miss or misplace transparent surfaces, so holes are a strong cue. It never sees the
 mask, so it can feed the single-view branch. Two 3x3 conv-BN-ReLU layers and a 1x1 conv give one logit
 per feature pixel, bilinearly upsampled to full resolution: a few tenths of a percent of the forward.
+
+With `ModelConfig.mask_rgb` (every preset; not in checkpoints made before it) the head also sees the
+full-resolution RGB and raw-depth cues: the coarse path ends in `FULL_RES_WIDTH` channels instead of a
+logit, upsampled and joined with two full-resolution 3x3 convs over [RGB, valid, normalised depth], and a
+3x3 conv and a 1x1 conv give the logit per pixel. A 4x4 cell straddles the outline of a thin neck or a
+stem; the full-resolution path places the edge (about 0.5 GFLOP at 320x180 on top of the 1/4 path).
 """
 
 from __future__ import annotations
@@ -17,6 +23,7 @@ from tdc_jax.model.layers import Conv2D, ConvBN, avg_pool_factor, upsample_bilin
 from tdc_jax.model.single_view import normalize_depth
 
 DEPTH_CUES = 2  # valid fraction, mean normalised depth
+FULL_RES_WIDTH = 8
 
 
 class MaskHead(nnx.Module):
@@ -29,14 +36,30 @@ class MaskHead(nnx.Module):
             ConvBN(c + DEPTH_CUES, c, 3, dtype=dt, rngs=rngs),
             ConvBN(c, c, 3, dtype=dt, rngs=rngs),
         )
-        self.logits = Conv2D(c, 1, 1, use_bias=True, dtype=dt, rngs=rngs)
         self.config = config
+        if not config.mask_rgb:
+            self.logits = Conv2D(c, 1, 1, use_bias=True, dtype=dt, rngs=rngs)
+            return
+        w = FULL_RES_WIDTH
+        self.coarse = ConvBN(c, w, 1, dtype=dt, rngs=rngs)
+        self.fine = nnx.Sequential(
+            ConvBN(3 + DEPTH_CUES, w, 3, dtype=dt, rngs=rngs), ConvBN(w, w, 3, dtype=dt, rngs=rngs)
+        )
+        self.joint = ConvBN(2 * w, w, 3, dtype=dt, rngs=rngs)
+        self.logits = Conv2D(w, 1, 1, use_bias=True, dtype=dt, rngs=rngs)
 
-    def __call__(self, ref_feat: jax.Array, depth_raw: jax.Array, scale: int) -> jax.Array:
+    def __call__(self, ref_feat: jax.Array, depth_raw: jax.Array, scale: int, rgb: jax.Array) -> jax.Array:
+        """rgb: the reference image (B, H, W, 3) in [0, 1] (used with `mask_rgb`)."""
         cfg = self.config
         dt = jnp.dtype(cfg.dtype)
-        valid = avg_pool_factor((depth_raw > 0).astype(jnp.float32)[..., None], scale)
-        depth = avg_pool_factor(normalize_depth(depth_raw, cfg.depth_min, cfg.depth_max), scale)
+        valid_full = (depth_raw > 0).astype(jnp.float32)[..., None]
+        depth_full = normalize_depth(depth_raw, cfg.depth_min, cfg.depth_max)
+        valid, depth = avg_pool_factor(valid_full, scale), avg_pool_factor(depth_full, scale)
         x = jnp.concatenate([ref_feat.astype(dt), valid.astype(dt), depth.astype(dt)], axis=-1)
-        logits = self.logits(self.net(x)).astype(jnp.float32)
-        return upsample_bilinear(logits, scale)[..., 0]
+        if not cfg.mask_rgb:
+            logits = self.logits(self.net(x)).astype(jnp.float32)
+            return upsample_bilinear(logits, scale)[..., 0]
+        coarse = upsample_bilinear(self.coarse(self.net(x)), scale)
+        fine = self.fine(jnp.concatenate([rgb, valid_full, depth_full], axis=-1).astype(dt))
+        y = self.joint(jnp.concatenate([coarse.astype(dt), fine], axis=-1))
+        return self.logits(y).astype(jnp.float32)[..., 0]

@@ -121,7 +121,7 @@ class TDCNet(nnx.Module):
         feats = feats.reshape(b, v + 1, *feats.shape[1:])
         outputs = {}
         if self.mask_head is not None:
-            outputs["mask_logits"] = self.mask_head(feats[:, 0], depth_raw, FEATURE_SCALE)
+            outputs["mask_logits"] = self.mask_head(feats[:, 0], depth_raw, FEATURE_SCALE, rgb_ref)
         if given_mask is None:
             # sigmoid(logit) > 0.5, with no gradient into the head through the thresholded input.
             mask = jax.nn.sigmoid(jax.lax.stop_gradient(outputs["mask_logits"])) > 0.5

@@ -81,12 +81,21 @@ class DenseStage(nnx.Module):
     """
 
     def __init__(
-        self, in_features: int, width: int, layers: int, growth: int, out: str, *, dtype: Any, rngs: nnx.Rngs
+        self,
+        in_features: int,
+        width: int,
+        layers: int,
+        growth: int,
+        out: str,
+        *,
+        dtype: Any,
+        upsampling: str = "icnr",
+        rngs: nnx.Rngs,
     ):
         self.conv_in = ConvBN(in_features, width, 3, dtype=dtype, rngs=rngs)
         self.dense = DenseBlock(width + 1, layers, growth, dtype=dtype, rngs=rngs)
         if out == "up":
-            self.conv_out = SubPixelUp(growth, width, ndim=2, dtype=dtype, rngs=rngs)
+            self.conv_out = SubPixelUp(growth, width, ndim=2, dtype=dtype, mode=upsampling, rngs=rngs)
         elif out in ("same", "down"):
             stride = 2 if out == "down" else 1
             self.conv_out = ConvBN(growth, width, 3, stride, padding="symmetric", dtype=dtype, rngs=rngs)
@@ -114,7 +123,7 @@ class SingleViewUNet(nnx.Module):
         self.config = config
 
         def stage(cin: int, out: str) -> DenseStage:
-            return DenseStage(cin, c, n, k, out, dtype=dt, rngs=rngs)
+            return DenseStage(cin, c, n, k, out, dtype=dt, upsampling=config.upsampling, rngs=rngs)
 
         # rgb (3) + normalised depth (1) + mask (1) -> 1/2 resolution.
         self.first = ConvBN(5, c, 3, 2, padding="symmetric", dtype=dt, rngs=rngs)

@@ -37,9 +37,17 @@ class DataConfig:
       extrinsic_path: TransCG D435->L515 extrinsic when not at its standard place.
       augment: photometric augmentation of training samples (tdc_jax.data.pipeline); flip_prob: with
         augment, the probability of a geometry-consistent horizontal flip.
+      crop_size: (W, H) of a random window of every training sample at the read size (intrinsics moved
+        to match; None = whole views): the network is fully convolutional, so it trains on crops and runs
+        on whole frames.
+      resize: how a view reaches the model's image size: "stretch" (TransCG's protocol) or "crop" (the
+        centred window of that aspect ratio first; for sets that mix 4:3 and 16:9 views).
+      both_cameras: TransCG layout: each perspective gives two samples, each camera once the reference.
       num_workers: grain worker processes (0 = in-process; tests use 0).
-      synthetic_scenes, synthetic_perspectives, synthetic_spp, synthetic_seed: render parameters of the
-        built-in set (their hash names its cache directory, so changing one renders a new set).
+      synthetic_scenes, synthetic_perspectives, synthetic_spp, synthetic_seed, synthetic_aspects,
+        synthetic_size, synthetic_test_fraction: render parameters of the built-in set (their hash names
+        its cache directory, so changing one renders a new set); synthetic_size None = the model's size;
+        synthetic_version: the renderer's version (None = the newest; an older one renders its set again).
     """
 
     dataset: str = "synthetic"
@@ -51,11 +59,18 @@ class DataConfig:
     extrinsic_path: str | None = None
     augment: bool = False
     flip_prob: float = 0.0
+    crop_size: tuple[int, int] | None = None
+    resize: str = "stretch"
+    both_cameras: bool = False
     num_workers: int = 0
     synthetic_scenes: int = 12
     synthetic_perspectives: int = 6
     synthetic_spp: int = 16
     synthetic_seed: int = 0
+    synthetic_aspects: tuple[str, ...] | None = None
+    synthetic_size: tuple[int, int] | None = None
+    synthetic_test_fraction: float = 0.2
+    synthetic_version: int | None = None
 
     def __post_init__(self) -> None:
         if self.dataset not in DATASETS:
@@ -66,6 +81,17 @@ class DataConfig:
             raise ValueError(f"data.flip_prob={self.flip_prob}: must be in [0, 1]")
         if self.num_workers < 0:
             raise ValueError(f"data.num_workers={self.num_workers}: must be >= 0")
+        if self.resize not in ("stretch", "crop"):
+            raise ValueError(f"data.resize={self.resize!r}: expected 'stretch' or 'crop'")
+        if self.crop_size is not None:
+            crop = tuple(self.crop_size)
+            if len(crop) != 2 or any(isinstance(v, bool) or not isinstance(v, int) or v < 8 for v in crop):
+                raise ValueError(f"data.crop_size={self.crop_size!r}: expected (W, H), integers >= 8")
+            object.__setattr__(self, "crop_size", crop)
+        if self.synthetic_aspects is not None:
+            object.__setattr__(self, "synthetic_aspects", tuple(self.synthetic_aspects))
+        if self.synthetic_size is not None:
+            object.__setattr__(self, "synthetic_size", tuple(self.synthetic_size))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -32,6 +32,7 @@ def train_iterator(source: Any, config: TrainConfig, local_batch_size: int) -> A
         shuffle=True,
         augment=config.data.augment,
         flip_prob=config.data.flip_prob,
+        crop_size=config.data.crop_size,
         num_epochs=None,
         drop_remainder=True,
         shard_by_process=True,

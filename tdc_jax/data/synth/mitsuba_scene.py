@@ -248,7 +248,14 @@ def render_rgb(mi_scene, sensor_index: int, spp: int, seed: int, max_depth: int)
     """Path-traced linear RGB (H, W, 3) float32."""
     integ = _mi.load_dict({"type": "path", "max_depth": max_depth})
     out = _mi.render(mi_scene, integrator=integ, sensor=sensor_index, spp=spp, seed=seed)
+    _raise_if_stopped(integ)
     return np.array(out, dtype=np.float32)[..., :3]
+
+
+def _raise_if_stopped(integ) -> None:
+    """Mitsuba catches SIGINT during a render and returns the partial image: never let one through."""
+    if integ.should_stop():
+        raise KeyboardInterrupt("Mitsuba's render was interrupted; its partial image is discarded")
 
 
 def _shape_aov_ids(mi_scene) -> list[int]:
@@ -267,6 +274,7 @@ def aov_pass(mi_scene, sensor_index: int, owner: dict[str, int], C_cv: np.ndarra
     (-1 = surroundings or miss), camera-frame normals (H, W, 3) facing the camera."""
     integ = _mi.load_dict({"type": "aov", "aovs": "p:position,si:shape_index,nn:sh_normal"})
     out = np.array(_mi.render(mi_scene, integrator=integ, sensor=sensor_index, spp=1), dtype=np.float64)
+    _raise_if_stopped(integ)
     pos, si, nrm = out[..., 0:3], np.rint(out[..., 3]).astype(np.int64), out[..., 4:7]
     hit = si > 0  # 0 where the ray missed
     W2C = np.linalg.inv(C_cv)

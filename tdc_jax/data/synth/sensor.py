@@ -9,8 +9,9 @@ How each is made (all drawn from `rng`, so a view's raw depth is a function of i
 - glass, per object: a smooth random field splits its pixels into holes, see-through and correct returns
   in drawn proportions; see-through depth is the surface plus a few centimetres (the IR pattern matched
   on the far wall and through it), never past the background behind;
-- the stereo shadow: a pixel the second imager (to the right) cannot see past a nearer object is lost,
-  a band on the left of near objects as wide as their disparity step;
+- the stereo shadow: a pixel the second imager (to the right) cannot see past a nearer opaque object is
+  lost, a band on the left of near objects as wide as their disparity step (glass lets the pattern
+  through; before render version 5 it cast the shadow too);
 - edge dropout at depth discontinuities and at grazing surfaces; dropout on dark and metal surfaces;
   low-frequency blotches of lost depth; speckle;
 - noise growing with z^2, spatially correlated over a pixel or two; the PNG unit's quantisation is the
@@ -34,6 +35,15 @@ MEASURED = {
     "mask_cover": (0.03, 0.13),
 }
 STEREO_BASELINE_M = 0.05  # D435's depth imagers (50 mm); the shadow band scales with it
+# What differs by render version (`render.RENDER_VERSION`); dropout ranges are (low, high) of a per-view
+# uniform draw. Version 4 (the pretrained network's training set) let glass cast the stereo shadow like an
+# opaque object: it lost 20.7% of the pixels in the ring around the objects on average, over the measured
+# 4-20% (the shadow alone covered 12-23% of the ring). The projector's pattern and the second imager see
+# through glass, so from version 5 only opaque surfaces cast it.
+SENSOR_PARAMS = {
+    4: {"edge_dropout": (0.05, 0.35), "near_glass_dropout": (0.0, 0.05), "glass_casts_shadow": True},
+    5: {"edge_dropout": (0.05, 0.35), "near_glass_dropout": (0.0, 0.05), "glass_casts_shadow": False},
+}
 
 
 def smooth_field(shape: tuple[int, int], cells: int, rng: np.random.Generator) -> np.ndarray:
@@ -84,14 +94,17 @@ def simulate_sensor(
     normals: np.ndarray,
     fx: float,
     rng: np.random.Generator,
+    version: int = max(SENSOR_PARAMS),
 ) -> np.ndarray:
     """Raw depth (H, W) metres, 0 where the sensor returns nothing.
 
     z_gt: rendered z-depth with the glass; z_bg: with the glass removed (what the pattern meets through
     it); obj: object index hit per pixel (-1 for the surroundings); glass_ids / metal_ids: indices of
     glass and metal objects; luminance: the rendered RGB's luminance (H, W) in [0, 1] (a stand-in for IR
-    albedo); normals: camera-frame unit normals (H, W, 3); fx: focal length in pixels.
+    albedo); normals: camera-frame unit normals (H, W, 3); fx: focal length in pixels; version: the
+    render version whose SENSOR_PARAMS apply.
     """
+    params = SENSOR_PARAMS[version]
     h, w = z_gt.shape
     scale = w / 1280.0  # the statistics were measured at 1280 wide: pixel widths scale with the image
     glass = np.isin(obj, glass_ids) & (z_gt > 0)
@@ -110,8 +123,9 @@ def simulate_sensor(
         raw[through] = np.where(np.isfinite(behind[through]), behind[through], 0.0)
 
     # Outside the glass: the stereo shadow, edges and grazing angles, dark and metal surfaces, blotches.
-    lost = stereo_shadow(np.where(glass, z_gt, raw), fx * 0.75)  # the IR imagers' wider field: shorter fx
-    edges = depth_edges(z_gt) & (rng.random((h, w)) < rng.uniform(0.05, 0.35))
+    shadowing = np.where(glass, z_gt, raw) if params["glass_casts_shadow"] else z_bg
+    lost = stereo_shadow(shadowing, fx * 0.75)  # the IR imagers' wider field: shorter fx
+    edges = depth_edges(z_gt) & (rng.random((h, w)) < rng.uniform(*params["edge_dropout"]))
     k = max(1, round(3 * scale)) | 1
     lost |= cv2.dilate(edges.astype(np.uint8), np.ones((k, k), np.uint8)) > 0
     facing = np.abs(normals[..., 2])
@@ -122,7 +136,7 @@ def simulate_sensor(
     lost |= metal & (smooth_field((h, w), 25, rng) < rng.uniform(0.3, 0.8))
     lost |= smooth_field((h, w), rng.uniform(4, 16), rng) < rng.uniform(0.0, 0.12)
     near = cv2.dilate(glass.astype(np.uint8), np.ones((k + 2, k + 2), np.uint8)) > 0
-    lost |= near & ~glass & (rng.random((h, w)) < rng.uniform(0.0, 0.05))
+    lost |= near & ~glass & (rng.random((h, w)) < rng.uniform(*params["near_glass_dropout"]))
     lost |= rng.random((h, w)) < 0.003
     raw[lost & ~glass] = 0.0
 

@@ -1,0 +1,67 @@
+"""Pretrained config: the network shipped in `tdc_jax/pretrained/tabletop/`, trained only on our renders.
+
+    tdc-jax render --out data/tabletop --scenes 300 --perspectives 5 --size 320x240 --aspects 4:3,16:9 \\
+        --spp 8 --seed 0 --test-fraction 0.1                    # 3,000 views; 75-95 min on 2 cores
+    tdc-jax train --config pretrained --workdir runs/pretrained --set data.root=data/tabletop
+    python -m tdc_jax.pretrained export runs/pretrained tabletop   # weights + model card into the package
+
+(Without `--set data.root` the same set is rendered into the user cache first.) Rerunning the train
+command resumes from the latest checkpoint, exactly.
+
+Data: 300 scenes x 5 perspectives of the generator's version 4 (pinned: the set this network was trained
+on; version 5 drops fewer depth pixels at object edges), half at 4:3 (320x240) and half at 16:9 (320x180);
+each perspective gives two samples (each camera once the reference): 2,700 training and 300 test samples.
+Views are read at 320x180 (4:3 ones centre-cropped to 16:9, never stretched), and training takes random
+256x144 crops of them at the native scale (intrinsics moved to match), with colour jitter, blur, noise
+and flips. Network: the `small` preset at a 320x180 working size, 45 planes over 0.25-2.0 m (3.9 cm apart,
+soft-argmin between them), mask head with full-resolution RGB, its loss weight 0.5 (the demo's 0.1 left
+the head at IoU 0.2). Schedule: Adam, batch 4, cosine decay from 2e-3 after 200 warm-up steps.
+
+Expected: the model card, tdc_jax/pretrained/tabletop/MODEL_CARD.md (measured figures, with `raw` and
+`fill`).
+"""
+
+from tdc_jax.losses import LossWeights
+from tdc_jax.model import ModelConfig
+from tdc_jax.train.config import DataConfig, TrainConfig
+
+WORK_SIZE = (320, 180)
+CROP_SIZE = (256, 144)
+STEPS = 12000
+
+
+def get_config(variant: str | None = None) -> TrainConfig:
+    if variant is not None:
+        raise ValueError(f"config pretrained has no variants, got {variant!r}")
+    return TrainConfig(
+        name="pretrained",
+        model=ModelConfig.preset("small", image_size=WORK_SIZE, num_planes=45, depth_min=0.25, depth_max=2.0),
+        loss=LossWeights(mask=0.5),
+        data=DataConfig(
+            synthetic_scenes=300,
+            synthetic_perspectives=5,
+            synthetic_spp=8,
+            synthetic_seed=0,
+            synthetic_aspects=("4:3", "16:9"),
+            synthetic_size=(320, 240),
+            synthetic_test_fraction=0.1,
+            synthetic_version=4,
+            resize="crop",
+            both_cameras=True,
+            crop_size=CROP_SIZE,
+            augment=True,
+            flip_prob=0.5,
+        ),
+        batch_size=4,
+        steps=STEPS,
+        learning_rate=2e-3,
+        lr_schedule="cosine",
+        warmup_steps=200,
+        log_every=25,
+        checkpoint_every=250,
+        keep_checkpoints=2,
+        eval_every=2000,
+        eval_batches=25,
+        eval_batch_size=4,
+        eval_images=8,
+    )

@@ -1,0 +1,5 @@
+import sys
+
+from tdc_jax.pretrained.export import main
+
+sys.exit(main())

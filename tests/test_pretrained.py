@@ -1,0 +1,75 @@
+"""Shipped networks: export from a run, load with the SHA-256 checked, the same outputs as the network
+exported; a damaged or unknown one is refused by name. And the network the package ships loads."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from flax import nnx
+
+from tdc_jax import pretrained
+from tdc_jax.configs.smoke import get_config
+from tdc_jax.inference import forward_maps
+from tdc_jax.model import TDCNet, example_batch
+from tdc_jax.pretrained import export as export_mod
+
+
+@pytest.fixture
+def shipped(tmp_path, monkeypatch):
+    """A tiny network (random weights, BatchNorm statistics moved off their init) exported into a
+    temporary package folder through `export`, with load_run standing in for a training run."""
+    monkeypatch.setattr(pretrained, "HERE", tmp_path)
+    monkeypatch.setattr(export_mod, "HERE", tmp_path)
+    config = get_config()
+    model = TDCNet(config.model, rngs=nnx.Rngs(7))
+    for path, var in nnx.to_flat_state(nnx.state(model)):
+        if isinstance(var, nnx.BatchStat):
+            var.set_value(var.get_value() + 0.1 * len(path))  # a trained network's statistics differ
+    nnx.update(model, nnx.state(model))
+    model.eval()
+    import tdc_jax.train.checkpoint as checkpoint
+
+    monkeypatch.setattr(checkpoint, "load_run", lambda run, step=None: (model, config, 8))
+    out = export_mod.export("runs/x", "tiny-test")
+    return out, model
+
+
+def test_export_then_load_gives_the_same_network(shipped):
+    folder, model = shipped
+    assert pretrained.names() == ["tiny-test"]
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["step"] == 8 and set(manifest["sha256"]) == {"weights.npz", "config.json"}
+    loaded, config = pretrained.load("tiny-test")
+    assert config.name == "smoke"
+    batch = example_batch(1, 1, config.model.image_size)
+    a, b = forward_maps(model, batch), forward_maps(loaded, batch)
+    for k in ("depth", "depth_single", "depth_multi", "mask_prob"):
+        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]))
+
+
+def test_a_damaged_file_or_an_unknown_name_is_refused(shipped):
+    folder, _ = shipped
+    with pytest.raises(pretrained.PretrainedError, match="no pretrained network 'nope'.*tiny-test"):
+        pretrained.load("nope")
+    weights = folder / "weights.npz"
+    weights.write_bytes(weights.read_bytes()[:-10] + bytes(10))
+    with pytest.raises(pretrained.PretrainedError, match="does not match the SHA-256"):
+        pretrained.load("tiny-test")
+
+
+def test_export_refuses_to_replace_a_shipped_network(shipped):
+    with pytest.raises(FileExistsError, match="--overwrite"):
+        export_mod.export("runs/x", "tiny-test")
+    assert export_mod.main(["export", "runs/x", "tiny-test"]) == 2
+
+
+@pytest.mark.skipif(not pretrained.names(), reason="no network shipped yet")
+def test_the_shipped_network_loads_and_runs():
+    model, config = pretrained.load()
+    assert config.name == "pretrained" and pretrained.DEFAULT_NAME in pretrained.names()
+    size = (64, 36)  # fully convolutional: a small input keeps the test's compile short
+    maps = forward_maps(model, example_batch(1, 1, size))
+    assert np.isfinite(np.asarray(maps["depth"])).all()
+    assert config.model.depth_min <= float(np.asarray(maps["depth"]).min())
