@@ -23,9 +23,10 @@ Ctrl-C reaches only the parent, which stops the workers (the CLI and the built-i
 script that asks for several needs multiprocessing's `if __name__ == "__main__":` guard). Mitsuba
 catches SIGINT itself and returns a partial image: every render pass checks `should_stop()` and
 discards it, so the command exits 130 with nothing partial written. Files are written atomically, and
-each perspective ends with `render.json`: the render settings and the SHA-256 of its ten files. A perspective counts as done only
-when its record matches its files and settings; a resumed render verifies every record and re-renders
-what does not match. The root metadata.json, written last, is what makes the folder a dataset.
+each perspective ends with `render.json`: the render settings and the SHA-256 of its ten files. A
+perspective counts as done only when its record matches its files and settings; a resumed render
+verifies every record and re-renders what does not match. The root metadata.json, written last, is what
+makes the folder a dataset.
 """
 
 from __future__ import annotations
