@@ -346,8 +346,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
         "run's own test split (for the built-in synthetic set, its cached render). Writes OUT/metrics.json "
         "and OUT/images/ (default OUT: WORKDIR/eval/<dataset>-<split>-step<N>).",
     )
-    p.add_argument("--workdir", required=True, help="training run directory (holds checkpoints/)")
-    p.add_argument("--step", type=int, help="checkpoint step (default: the latest)")
+    _add_network_arguments(p)
     p.add_argument("--data", help="dataset root directory (default: the run's own data)")
     p.add_argument(
         "--dataset",
@@ -363,7 +362,10 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
         "six and their mean (default: every test scene at once)",
     )
     p.add_argument("--extrinsic", help="TransCG T_camera2_camera1.npy when not at its standard place")
-    p.add_argument("--out", help="output directory (default: WORKDIR/eval/<dataset>-<split>-step<N>)")
+    p.add_argument(
+        "--out",
+        help="output directory (default: WORKDIR/eval/<dataset>-<split>-step<N>; needed with --pretrained)",
+    )
     p.add_argument("--batch-size", type=int, help="batch size (default: the run's eval_batch_size)")
     p.add_argument("--max-batches", type=int, help="score only the first N batches")
     p.add_argument("--max-images", type=int, default=8, help="images written to OUT/images (default: 8)")
@@ -384,20 +386,32 @@ def _evaluate(args: argparse.Namespace) -> int:
             raise ValueError(f"--max-batches must be >= 1, got {args.max_batches}")
         if args.max_images < 0:
             raise ValueError(f"--max-images must be >= 0, got {args.max_images}")
-        checkpointer = Checkpointer.of_run(args.workdir)
-        try:
-            step, config = checkpointer.step_and_config(args.step)
-        finally:
-            checkpointer.close()
-        if args.out:
+        network = None
+        if args.pretrained is not None:
+            if not args.out:
+                raise ValueError(
+                    "--pretrained needs --out (a network shipped in the package has no run directory)"
+                )
             out = Path(args.out)
+            _refuse_existing_out(out, args.overwrite)
+            network = _load_network(args)
+            step = None
         else:
-            name = "-".join(x for x in (dataset or config.data.dataset, args.split, args.category) if x)
-            out = Path(args.workdir) / "eval" / f"{name}-step{step}"
-        _refuse_existing_out(out, args.overwrite)
+            checkpointer = Checkpointer.of_run(args.workdir)
+            try:
+                step, config = checkpointer.step_and_config(args.step)
+            finally:
+                checkpointer.close()
+            if args.out:
+                out = Path(args.out)
+            else:
+                name = "-".join(x for x in (dataset or config.data.dataset, args.split, args.category) if x)
+                out = Path(args.workdir) / "eval" / f"{name}-step{step}"
+            _refuse_existing_out(out, args.overwrite)
         report = evaluate_run(
             args.workdir,
             out,
+            network=network,
             step=step,
             dataset=dataset,
             root=args.data,
@@ -416,7 +430,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         print(f"error: {e}; evaluate another checkpoint with --step", file=sys.stderr)
         return 2
     print(
-        f"{report['config']} step {report['step']} on {report['dataset']} {report['split']}"
+        f"{_network_label(report)} on {report['dataset']} {report['split']}"
         f"{' ' + report['category'] if report['category'] else ''} ({report['num_samples']} samples, "
         f"{report['root']}):"
     )

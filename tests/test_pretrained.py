@@ -73,3 +73,29 @@ def test_the_shipped_network_loads_and_runs():
     maps = forward_maps(model, example_batch(1, 1, size))
     assert np.isfinite(np.asarray(maps["depth"])).all()
     assert config.model.depth_min <= float(np.asarray(maps["depth"]).min())
+
+
+def test_evaluate_and_predict_take_a_shipped_network(shipped, tmp_path, capsys):
+    from tdc_jax.cli import main
+    from tdc_jax.data.render import render_dataset
+
+    data = render_dataset(
+        tmp_path / "set", 2, image_size=(32, 24), spp=1, perspectives_per_scene=1, progress=False
+    )
+    out = tmp_path / "eval"
+    args = [
+        "evaluate",
+        "--pretrained",
+        "tiny-test",
+        "--data",
+        str(data),
+        "--max-images",
+        "0",
+        "--no-progress",
+    ]
+    assert main([*args, "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "pretrained tiny-test on transcg test" in printed and "fill" in printed
+    assert json.loads((out / "metrics.json").read_text())["pretrained"] == "tiny-test"
+    assert main(args) == 2  # no run directory to write into
+    assert "--pretrained needs --out" in capsys.readouterr().err

@@ -15,7 +15,8 @@ Views are read at 320x180 (4:3 ones centre-cropped to 16:9, never stretched), an
 256x144 crops of them at the native scale (intrinsics moved to match), with colour jitter, blur, noise
 and flips. Network: the `small` preset at a 320x180 working size, 45 planes over 0.25-2.0 m (3.9 cm apart,
 soft-argmin between them), mask head with full-resolution RGB, its loss weight 0.5 (the demo's 0.1 left
-the head at IoU 0.2). Schedule: Adam, batch 4, cosine decay from 2e-3 after 200 warm-up steps.
+the head at IoU 0.2). Schedule: Adam, batch 4, 2,000 steps (8,000 samples, 3 epochs: 4.4 s a step on the 2-core machine,
+about 2.5 h), cosine decay from 2e-3 after 100 warm-up steps; validation on 100 test samples every 500.
 
 Expected: the model card, tdc_jax/pretrained/tabletop/MODEL_CARD.md (measured figures, with `raw` and
 `fill`).
@@ -27,7 +28,7 @@ from tdc_jax.train.config import DataConfig, TrainConfig
 
 WORK_SIZE = (320, 180)
 CROP_SIZE = (256, 144)
-STEPS = 12000
+STEPS = 2000  # 4.4 s a step on the 2-core Intel machine (measured): 2.5 h
 
 
 def get_config(variant: str | None = None) -> TrainConfig:
@@ -56,11 +57,11 @@ def get_config(variant: str | None = None) -> TrainConfig:
         steps=STEPS,
         learning_rate=2e-3,
         lr_schedule="cosine",
-        warmup_steps=200,
+        warmup_steps=100,
         log_every=25,
-        checkpoint_every=250,
+        checkpoint_every=100,
         keep_checkpoints=2,
-        eval_every=2000,
+        eval_every=500,
         eval_batches=25,
         eval_batch_size=4,
         eval_images=8,

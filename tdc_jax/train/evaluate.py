@@ -280,10 +280,11 @@ def mean_over(results: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, float
 
 
 def evaluate_run(
-    workdir: str | Path,
+    workdir: str | Path | None,
     out_dir: str | Path,
     *,
     step: int | None = None,
+    network: tuple[Any, Any, dict[str, Any]] | None = None,
     dataset: str | None = None,
     root: str | Path | None = None,
     split: str = "test",
@@ -294,8 +295,9 @@ def evaluate_run(
     max_images: int = 8,
     progress: bool = True,
 ) -> dict[str, Any]:
-    """Load run `workdir` (checkpoint `step`, default latest), score it on a test set and write
-    out_dir/metrics.json and out_dir/images/. category "all" scores each ClearPose test category
+    """Load run `workdir` (checkpoint `step`, default latest), or take `network` = (model, TrainConfig,
+    what the report says of it, e.g. {"pretrained": name}) with workdir None, score it on a test set and
+    write out_dir/metrics.json and out_dir/images/. category "all" scores each ClearPose test category
     (images under out_dir/images/<category>/) and their mean (the paper's Tables 3 and 4 average the
     six); categories with no sample on disk are named in a warning and in "categories_missing", and left
     out of the mean. Returns what metrics.json holds.
@@ -305,11 +307,16 @@ def evaluate_run(
     from tdc_jax.train.checkpoint import Checkpointer, load_run
     from tdc_jax.train.inputs import eval_batches
 
-    checkpointer = Checkpointer.of_run(workdir)
-    try:
-        step, config = checkpointer.step_and_config(step)
-    finally:
-        checkpointer.close()
+    if (network is None) == (workdir is None):
+        raise ValueError("evaluate_run: give a run directory or a network, not both or neither")
+    if network is not None:
+        config = network[1]
+    else:
+        checkpointer = Checkpointer.of_run(workdir)
+        try:
+            step, config = checkpointer.step_and_config(step)
+        finally:
+            checkpointer.close()
     categories = sorted(TEST_CATEGORIES) if category == "all" else [category]
     # The data is checked before the (slower) model load, so a wrong --data fails at once.
     built = {
@@ -336,7 +343,7 @@ def evaluate_run(
                 stacklevel=2,
             )
         built = {c: s for c, s in built.items() if len(s)}
-    model, _, _ = load_run(workdir, step)
+    model = network[0] if network is not None else load_run(workdir, step)[0]
     batch_size = batch_size or config.eval_batch_size
     out_dir = Path(out_dir)
     per_category = {}
@@ -353,9 +360,9 @@ def evaluate_run(
         )
         check_scored(result, f"{c or split} ({len(source)} samples)")
         per_category[c] = {"num_samples": len(source), **result}
+    source = network[2] if network is not None else {"workdir": str(Path(workdir).absolute()), "step": step}
     report: dict[str, Any] = {
-        "workdir": str(Path(workdir).absolute()),
-        "step": step,
+        **source,
         "config": config.name,
         "dataset": dataset or config.data.dataset,
         "root": str(root or getattr(next(iter(built.values())), "root", "")),
