@@ -278,7 +278,7 @@ def _check_data(args: argparse.Namespace) -> int:
         print(f"sensor statistics over {len(rows)} camera views:")
         print(stats.format_table(stats.summarize(rows)))
         if args.stats_figure:
-            print(f"wrote {stats.sensor_stats_figure(rows, args.stats_figure, title=str(args.root))}")
+            print(f"wrote {stats.sensor_stats_figure(rows, args.stats_figure, title=Path(args.root).name)}")
     return 0 if report.ok else 1
 
 

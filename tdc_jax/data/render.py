@@ -213,7 +213,9 @@ def render_scene(
     _write_npy_atomic(calib / INTRINSICS_NAMES[2][0], rig["K2"])
     _write_npy_atomic(scene_dir / EXTRINSIC_NAME, rig["T21"])
     if todo:
-        mis.mitsuba(config["variant"])
+        # One render thread: with several, the scalar variant's samples depend on which thread took which
+        # block (measured: two renders in one process differed); parallelism comes from `workers`.
+        mis.mitsuba(config["variant"], threads=1)
         size = tuple(rig["size"])
         sensors = []  # per perspective and camera: a path-tracing sensor, then a pixel-centre AOV sensor
         for C1, C2 in cams:

@@ -59,18 +59,19 @@ def resolve_variant(variant: str) -> str:
 
 
 def mitsuba(variant: str = "scalar_rgb", threads: int | None = None):
-    """Import Mitsuba once in `variant` (resolved), with `threads` render threads (None: all cores)."""
+    """Mitsuba in `variant` (resolved; switched if another was set before in this process), with `threads`
+    render threads (None: all cores)."""
     global _mi
-    if _mi is None:
-        if variant == "llvm_ad_rgb":
-            os.environ.setdefault("DRJIT_LIBLLVM_PATH", find_libllvm() or "")
-        import drjit
-        import mitsuba as mi
+    if variant == "llvm_ad_rgb":
+        os.environ.setdefault("DRJIT_LIBLLVM_PATH", find_libllvm() or "")
+    import drjit
+    import mitsuba as mi
 
+    if mi.variant() != variant:
         mi.set_variant(variant)
-        if threads:
-            drjit.set_thread_count(int(threads))
-        _mi = mi
+    if threads:
+        drjit.set_thread_count(int(threads))
+    _mi = mi
     return _mi
 
 

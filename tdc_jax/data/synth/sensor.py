@@ -37,9 +37,10 @@ MEASURED = {
 STEREO_BASELINE_M = 0.05  # D435's depth imagers (50 mm); the shadow band scales with it
 # What differs by render version (`render.RENDER_VERSION`); dropout ranges are (low, high) of a per-view
 # uniform draw. Version 4 (the pretrained network's training set) let glass cast the stereo shadow like an
-# opaque object: it lost 20.7% of the pixels in the ring around the objects on average, over the measured
-# 4-20% (the shadow alone covered 12-23% of the ring). The projector's pattern and the second imager see
-# through glass, so from version 5 only opaque surfaces cast it.
+# opaque object: the ring around the objects lost 19.8% of its pixels on average over that set's 3,000
+# views, at the top of the measured 4-20%, and 24.6% on the sensor test's small render (the shadow alone
+# covered 12-23% of the ring). The projector's pattern and the second imager see through glass, so from
+# version 5 only opaque surfaces cast it (14.0% on the same test render).
 SENSOR_PARAMS = {
     4: {"edge_dropout": (0.05, 0.35), "near_glass_dropout": (0.0, 0.05), "glass_casts_shadow": True},
     5: {"edge_dropout": (0.05, 0.35), "near_glass_dropout": (0.0, 0.05), "glass_casts_shadow": False},
