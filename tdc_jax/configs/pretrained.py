@@ -1,22 +1,23 @@
 """Pretrained config: the network shipped in `tdc_jax/pretrained/tabletop/`, trained only on our renders.
 
     tdc-jax render --out data/tabletop --scenes 300 --perspectives 5 --size 320x240 --aspects 4:3,16:9 \\
-        --spp 8 --seed 0 --test-fraction 0.1                    # 3,000 views; 75-95 min on 2 cores
+        --spp 8 --seed 0 --test-fraction 0.1                    # 3,000 views; 66 min on 2 cores
     tdc-jax train --config pretrained --workdir runs/pretrained --set data.root=data/tabletop
-    python -m tdc_jax.pretrained export runs/pretrained tabletop   # weights + model card into the package
+    python -m tdc_jax.pretrained export runs/pretrained tabletop   # the weights into the package
 
 (Without `--set data.root` the same set is rendered into the user cache first.) Rerunning the train
 command resumes from the latest checkpoint, exactly.
 
 Data: 300 scenes x 5 perspectives of the generator's version 4 (pinned: the set this network was trained
-on; version 5 drops fewer depth pixels at object edges), half at 4:3 (320x240) and half at 16:9 (320x180);
+on; version 5's glass casts no stereo shadow), half at 4:3 (320x240) and half at 16:9 (320x180);
 each perspective gives two samples (each camera once the reference): 2,700 training and 300 test samples.
 Views are read at 320x180 (4:3 ones centre-cropped to 16:9, never stretched), and training takes random
 256x144 crops of them at the native scale (intrinsics moved to match), with colour jitter, blur, noise
 and flips. Network: the `small` preset at a 320x180 working size, 45 planes over 0.25-2.0 m (3.9 cm apart,
 soft-argmin between them), mask head with full-resolution RGB, its loss weight 0.5 (the demo's 0.1 left
-the head at IoU 0.2). Schedule: Adam, batch 4, 2,000 steps (8,000 samples, 3 epochs: 4.4 s a step on the 2-core machine,
-about 2.5 h), cosine decay from 2e-3 after 100 warm-up steps; validation on 100 test samples every 500.
+the head at IoU 0.2). Schedule: Adam, batch 4, 2,000 steps (8,000 samples, 3 epochs: 4.4 s a step on the
+2-core machine, about 2.5 h), cosine decay from 2e-3 after 100 warm-up steps; validation on 100 test
+samples every 500.
 
 Expected: the model card, tdc_jax/pretrained/tabletop/MODEL_CARD.md (measured figures, with `raw` and
 `fill`).
