@@ -226,6 +226,8 @@ def render_scene(
     for p in todo:
         persp_dir = scene_dir / str(p)
         (persp_dir / RECORD_NAME).unlink(missing_ok=True)  # the record is written last, after the files
+        for stale in persp_dir.glob(".*.tmp"):  # an atomic write's temp file, left by a killed render
+            stale.unlink(missing_ok=True)
         # Per-view generator: a resumed render draws the same noise for a view whatever was done before.
         vrng = np.random.default_rng([config["seed"], scene_id, p, 1])
         for c in (1, 2):

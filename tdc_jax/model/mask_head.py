@@ -10,7 +10,8 @@ With `ModelConfig.mask_rgb` (every preset; not in checkpoints made before it) th
 full-resolution RGB and raw-depth cues: the coarse path ends in `FULL_RES_WIDTH` channels instead of a
 logit, upsampled and joined with two full-resolution 3x3 convs over [RGB, valid, normalised depth], and a
 3x3 conv and a 1x1 conv give the logit per pixel. A 4x4 cell straddles the outline of a thin neck or a
-stem; the full-resolution path places the edge (about 0.5 GFLOP at 320x180 on top of the 1/4 path).
+stem; the full-resolution path places the edge (5.4% of the `small` network's forward FLOPs at 128x96,
+against 0.7% for the 1/4 path alone: `tests/test_model.py`).
 """
 
 from __future__ import annotations
