@@ -208,6 +208,8 @@ def render_scene(
     cams = [(C1, C1 @ np.linalg.inv(rig["T21"])) for C1 in poses]
     settings = {k: config[k] for k in sorted(config)}
     todo = [p for p in range(P) if perspective_problem(scene_dir / str(p), settings) is not None]
+    for stale in [*scene_dir.glob(".*.tmp"), *scene_dir.glob("camera_intrinsics/.*.tmp")]:
+        stale.unlink(missing_ok=True)  # an atomic write's temp file, left by a killed render
     calib = scene_dir / "camera_intrinsics"
     _write_npy_atomic(calib / INTRINSICS_NAMES[1][0], rig["K1"])
     _write_npy_atomic(calib / INTRINSICS_NAMES[2][0], rig["K2"])
