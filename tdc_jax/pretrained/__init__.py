@@ -78,7 +78,7 @@ def load(name: str | None = None) -> tuple[Any, Any]:
     model = TDCNet(config.model, rngs=nnx.Rngs(0))
     with np.load(d / "weights.npz", allow_pickle=False) as weights:
         arrays = {k: weights[k] for k in weights.files}
-    flat = _flat_arrays(model)
+    flat = state_arrays(model)
     missing, unknown = sorted(set(flat) - set(arrays)), sorted(set(arrays) - set(flat))
     if missing or unknown:
         raise PretrainedError(
@@ -99,7 +99,8 @@ def load(name: str | None = None) -> tuple[Any, Any]:
     return model, config
 
 
-def _flat_arrays(model: Any) -> dict[str, np.ndarray]:
+def state_arrays(model: Any) -> dict[str, np.ndarray]:
+    """{dotted path: float32 array} of every parameter and BatchNorm statistic of `model`."""
     from flax import nnx
 
     return {
@@ -107,11 +108,6 @@ def _flat_arrays(model: Any) -> dict[str, np.ndarray]:
         for path, var in nnx.to_flat_state(nnx.state(model))
         if isinstance(var, nnx.Param | nnx.BatchStat)
     }
-
-
-def state_arrays(model: Any) -> dict[str, np.ndarray]:
-    """{dotted path: float32 array} of every parameter and BatchNorm statistic of `model`."""
-    return _flat_arrays(model)
 
 
 __all__ = ["DEFAULT_NAME", "PretrainedError", "folder", "load", "names", "state_arrays", "verified_folder"]

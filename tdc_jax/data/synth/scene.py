@@ -50,11 +50,6 @@ def rot_z(a: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
-def _roll(a: float) -> np.ndarray:
-    """Rotation about the camera's optical axis (z) by a radians."""
-    return rot_z(a)
-
-
 def image_shape(width: int, aspect: str) -> tuple[int, int]:
     """(W, H) of an image `width` wide at `aspect` ("4:3" or "16:9"), H even."""
     return width, 2 * round(width * ASPECTS[aspect] / 2)
@@ -83,7 +78,7 @@ def sample_rig(width: int, aspects: tuple[str, ...], rng: np.random.Generator) -
     side = 1.0 if rng.random() < 0.7 else -1.0
     centre2 = np.array([side * rng.uniform(0.05, 0.25), rng.uniform(-0.03, 0.03), rng.uniform(-0.03, 0.03)])
     C21 = look_at(centre2, np.array([0.0, 0.0, rng.uniform(0.5, 1.0)]), up=(0.0, -1.0, 0.0))
-    C21[:3, :3] = C21[:3, :3] @ _roll(rng.uniform(-0.05, 0.05))
+    C21[:3, :3] = C21[:3, :3] @ rot_z(rng.uniform(-0.05, 0.05))
     return {
         "aspect": aspect,
         "size": list(size),
@@ -227,5 +222,5 @@ def sample_perspective(rng: np.random.Generator, scene: dict[str, Any]) -> np.nd
     az, el, dist = rng.uniform(0, 2 * math.pi), math.radians(rng.uniform(20, 80)), rng.uniform(near, 1.3)
     eye = target + dist * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
     C = look_at(eye, target)
-    C[:3, :3] = C[:3, :3] @ _roll(math.radians(rng.uniform(-10, 10)))
+    C[:3, :3] = C[:3, :3] @ rot_z(math.radians(rng.uniform(-10, 10)))
     return C
