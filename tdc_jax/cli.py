@@ -306,17 +306,18 @@ def _add_network_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--step", type=int, help="with --workdir: checkpoint step (default: the latest)")
 
 
-def _load_network(args: argparse.Namespace, check=None) -> tuple:
+def _load_network(args: argparse.Namespace, check=None, module: bool = True) -> tuple:
     """(model in eval mode, its TrainConfig, what the outputs say of it: {workdir, step, config} or
     {pretrained, config}) from --pretrained or --workdir/--step; check(config), if given, runs before a
-    checkpoint is restored (cheap input checks fail before the slow load)."""
+    checkpoint is restored (cheap input checks fail before the slow load). module=False: the network
+    comes as its `inference.Network` (a pretrained one with no module built: predict's warm start)."""
     if args.pretrained is not None:
         if args.step is not None:
             raise ValueError("--step applies to --workdir, not to --pretrained")
         from tdc_jax import pretrained
 
         name = args.pretrained or pretrained.DEFAULT_NAME
-        model, config = pretrained.load(name)
+        model, config = (pretrained.load if module else pretrained.load_network)(name)
         if check is not None:
             check(config)
         return model, config, {"pretrained": name, "config": config.name}
@@ -330,6 +331,10 @@ def _load_network(args: argparse.Namespace, check=None) -> tuple:
     if check is not None:
         check(config)
     model, config, step = load_run(args.workdir, step)
+    if not module:
+        from tdc_jax.inference import Network
+
+        model = Network.of(model)
     return model, config, {"workdir": str(Path(args.workdir).absolute()), "step": step, "config": config.name}
 
 
@@ -590,6 +595,7 @@ def _predict(args: argparse.Namespace) -> int:
         model, config, run = _load_network(
             args,
             lambda cfg: pred.check_inputs(**first, depth_range=(cfg.model.depth_min, cfg.model.depth_max)),
+            module=False,
         )
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)

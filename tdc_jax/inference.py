@@ -5,6 +5,8 @@ imports only the model, so it stands below training (a run's network comes from
 `tdc_jax.train.checkpoint.load_run`):
 
     maps = forward_maps(model, batch)                # (B, H, W) numpy-able maps, MAP_KEYS
+    network = Network.of(model)                      # or Network(config, weights): no module built
+    maps = network(batch)                            # the same maps, its program cached on disk
 
 `batch` is a dict of numeric arrays with a leading batch axis in the layout of `tdc_jax.data.schema`
 (string ids must stay on the host). Without a "mask" key, or with `predicted_mask=True`, a network with a
@@ -13,12 +15,22 @@ mask head feeds its own predicted transparent mask to the single-view branch.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import hashlib
+import json
+import threading
 from collections.abc import Mapping
+from pathlib import Path
 
+import flax
 import jax
+import jaxlib
 import numpy as np
 from flax import nnx
+
+from tdc_jax import files
+from tdc_jax.cache import user_cache_dir
 
 # The per-pixel maps the forward pass hands back to the host (not the (B, D, H, W) probability volumes).
 PRED_KEYS: tuple[str, ...] = ("depth", "depth_single", "depth_multi")
@@ -32,8 +44,10 @@ def forward_split(
     graphdef: nnx.GraphDef, state: nnx.State, batch: dict[str, jax.Array], predicted_mask: bool
 ) -> dict[str, jax.Array]:
     """`forward_maps` on a model already split by `eval_split` (loops over many batches split once)."""
-    model = nnx.merge(graphdef, state)
-    out = model(batch, predicted_mask=predicted_mask)
+    return _maps(nnx.merge(graphdef, state)(batch, predicted_mask=predicted_mask))
+
+
+def _maps(out: Mapping[str, jax.Array]) -> dict[str, jax.Array]:
     maps = {k: out[k] for k in MAP_KEYS}
     if "mask_logits" in out:
         maps["mask_prob"] = jax.nn.sigmoid(out["mask_logits"])
@@ -62,4 +76,140 @@ def forward_maps(
     return forward_split(graphdef, state, dict(batch), predicted_mask)
 
 
-__all__ = ["MAP_KEYS", "MASK_KEYS", "PRED_KEYS", "eval_split", "forward_maps", "forward_split"]
+# ----------------------------------------------------------------------------------------------------------
+# Weights by path, and networks whose forward programs are cached on disk
+
+
+def weights_of(model: nnx.Module) -> dict[str, np.ndarray]:
+    """{dotted path: float32 array} of every parameter and BatchNorm statistic of `model`."""
+    return {
+        ".".join(map(str, path)): np.asarray(var.get_value(), np.float32)
+        for path, var in nnx.to_flat_state(nnx.state(model))
+        if isinstance(var, nnx.Param | nnx.BatchStat)
+    }
+
+
+def set_weights(model: nnx.Module, weights: Mapping[str, np.ndarray]) -> None:
+    """Set every parameter and BatchNorm statistic of `model` from `weights` (`weights_of`'s layout);
+    ValueError when a path is missing or unknown, or a shape differs, before anything is changed."""
+    have = weights_of(model)
+    missing, unknown = sorted(set(have) - set(weights)), sorted(set(weights) - set(have))
+    if missing or unknown:
+        raise ValueError(f"the weights do not fit the network: missing {missing[:3]}, unknown {unknown[:3]}")
+    for key, value in have.items():
+        if np.shape(weights[key]) != value.shape:
+            raise ValueError(f"{key} has shape {np.shape(weights[key])}, the network {value.shape}")
+    state = nnx.state(model)
+    for path, var in nnx.to_flat_state(state):
+        key = ".".join(map(str, path))
+        if key in have:
+            var.set_value(np.asarray(weights[key], np.float32))
+    nnx.update(model, state)
+
+
+@functools.cache
+def _source_digest() -> str:
+    """SHA-256 of tdc_jax's Python source: a cached program is never run by other code than traced it."""
+    h = hashlib.sha256()
+    package = Path(__file__).resolve().parent
+    for path in sorted(package.rglob("*.py")):
+        h.update(path.relative_to(package).as_posix().encode() + b"\0" + path.read_bytes())
+    return h.hexdigest()
+
+
+_PROGRAMS: dict[str, jax.stages.Wrapped] = {}  # this process's loaded programs, by key
+_PROGRAMS_LOCK = threading.Lock()
+
+
+@dataclasses.dataclass
+class Network:
+    """An eval-mode network as `predict` runs it: its ModelConfig and its weights (`weights_of`).
+
+    Calling it runs `forward_split`'s pass through a program exported with `jax.export` into
+    `<user cache>/programs/`, keyed by all it depends on (the config, the weights' paths, shapes and
+    dtypes, the batch's shapes, predicted_mask, jax / jaxlib / flax and tdc_jax's source). A later process
+    on the same shapes deserialises the program instead of tracing the network, and the persistent
+    compilation cache supplies its executable; the module (`model`) is built only when a program must be
+    traced, so that process never builds it either. The weights are the program's inputs, not constants:
+    other weights of the same shapes share it.
+    """
+
+    config: object  # ModelConfig
+    weights: Mapping[str, np.ndarray]
+    model: nnx.Module | None = None
+
+    @classmethod
+    def of(cls, model: nnx.Module) -> Network:
+        return cls(model.config, weights_of(model), model)
+
+    def __post_init__(self) -> None:
+        self.weights = {k: jax.numpy.asarray(v) for k, v in self.weights.items()}  # on the device once
+
+    def __call__(self, batch: Mapping[str, np.ndarray], predicted_mask: bool = False) -> dict[str, jax.Array]:
+        """Jitted eval-mode forward: batch (leading B, numeric arrays only) -> maps, as `forward_maps`."""
+        batch = {k: np.asarray(v) for k, v in batch.items()}
+        key = self.program_key(batch, predicted_mask)
+        with _PROGRAMS_LOCK:
+            if key not in _PROGRAMS:
+                _PROGRAMS[key] = jax.jit(self._exported(key, batch, predicted_mask).call)
+        return _PROGRAMS[key](self.weights, batch)
+
+    def program_key(self, batch: Mapping[str, np.ndarray], predicted_mask: bool) -> str:
+        spec = {
+            "config": self.config.to_dict(),
+            "weights": sorted((k, list(v.shape), str(v.dtype)) for k, v in self.weights.items()),
+            "batch": sorted((k, list(np.shape(v)), str(np.asarray(v).dtype)) for k, v in batch.items()),
+            "predicted_mask": bool(predicted_mask),
+            "versions": [jax.__version__, jaxlib.__version__, flax.__version__, jax.default_backend()],
+            "source": _source_digest(),
+        }
+        return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:40]
+
+    def _exported(
+        self, key: str, batch: Mapping[str, np.ndarray], predicted_mask: bool
+    ) -> jax.export.Exported:
+        path = user_cache_dir() / "programs" / f"{key}.jax"
+        try:
+            return jax.export.deserialize(bytearray(path.read_bytes()))
+        except Exception:  # none yet, or a damaged file (a cache: trace it again and replace it)
+            pass
+        exported = jax.export.export(jax.jit(self._forward_fn(predicted_mask)))(
+            jax.tree.map(lambda v: jax.ShapeDtypeStruct(v.shape, v.dtype), self.weights),
+            {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in batch.items()},
+        )
+        try:
+            files.write_bytes(path, bytes(exported.serialize()))
+        except OSError:  # an unwritable cache costs the next process a trace, nothing else
+            pass
+        return exported
+
+    def _forward_fn(self, predicted_mask: bool):
+        if self.model is None:
+            from tdc_jax.model import TDCNet
+
+            self.model = TDCNet(self.config, rngs=nnx.Rngs(0))
+            set_weights(self.model, {k: np.asarray(v) for k, v in self.weights.items()})
+        graphdef, state = eval_split(self.model)
+        flat = list(nnx.to_flat_state(state))
+
+        def forward(weights: dict[str, jax.Array], batch: dict[str, jax.Array]) -> dict[str, jax.Array]:
+            named = ((p, v, ".".join(map(str, p))) for p, v in flat)
+            state = nnx.from_flat_state(
+                [(p, v.replace(weights[k]) if k in weights else v) for p, v, k in named]
+            )
+            return _maps(nnx.merge(graphdef, state)(batch, predicted_mask=predicted_mask))
+
+        return forward
+
+
+__all__ = [
+    "MAP_KEYS",
+    "MASK_KEYS",
+    "PRED_KEYS",
+    "Network",
+    "eval_split",
+    "forward_maps",
+    "forward_split",
+    "set_weights",
+    "weights_of",
+]

@@ -46,7 +46,7 @@ from tdc_jax import camera, composite, files, pointcloud
 from tdc_jax import pose as pose_mod
 from tdc_jax import visualize as vis
 from tdc_jax.data import io
-from tdc_jax.inference import eval_split, forward_split
+from tdc_jax.inference import Network
 from tdc_jax.model.network import FEATURE_SCALE
 
 DEFAULT_DEPTH_SCALE = 1000.0  # depth units per metre (millimetres)
@@ -134,14 +134,9 @@ def model_sample(
     return sample
 
 
-def run_network(
-    network: tuple[nnx.GraphDef, nnx.State], sample: Mapping[str, np.ndarray]
-) -> dict[str, np.ndarray]:
-    """Eval-mode forward of one unbatched sample -> (h, w) numpy maps (inference.forward_maps' keys);
-    network: `inference.eval_split(model)`, split once per frame (it took 0.25-0.55 s on the paper
-    network, each time)."""
-    batch = {k: np.asarray(v)[None] for k, v in sample.items()}
-    maps = forward_split(*network, batch, False)
+def run_network(network: Network, sample: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Eval-mode forward of one unbatched sample -> (h, w) numpy maps (inference.forward_maps' keys)."""
+    maps = network({k: np.asarray(v)[None] for k, v in sample.items()})
     return {k: np.asarray(v[0]) for k, v in jax.device_get(maps).items()}
 
 
@@ -316,7 +311,7 @@ def fit_work_size(camera_wh: tuple[int, int], trained_wh: tuple[int, int]) -> tu
 
 
 def _exclusion_mask(
-    network: tuple[nnx.GraphDef, nnx.State], x: CameraInputs, size: tuple[int, int], d_range, notes: list[str]
+    network: Network, x: CameraInputs, size: tuple[int, int], d_range, notes: list[str]
 ) -> tuple[dict[str, np.ndarray] | None, np.ndarray | None]:
     """The pixels the pose estimation leaves out: the given mask, else the network's (from a single-view
     pass, returned too; None when it covers too much, said in `notes`)."""
@@ -412,7 +407,7 @@ def _usable_views(
 
 
 def complete(
-    model: nnx.Module,
+    model: nnx.Module | Network,
     rgb: np.ndarray,
     depth: np.ndarray,
     K: np.ndarray,
@@ -432,7 +427,8 @@ def complete(
     names: Mapping[str, str] | None = None,
     warn: bool = True,
 ) -> Completion:
-    """Complete the depth of one RGB-D frame with a trained TDCNet `model`.
+    """Complete the depth of one RGB-D frame with a trained TDCNet `model` (or its `inference.Network`,
+    e.g. `pretrained.load_network()`: the same maps, with no module built when its program is cached).
 
     rgb: uint8 (H, W, 3) RGB; depth: (H, W) raw depth, integer units (`depth_scale` per metre, e.g. a
     16-bit PNG) or float metres; K (3, 3) at (H, W); mask: bool (H, W), or integers 0/1 or 0/255, or None
@@ -456,7 +452,8 @@ def complete(
     num_points, ply_stride, depth_png_clipped (pixels over 65535 units), warnings.
     Raises DatasetError / ValueError naming the input, PoseEstimationError naming the count.
     """
-    cfg = model.config
+    network = model if isinstance(model, Network) else Network.of(model)
+    cfg = network.config
     d_range = (float(cfg.depth_min), float(cfg.depth_max))
     x = check_inputs(
         rgb, depth, K, depth_range=d_range, mask=mask, source_rgb=source_rgb, source_depth=source_depth,
@@ -474,7 +471,6 @@ def complete(
     size = fit_work_size((hw[1], hw[0]), cfg.image_size) if work_size is None else work_size
     size = io.validate_image_size(size, "work_size")
     notes = list(x.notes)
-    network = eval_split(model)
     first = None  # the maskless single-view pass, when the pose estimation needed the predicted mask
     if x.Ts is None:  # (only with sources: check_inputs)
         first, exclude = _exclusion_mask(network, x, size, d_range, notes)

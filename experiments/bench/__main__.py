@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import ast
 import importlib
 import os
@@ -60,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     args.save = save  # a long benchmark saves what it has measured so far (scaling's grid)
     figures = module.run(args)
     save(figures)
+    print(json.dumps(figures, indent=1, default=str))
     if "refused" in figures:
         print(figures["refused"], file=sys.stderr)
         return 2

@@ -1,6 +1,6 @@
 """`tdc-jax predict` end to end on camera frames, as a user runs it: processes, files in and out.
 
-Takes here: about 2 minutes on the 2-core CPU (transcg's paper network, 1280x720, 6 frames); --quick
+Takes here: about a minute on the 2-core CPU (the shipped network, 1280x720, 6 frames); --quick
 seconds.
 
 On frames of a textured plane with a glass-like disk (16-bit depth PNGs in millimetres; the mask
@@ -12,7 +12,8 @@ predicted, the pose estimated by SIFT + PnP against the next frame), at --camera
   (the median gap between the frames' prediction.json times: each frame's last file); first_frame_s:
   from that process's start to the first frame's prediction.json.
 Goals (issue 25, 1280x720 on the 2-core CPU): per frame <= 1.5 s, a warm process <= 6 s. The network is
---config's, freshly initialised (the weights do not change the time), or the run in --workdir.
+the shipped one (`--pretrained`, default), --config's freshly initialised (the weights do not change
+the time), or the run in --workdir.
 """
 
 from __future__ import annotations
@@ -91,8 +92,9 @@ def predict(args: list[str], env: dict, cwd: Path) -> float:
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--config", default="transcg", help="config whose network runs (default: transcg)")
-    parser.add_argument("--workdir", help="a trained run directory instead of a fresh checkpoint")
+    parser.add_argument("--pretrained", default="tabletop", help="shipped network (default: tabletop)")
+    parser.add_argument("--config", help="instead: a freshly initialised network of this config")
+    parser.add_argument("--workdir", help="instead: a trained run directory")
     parser.add_argument("--camera-size", default="1280x720", help="the frames' WxH (default: 1280x720)")
     parser.add_argument("--frames", type=int, default=6, help="frames in the --frames call (default: 6)")
 
@@ -103,9 +105,13 @@ def run(args) -> dict:
         tmp = Path(tmp)
         env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
         env["TDC_JAX_CACHE_DIR"] = str(tmp / "cache")  # an empty user cache: the first process is cold
-        run_dir = Path(args.workdir) if args.workdir else make_run(tmp / "run", args.config)
+        if args.workdir or args.config:
+            run_dir = Path(args.workdir) if args.workdir else make_run(tmp / "run", args.config)
+            network = ["--workdir", str(run_dir)]
+        else:
+            network = ["--pretrained", args.pretrained]
         d = write_frames(tmp / "frames", args.frames, w, h)
-        common = ["--workdir", str(run_dir), "--intrinsics", str(d / "intrinsics.json")]
+        common = [*network, "--intrinsics", str(d / "intrinsics.json")]
         one = [*common, "--rgb", str(d / "000000-color.png"), "--depth", str(d / "000000-depth.png"),
                "--source", str(d / "000001-color.png"), "--source-depth", str(d / "000001-depth.png"),
                "--out", str(tmp / "one")]  # fmt: skip
@@ -118,7 +124,7 @@ def run(args) -> dict:
     gaps = np.diff(done)
     return {
         "camera_size": [w, h],
-        "network": str(args.workdir) if args.workdir else args.config,
+        "network": args.workdir or args.config or f"pretrained {args.pretrained}",
         "work_size": info.get("work_size", info["model_image_size"]),
         "views": info["views"],
         "process_cold_s": round(cold, 2),

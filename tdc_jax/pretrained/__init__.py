@@ -70,44 +70,29 @@ def load(name: str | None = None) -> tuple[Any, Any]:
     """(TDCNet in eval mode on the first local device, its TrainConfig) of shipped network `name`."""
     from flax import nnx
 
+    from tdc_jax.inference import set_weights
     from tdc_jax.model import TDCNet
-    from tdc_jax.train.config import TrainConfig
 
-    d = verified_folder(name)
-    config = TrainConfig.from_dict(json.loads((d / "config.json").read_text()))
+    network, config = load_network(name)
     model = TDCNet(config.model, rngs=nnx.Rngs(0))
-    with np.load(d / "weights.npz", allow_pickle=False) as weights:
-        arrays = {k: weights[k] for k in weights.files}
-    flat = state_arrays(model)
-    missing, unknown = sorted(set(flat) - set(arrays)), sorted(set(arrays) - set(flat))
-    if missing or unknown:
-        raise PretrainedError(
-            f"{d / 'weights.npz'} does not fit the network of its config.json: missing {missing[:3]}, "
-            f"unknown {unknown[:3]}"
-        )
-    state = nnx.state(model)
-    for path, var in nnx.to_flat_state(state):
-        key = ".".join(map(str, path))
-        if key in flat:
-            if arrays[key].shape != flat[key].shape:
-                raise PretrainedError(
-                    f"{d / 'weights.npz'}: {key} has shape {arrays[key].shape}, the network {flat[key].shape}"
-                )
-            var.set_value(np.asarray(arrays[key], np.float32))
-    nnx.update(model, state)
+    try:
+        set_weights(model, network.weights)
+    except ValueError as e:
+        raise PretrainedError(f"{folder(name) / 'weights.npz'} does not fit its config.json: {e}") from e
     model.eval()
     return model, config
 
 
-def state_arrays(model: Any) -> dict[str, np.ndarray]:
-    """{dotted path: float32 array} of every parameter and BatchNorm statistic of `model`."""
-    from flax import nnx
+def load_network(name: str | None = None) -> tuple[Any, Any]:
+    """(`inference.Network`, TrainConfig) of shipped network `name`: what `predict.complete` runs, without
+    building the module (a process whose programs are cached never builds it: 2-5 s saved)."""
+    from tdc_jax.inference import Network
+    from tdc_jax.train.config import TrainConfig
 
-    return {
-        ".".join(map(str, path)): np.asarray(var.get_value(), np.float32)
-        for path, var in nnx.to_flat_state(nnx.state(model))
-        if isinstance(var, nnx.Param | nnx.BatchStat)
-    }
+    d = verified_folder(name)
+    config = TrainConfig.from_dict(json.loads((d / "config.json").read_text()))
+    with np.load(d / "weights.npz", allow_pickle=False) as weights:
+        return Network(config.model, {k: weights[k] for k in weights.files}), config
 
 
-__all__ = ["DEFAULT_NAME", "PretrainedError", "folder", "load", "names", "state_arrays", "verified_folder"]
+__all__ = ["DEFAULT_NAME", "PretrainedError", "folder", "load", "load_network", "names", "verified_folder"]

@@ -19,7 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from tdc_jax.files import write_bytes, write_text
-from tdc_jax.pretrained import FILES, HERE, sha256, state_arrays
+from tdc_jax.inference import weights_of
+from tdc_jax.pretrained import FILES, HERE, sha256
 
 MAX_BYTES = 25 * 2**20  # the package's budget for one network
 
@@ -35,7 +36,7 @@ def export(run: str | Path, name: str, step: int | None = None, overwrite: bool 
         raise FileExistsError(f"{out} already holds a pretrained network: pass --overwrite to replace it")
     model, config, step = load_run(run, step)
     buf = io.BytesIO()
-    np.savez_compressed(buf, **state_arrays(model))
+    np.savez_compressed(buf, **weights_of(model))
     if buf.tell() > MAX_BYTES:
         raise ValueError(
             f"the weights take {buf.tell() / 2**20:.1f} MiB, over the {MAX_BYTES >> 20} MiB budget"

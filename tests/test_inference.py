@@ -1,0 +1,95 @@
+"""`inference.Network`: the forward pass through a program exported into the user cache gives the jitted
+forward's maps; a later process (here: the in-process memo cleared) deserialises it instead of tracing,
+with no module built, and other weights of the same shapes run through the same file; a damaged file is
+traced again and replaced; anything the program depends on changes its key."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+from flax import nnx
+
+from tdc_jax import inference
+from tdc_jax.configs.smoke import get_config
+from tdc_jax.inference import Network, forward_maps, set_weights, weights_of
+from tdc_jax.model import TDCNet, example_batch
+
+KEYS = ("depth", "depth_single", "depth_multi", "conf_multi", "mask_prob", "mask_input")
+
+
+@pytest.fixture
+def cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("TDC_JAX_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(inference, "_PROGRAMS", {})  # a fresh process's memo
+    return tmp_path / "programs"
+
+
+def _model(seed: int) -> TDCNet:
+    model = TDCNet(get_config().model, rngs=nnx.Rngs(seed))
+    model.eval()
+    return model
+
+
+def _assert_same(a, b) -> None:
+    for k in KEYS:
+        np.testing.assert_allclose(np.asarray(a[k], np.float32), np.asarray(b[k], np.float32), atol=1e-5)
+
+
+def test_network_gives_the_jitted_forwards_maps_and_reuses_its_program_from_disk(cache, monkeypatch):
+    model = _model(0)
+    batch = {k: np.asarray(v) for k, v in example_batch(1, 1, model.config.image_size).items()}
+    _assert_same(Network.of(model)(batch), forward_maps(model, batch))
+    assert len(list(cache.glob("*.jax"))) == 1
+
+    other = _model(1)  # other weights, the same shapes: a later process with no module built
+    monkeypatch.setattr(inference, "_PROGRAMS", {})
+    network = Network(other.config, weights_of(other))
+    want = forward_maps(other, batch)
+    got = network(batch)
+    assert network.model is None, "the module was built although the program was on disk"
+    _assert_same(got, want)
+    assert len(list(cache.glob("*.jax"))) == 1
+    assert not np.allclose(np.asarray(got["depth"]), np.asarray(forward_maps(model, batch)["depth"]))
+
+
+def test_a_damaged_program_is_traced_again_and_replaced(cache, monkeypatch):
+    model = _model(0)
+    batch = {k: np.asarray(v) for k, v in example_batch(1, 1, model.config.image_size).items()}
+    Network.of(model)(batch)
+    (path,) = cache.glob("*.jax")
+    path.write_bytes(path.read_bytes()[:100])
+    monkeypatch.setattr(inference, "_PROGRAMS", {})
+    _assert_same(Network(model.config, weights_of(model))(batch), forward_maps(model, batch))
+    jax.export.deserialize(bytearray(path.read_bytes()))  # whole again
+
+
+def test_the_program_key_follows_everything_the_program_depends_on():
+    model = _model(0)
+    network = Network.of(model)
+    batch = {k: np.asarray(v) for k, v in example_batch(1, 1, model.config.image_size).items()}
+    key = network.program_key(batch, False)
+    assert network.program_key(dict(batch), False) == key
+    assert network.program_key(batch, True) != key
+    assert network.program_key({**batch, "rgb_src": np.concatenate([batch["rgb_src"]] * 2, 1)}, False) != key
+    other = dataclasses.replace(model.config, num_planes=model.config.num_planes + 1)
+    assert Network(other, network.weights).program_key(batch, False) != key
+    weights = {**network.weights, "extra": np.zeros(3, np.float32)}
+    assert Network(model.config, weights).program_key(batch, False) != key
+
+
+def test_set_weights_refuses_weights_that_do_not_fit_before_changing_anything():
+    model, weights = _model(0), weights_of(_model(1))
+    before = weights_of(model)
+    key = next(iter(weights))
+    with pytest.raises(ValueError, match="missing"):
+        set_weights(model, {k: v for k, v in weights.items() if k != key})
+    with pytest.raises(ValueError, match=f"{key} has shape"):
+        set_weights(model, {**weights, key: np.zeros((1, 2, 3), np.float32)})
+    for k, v in weights_of(model).items():
+        np.testing.assert_array_equal(v, before[k])
+    set_weights(model, weights)
+    for k, v in weights_of(model).items():
+        np.testing.assert_array_equal(v, weights[k])
