@@ -4,9 +4,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 import ast
 import importlib
+import json
 import os
 import sys
 import textwrap
