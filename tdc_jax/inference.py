@@ -118,6 +118,7 @@ def _source_digest() -> str:
 
 
 _PROGRAMS: dict[str, jax.stages.Wrapped] = {}  # this process's loaded programs, by key
+MAX_PROGRAMS = 64  # kept in the user cache, the newest (one is 0.2-2 MB)
 _PROGRAMS_LOCK = threading.Lock()
 
 
@@ -127,8 +128,8 @@ class Network:
 
     Calling it runs `forward_split`'s pass through a program exported with `jax.export` into
     `<user cache>/programs/`, keyed by all it depends on (the config, the weights' paths, shapes and
-    dtypes, the batch's shapes, predicted_mask, jax / jaxlib / flax and tdc_jax's source). A later process
-    on the same shapes deserialises the program instead of tracing the network, and the persistent
+    dtypes, the batch's shapes, the outputs asked for, jax / jaxlib / flax and tdc_jax's source). A later
+    process on the same shapes deserialises the program instead of tracing the network, and the persistent
     compilation cache supplies its executable; the module (`model`) is built only when a program must be
     traced, so that process never builds it either. The weights are the program's inputs, not constants:
     other weights of the same shapes share it.
@@ -147,43 +148,53 @@ class Network:
 
     def __call__(self, batch: Mapping[str, np.ndarray], predicted_mask: bool = False) -> dict[str, jax.Array]:
         """Jitted eval-mode forward: batch (leading B, numeric arrays only) -> maps, as `forward_maps`."""
+        return self._run("predicted_mask" if predicted_mask else "maps", batch)
+
+    def mask_prob(self, batch: Mapping[str, np.ndarray]) -> jax.Array:
+        """The mask head's probability (B, H, W) alone (`TDCNet.predict_mask`: no depth branch), from
+        batch's rgb_ref and depth_raw."""
+        return self._run("mask", {k: batch[k] for k in ("rgb_ref", "depth_raw")})["mask_prob"]
+
+    def _run(self, mode: str, batch: Mapping[str, np.ndarray]) -> dict[str, jax.Array]:
         batch = {k: np.asarray(v) for k, v in batch.items()}
-        key = self.program_key(batch, predicted_mask)
+        key = self.program_key(batch, mode)
         with _PROGRAMS_LOCK:
             if key not in _PROGRAMS:
-                _PROGRAMS[key] = jax.jit(self._exported(key, batch, predicted_mask).call)
+                _PROGRAMS[key] = jax.jit(self._exported(key, batch, mode).call)
         return _PROGRAMS[key](self.weights, batch)
 
-    def program_key(self, batch: Mapping[str, np.ndarray], predicted_mask: bool) -> str:
+    def program_key(self, batch: Mapping[str, np.ndarray], mode: str) -> str:
+        """The cache key of the program of `mode` ("maps", "predicted_mask" or "mask") on batch's shapes."""
         spec = {
             "config": self.config.to_dict(),
             "weights": sorted((k, list(v.shape), str(v.dtype)) for k, v in self.weights.items()),
             "batch": sorted((k, list(np.shape(v)), str(np.asarray(v).dtype)) for k, v in batch.items()),
-            "predicted_mask": bool(predicted_mask),
+            "mode": mode,
             "versions": [jax.__version__, jaxlib.__version__, flax.__version__, jax.default_backend()],
             "source": _source_digest(),
         }
         return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:40]
 
-    def _exported(
-        self, key: str, batch: Mapping[str, np.ndarray], predicted_mask: bool
-    ) -> jax.export.Exported:
-        path = user_cache_dir() / "programs" / f"{key}.jax"
+    def _exported(self, key: str, batch: Mapping[str, np.ndarray], mode: str) -> jax.export.Exported:
+        folder = user_cache_dir() / "programs"
+        path = folder / f"{key}.jax"
         try:
             return jax.export.deserialize(bytearray(path.read_bytes()))
         except Exception:  # none yet, or a damaged file (a cache: trace it again and replace it)
             pass
-        exported = jax.export.export(jax.jit(self._forward_fn(predicted_mask)))(
+        exported = jax.export.export(jax.jit(self._forward_fn(mode)))(
             jax.tree.map(lambda v: jax.ShapeDtypeStruct(v.shape, v.dtype), self.weights),
             {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in batch.items()},
         )
         try:
             files.write_bytes(path, bytes(exported.serialize()))
+            for old in sorted(folder.glob("*.jax"), key=lambda f: f.stat().st_mtime)[:-MAX_PROGRAMS]:
+                old.unlink(missing_ok=True)
         except OSError:  # an unwritable cache costs the next process a trace, nothing else
             pass
         return exported
 
-    def _forward_fn(self, predicted_mask: bool):
+    def _forward_fn(self, mode: str):
         if self.model is None:
             from tdc_jax.model import TDCNet
 
@@ -194,10 +205,11 @@ class Network:
 
         def forward(weights: dict[str, jax.Array], batch: dict[str, jax.Array]) -> dict[str, jax.Array]:
             named = ((p, v, ".".join(map(str, p))) for p, v in flat)
-            state = nnx.from_flat_state(
-                [(p, v.replace(weights[k]) if k in weights else v) for p, v, k in named]
-            )
-            return _maps(nnx.merge(graphdef, state)(batch, predicted_mask=predicted_mask))
+            given = [(p, v.replace(weights[k]) if k in weights else v) for p, v, k in named]
+            model = nnx.merge(graphdef, nnx.from_flat_state(given))
+            if mode == "mask":
+                return {"mask_prob": jax.nn.sigmoid(model.predict_mask(batch))}
+            return _maps(model(batch, predicted_mask=mode == "predicted_mask"))
 
         return forward
 

@@ -20,8 +20,8 @@ The cases:
   network is then also fed.
 - pose_source: given T_src_ref, or ("estimated") estimated per source view from the two RGB-D frames
   (tdc_jax.pose), leaving the mask's raw depth out of the 3D points. Without a given mask that is the
-  predicted one, from a first single-view pass; a predicted mask over half the image or more is not
-  used (a warning says so): RANSAC and the source-depth check then reject the wrong points.
+  predicted one, from a first pass of the mask head alone; a predicted mask over half the image or more
+  is not used (a warning says so): RANSAC and the source-depth check then reject the wrong points.
 - A given pose whose inverse explains the source clearly better (`pose.sweep_fit`) gets a warning.
 - The network runs at the camera's aspect ratio within its trained size (`fit_work_size`: 1280x720 at
   320x180 for 320x240), or at work_size; inputs are resized as the training data is (RGB by area, depth
@@ -312,15 +312,14 @@ def fit_work_size(camera_wh: tuple[int, int], trained_wh: tuple[int, int]) -> tu
 
 def _exclusion_mask(
     network: Network, x: CameraInputs, size: tuple[int, int], d_range, notes: list[str]
-) -> tuple[dict[str, np.ndarray] | None, np.ndarray | None]:
-    """The pixels the pose estimation leaves out: the given mask, else the network's (from a single-view
-    pass, returned too; None when it covers too much, said in `notes`)."""
+) -> np.ndarray | None:
+    """The pixels the pose estimation leaves out: the given mask, else the network's (its mask head alone;
+    None when it covers too much, said in `notes`)."""
     if x.mask is not None:
-        return None, x.mask
-    first = run_network(
-        network, model_sample(x.rgb, x.raw, None, x.K, [(x.rgb, x.K, np.eye(4))], size, d_range)
-    )
-    exclude = composite.upsample_mask(first["mask_prob"], x.rgb.shape[:2])
+        return x.mask
+    sample = model_sample(x.rgb, x.raw, None, x.K, [(x.rgb, x.K, np.eye(4))], size, d_range)
+    prob = np.asarray(network.mask_prob({k: sample[k][None] for k in ("rgb_ref", "depth_raw")})[0])
+    exclude = composite.upsample_mask(prob, x.rgb.shape[:2])
     if exclude.mean() > MAX_EXCLUDED_FRACTION:
         notes.append(
             f"{x.name('rgb')}: the predicted transparent mask covers {exclude.mean():.0%} of the "
@@ -328,7 +327,7 @@ def _exclusion_mask(
             "the source depth reject those whose raw depth is wrong)"
         )
         exclude = None
-    return first, exclude
+    return exclude
 
 
 def _estimate_poses(
@@ -471,9 +470,8 @@ def complete(
     size = fit_work_size((hw[1], hw[0]), cfg.image_size) if work_size is None else work_size
     size = io.validate_image_size(size, "work_size")
     notes = list(x.notes)
-    first = None  # the maskless single-view pass, when the pose estimation needed the predicted mask
     if x.Ts is None:  # (only with sources: check_inputs)
-        first, exclude = _exclusion_mask(network, x, size, d_range, notes)
+        exclude = _exclusion_mask(network, x, size, d_range, notes)
         estimates = _estimate_poses(x, exclude, min_inliers, single_view_fallback, notes)
         Ts = [e.T_src_ref if e is not None else None for e in estimates]
     else:
@@ -489,7 +487,7 @@ def complete(
         sample = _single_view(sample)
     if v and not kept:
         notes.append(f"{x.name('rgb')}: no source view left; the single-view depth is delivered")
-    out = first if first is not None and not kept else run_network(network, sample)
+    out = run_network(network, sample)
     delivered_key = "depth" if kept else "depth_single"
     net_mask = out["mask_input"] if "mask_input" in out else sample["mask"]
     used_mask = mask if mask is not None else composite.upsample_mask(out["mask_prob"], hw)

@@ -70,14 +70,14 @@ def test_the_program_key_follows_everything_the_program_depends_on():
     model = _model(0)
     network = Network.of(model)
     batch = {k: np.asarray(v) for k, v in example_batch(1, 1, model.config.image_size).items()}
-    key = network.program_key(batch, False)
-    assert network.program_key(dict(batch), False) == key
-    assert network.program_key(batch, True) != key
-    assert network.program_key({**batch, "rgb_src": np.concatenate([batch["rgb_src"]] * 2, 1)}, False) != key
+    key = network.program_key(batch, "maps")
+    assert network.program_key(dict(batch), "maps") == key
+    assert network.program_key(batch, "predicted_mask") != key
+    assert network.program_key({**batch, "rgb_src": np.concatenate([batch["rgb_src"]] * 2, 1)}, "maps") != key
     other = dataclasses.replace(model.config, num_planes=model.config.num_planes + 1)
-    assert Network(other, network.weights).program_key(batch, False) != key
+    assert Network(other, network.weights).program_key(batch, "maps") != key
     weights = {**network.weights, "extra": np.zeros(3, np.float32)}
-    assert Network(model.config, weights).program_key(batch, False) != key
+    assert Network(model.config, weights).program_key(batch, "maps") != key
 
 
 def test_set_weights_refuses_weights_that_do_not_fit_before_changing_anything():
@@ -93,3 +93,10 @@ def test_set_weights_refuses_weights_that_do_not_fit_before_changing_anything():
     set_weights(model, weights)
     for k, v in weights_of(model).items():
         np.testing.assert_array_equal(v, weights[k])
+
+
+def test_the_mask_head_alone_gives_the_full_passes_mask(cache):
+    model = _model(0)
+    batch = {k: np.asarray(v) for k, v in example_batch(1, 1, model.config.image_size).items()}
+    want = forward_maps(model, batch)["mask_prob"]
+    np.testing.assert_allclose(np.asarray(Network.of(model).mask_prob(batch)), np.asarray(want), atol=1e-5)

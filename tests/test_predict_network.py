@@ -37,8 +37,9 @@ def scene():
 
 @pytest.fixture
 def pretrained(monkeypatch, model):
-    """tdc_jax.pretrained as its interface says (load, names, DEFAULT_NAME), serving `model` and the smoke
-    config (whose network is the tiny preset)."""
+    """tdc_jax.pretrained as its interface says (load, load_network, names, DEFAULT_NAME), serving `model`
+    and the smoke config (whose network is the tiny preset)."""
+    from tdc_jax.inference import Network
     from tdc_jax.train.config import load_config
 
     module = types.ModuleType("tdc_jax.pretrained")
@@ -50,7 +51,12 @@ def pretrained(monkeypatch, model):
             raise ValueError(f"unknown pretrained network {name!r}; available: {module.names()}")
         return model, load_config("smoke")
 
+    def load_network(name=None):
+        model, config = load(name)
+        return Network.of(model), config
+
     module.load = load
+    module.load_network = load_network
     monkeypatch.setitem(sys.modules, "tdc_jax.pretrained", module)
     monkeypatch.setattr(tdc_jax, "pretrained", module, raising=False)
     return module

@@ -15,10 +15,10 @@ Views are read at 320x180 (4:3 ones centre-cropped to 16:9, never stretched), an
 256x144 crops of them at the native scale (intrinsics moved to match), with colour jitter, blur, noise
 and flips. Network: the `small` preset at a 320x180 working size, 45 planes over 0.25-2.0 m (3.9 cm apart,
 soft-argmin between them), mask head with full-resolution RGB, its loss weight 0.5 (the demo's 0.1 left
-the head at IoU 0.2). Schedule: Adam, batch 4, 1,300 steps (5,200 samples, about 2 epochs: 4.4 s a step on the
-2-core machine, about 1.6 h), cosine decay from 2e-3 after 100 warm-up steps; validation on 100 test
-samples every 500. (The shipped network's run was planned at 2,000 steps and shortened to 1,300 when it
-resumed at step 545, to finish inside a session: its learning rate stepped from 1.75e-3 down to 1.40e-3
+the head at IoU 0.2). Schedule: Adam, batch 4, 1,700 steps (6,800 samples, 2.5 epochs: 4.4 s a step on the
+2-core machine, about 2.1 h), cosine decay from 2e-3 after 100 warm-up steps; validation on 100 test
+samples every 500. (The shipped network's run was planned at 2,000 steps and shortened to 1,700 when it
+resumed at step 546, to finish inside a session: its learning rate stepped from 1.74e-3 down to 1.64e-3
 there and then followed this schedule. A fresh run follows this schedule throughout.)
 
 Expected: the model card, tdc_jax/pretrained/tabletop/MODEL_CARD.md (measured figures, with `raw` and
@@ -31,7 +31,7 @@ from tdc_jax.train.config import DataConfig, TrainConfig
 
 WORK_SIZE = (320, 180)
 CROP_SIZE = (256, 144)
-STEPS = 1300  # 4.4 s a step on the 2-core Intel machine (measured): 1.6 h
+STEPS = 1700  # 4.4 s a step on the 2-core Intel machine (measured): 2.1 h
 
 
 def get_config(variant: str | None = None) -> TrainConfig:

@@ -64,7 +64,6 @@ class TDCNet(nnx.Module):
           and mask_input (B,H,W) bool, the mask the single-view branch was fed: batch["mask"], or
           sigmoid(mask_logits) > 0.5 when predicted_mask is set or the batch has no mask.
         """
-        cfg = self.config
         missing = [k for k in MODEL_INPUT_KEYS if k not in batch]  # + "mask" unless predicted
         if missing:
             raise ValueError(f"TDCNet: batch lacks keys {missing} (has {sorted(batch)})")
@@ -84,25 +83,39 @@ class TDCNet(nnx.Module):
             )
         depth_raw = jnp.asarray(batch["depth_raw"], jnp.float32)
         given_mask = None if use_prediction else jnp.asarray(batch["mask"]).astype(bool)
-        # A size that is not a multiple of the downsampling is padded at the bottom and right (so the
-        # intrinsics still hold): images by edge replication, depth with holes, mask with background.
-        # Every output is cropped back to (H, W).
-        pad_h, pad_w = -h % cfg.downsampling, -w % cfg.downsampling
-        if pad_h or pad_w:
-
-            def pad(x, hw_axis, mode="constant"):
-                widths = [(0, 0)] * x.ndim
-                widths[hw_axis], widths[hw_axis + 1] = (0, pad_h), (0, pad_w)
-                return jnp.pad(x, widths, mode=mode)
-
-            rgb_ref, rgb_src = pad(rgb_ref, 1, "edge"), pad(rgb_src, 2, "edge")
-            depth_raw = pad(depth_raw, 1)
-            given_mask = None if given_mask is None else pad(given_mask, 1)
+        pad = self._padding(h, w)
+        rgb_ref, rgb_src = pad(rgb_ref, 1, "edge"), pad(rgb_src, 2, "edge")
+        depth_raw = pad(depth_raw, 1)
+        given_mask = None if given_mask is None else pad(given_mask, 1)
         cameras = tuple(jnp.asarray(batch[k], jnp.float32) for k in ("K_ref", "K_src", "T_src_ref"))
         outputs = self._forward(rgb_ref, rgb_src, depth_raw, given_mask, *cameras)
-        if pad_h or pad_w:
-            outputs = {k: x[..., :h, :w] for k, x in outputs.items()}
-        return outputs
+        return {k: x[..., :h, :w] for k, x in outputs.items()}
+
+    def predict_mask(self, batch: Mapping[str, jax.Array]) -> jax.Array:
+        """mask_logits (B,H,W) alone, as `__call__` computes them: the reference's features and the mask
+        head, no depth branch (what predict's pose estimation needs before the stereo pass).
+        batch: rgb_ref (B,H,W,3) in [0,1], depth_raw (B,H,W) metres; other keys are ignored."""
+        if self.mask_head is None:
+            raise ValueError("TDCNet.predict_mask: this network has no mask head (model.mask_head=False)")
+        rgb_ref = jnp.asarray(batch["rgb_ref"], jnp.float32)
+        depth_raw = jnp.asarray(batch["depth_raw"], jnp.float32)
+        h, w = rgb_ref.shape[1:3]
+        pad = self._padding(h, w)
+        rgb_ref, depth_raw = pad(rgb_ref, 1, "edge"), pad(depth_raw, 1)
+        return self.mask_head(self.features(rgb_ref), depth_raw, FEATURE_SCALE, rgb_ref)[:, :h, :w]
+
+    def _padding(self, h: int, w: int):
+        """pad(x, hw_axis, mode) to the next multiple of the downsampling at the bottom and right (so the
+        intrinsics still hold): images by edge replication, depth with holes (0), mask with background;
+        outputs are cropped back to (H, W)."""
+        pad_h, pad_w = -h % self.config.downsampling, -w % self.config.downsampling
+
+        def pad(x, hw_axis, mode="constant"):
+            widths = [(0, 0)] * x.ndim
+            widths[hw_axis], widths[hw_axis + 1] = (0, pad_h), (0, pad_w)
+            return jnp.pad(x, widths, mode=mode) if pad_h or pad_w else x
+
+        return pad
 
     def _forward(
         self, rgb_ref, rgb_src, depth_raw, given_mask, K_ref, K_src, T_src_ref
