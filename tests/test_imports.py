@@ -102,7 +102,8 @@ def test_imports_run_down_the_layers_without_exception():
         ("tdc_jax.kernels", {"tdc_jax.cache"}),
         ("tdc_jax.metrics", set()),
         ("tdc_jax.baselines", set()),
-        ("tdc_jax.inference", {"tdc_jax.model"}),  # the forward only: below training
+        # the forward, and its programs in the user cache (written atomically): below training
+        ("tdc_jax.inference", {"tdc_jax.model", "tdc_jax.cache", "tdc_jax.files"}),
     ],
 )
 def test_the_bottom_modules_import_only_what_the_design_says(module, allowed):
