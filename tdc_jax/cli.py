@@ -530,10 +530,16 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_predict)
 
 
+def _corrupt_checkpoint(e: BaseException) -> bool:
+    """Whether e is train.checkpoint's CorruptCheckpointError, without importing that module (orbax and
+    grain: 1 s of a pretrained prediction's start, which never loads a checkpoint)."""
+    module = sys.modules.get("tdc_jax.train.checkpoint")
+    return module is not None and isinstance(e, module.CorruptCheckpointError)
+
+
 def _predict(args: argparse.Namespace) -> int:
     from tdc_jax import predict as pred
     from tdc_jax.cache import enable_compilation_cache
-    from tdc_jax.train.checkpoint import CorruptCheckpointError
 
     out = Path(args.out)
     common = {
@@ -600,7 +606,9 @@ def _predict(args: argparse.Namespace) -> int:
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    except CorruptCheckpointError as e:
+    except RuntimeError as e:
+        if not _corrupt_checkpoint(e):
+            raise
         print(f"error: {e}; use another checkpoint with --step", file=sys.stderr)
         return 2
     from tqdm import tqdm

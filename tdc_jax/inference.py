@@ -144,7 +144,7 @@ class Network:
         return cls(model.config, weights_of(model), model)
 
     def __post_init__(self) -> None:
-        self.weights = {k: jax.numpy.asarray(v) for k, v in self.weights.items()}  # on the device once
+        self.weights = jax.device_put(dict(self.weights))  # on the device once, in one transfer
 
     def __call__(self, batch: Mapping[str, np.ndarray], predicted_mask: bool = False) -> dict[str, jax.Array]:
         """Jitted eval-mode forward: batch (leading B, numeric arrays only) -> maps, as `forward_maps`."""
