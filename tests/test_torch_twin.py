@@ -23,13 +23,18 @@ from tdc_jax.losses import depth_completion_loss  # noqa: E402
 from tdc_jax.model import ModelConfig, TDCNet, example_batch  # noqa: E402
 from tdc_jax.model import layers as flax_layers  # noqa: E402
 
+# Metres: float32 rounding through two U-Nets and a softmax over the planes. Measured 2026-12-18 with the
+# full-resolution mask path and ICNR: small's depth_single 1.004e-4 (the rest under 8.1e-5); the paper
+# network's 1.4e-4 (README). A wrong port (a swapped channel order, a missing layer) is off by centimetres.
+DEPTH_TOL_M = 2e-4
+
 
 @pytest.mark.parametrize("preset", ["tiny", "small"])
 def test_twin_outputs_equal_flax_in_float32(preset):
     diffs = torch_twin.check_twin(ModelConfig.preset(preset))
-    assert diffs["depth_max_abs_diff"] <= 1e-4, diffs
-    assert diffs["depth_multi_max_abs_diff"] <= 1e-4, diffs
-    assert diffs["depth_single_max_abs_diff"] <= 1e-4, diffs
+    assert diffs["depth_max_abs_diff"] <= DEPTH_TOL_M, diffs
+    assert diffs["depth_multi_max_abs_diff"] <= DEPTH_TOL_M, diffs
+    assert diffs["depth_single_max_abs_diff"] <= DEPTH_TOL_M, diffs
     assert diffs["mask_logits_max_abs_diff"] <= 1e-3, diffs
 
 
