@@ -77,7 +77,8 @@ def jax_parts(net, batch) -> dict:
         "cost": ("cost", lambda m, c, p: m(c, p), (cost, p_small)),
     }
     if net.mask_head is not None:
-        parts["mask_head"] = ("mask_head", lambda m, f: m(f, depth_raw, FEATURE_SCALE), (feats[:, 0],))
+        head = lambda m, f: m(f, depth_raw, FEATURE_SCALE, rgb_ref)  # noqa: E731
+        parts["mask_head"] = ("mask_head", head, (feats[:, 0],))
     if net.fusion is not None:
         parts["fusion"] = (
             "fusion",
@@ -174,7 +175,7 @@ def torch_timings(twin, batch, cotangents: dict, repeats: int) -> dict:
         "single_view": (lambda r, d: twin.single_view(r, d, b["mask"]), (rgb_ref, b["depth_raw"])),
         "sweep": (sweep, (feats[:, 0], feats[:, 1:])),
         "cost": (lambda c, p: twin.cost(c, p), (cost, p_small)),
-        "mask_head": (lambda f: twin.mask_head(f, b["depth_raw"]), (feats[:, 0],)),
+        "mask_head": (lambda f: twin.mask_head(f, b["depth_raw"], rgb_ref), (feats[:, 0],)),
         "fusion": (lambda f, p: twin.fusion(f, p)[0], (feats[:, 0], prob_multi_small)),
     }
     twin.train()
