@@ -92,18 +92,22 @@ def weights_of(model: nnx.Module) -> dict[str, np.ndarray]:
 def set_weights(model: nnx.Module, weights: Mapping[str, np.ndarray]) -> None:
     """Set every parameter and BatchNorm statistic of `model` from `weights` (`weights_of`'s layout);
     ValueError when a path is missing or unknown, or a shape differs, before anything is changed."""
-    have = weights_of(model)
+    state = nnx.state(model)
+    have = {
+        ".".join(map(str, path)): var
+        for path, var in nnx.to_flat_state(state)
+        if isinstance(var, nnx.Param | nnx.BatchStat)
+    }
     missing, unknown = sorted(set(have) - set(weights)), sorted(set(weights) - set(have))
     if missing or unknown:
         raise ValueError(f"the weights do not fit the network: missing {missing[:3]}, unknown {unknown[:3]}")
-    for key, value in have.items():
-        if np.shape(weights[key]) != value.shape:
-            raise ValueError(f"{key} has shape {np.shape(weights[key])}, the network {value.shape}")
-    state = nnx.state(model)
-    for path, var in nnx.to_flat_state(state):
-        key = ".".join(map(str, path))
-        if key in have:
-            var.set_value(np.asarray(weights[key], np.float32))
+    for key, var in have.items():
+        if np.shape(weights[key]) != np.shape(var.get_value()):
+            raise ValueError(
+                f"{key} has shape {np.shape(weights[key])}, the network {np.shape(var.get_value())}"
+            )
+    for key, var in have.items():
+        var.set_value(np.asarray(weights[key], np.float32))
     nnx.update(model, state)
 
 
