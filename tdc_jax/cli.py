@@ -74,6 +74,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=_train)
 
 
+PRETRAINED_PREFIX = "pretrained:"  # init_from=pretrained:NAME: a shipped network's weights file
+
+
 def _train(args: argparse.Namespace) -> int:
     from tdc_jax.train import signals
 
@@ -111,6 +114,11 @@ def _train(args: argparse.Namespace) -> int:
     intended = {item.split("=", 1)[0].strip() for item in args.overrides}
     try:
         config = load_config(args.config, overrides + args.overrides)
+        if (config.init_from or "").startswith(PRETRAINED_PREFIX):
+            from tdc_jax import pretrained
+
+            name = config.init_from[len(PRETRAINED_PREFIX) :]
+            config = config.replace(init_from=str(pretrained.weights_file(name)))
         summary = train(
             config, args.workdir, overwrite=args.overwrite, progress=not args.no_progress, intended=intended
         )

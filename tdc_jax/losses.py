@@ -10,9 +10,14 @@ With a mask head (outputs hold "mask_logits"; not in the paper) one more term, w
 
     L_mask = BCE(mask_logits, mask) + soft Dice(sigmoid(mask_logits), mask)
 
-both over the pixels with valid ground truth (`depth_gt > 0`: the data's mask is also cut to those, so a
-transparent pixel without ground truth would be a false negative). Dice keeps small objects from being
-outweighed by the background. Without mask logits the loss and its terms are exactly the paper's.
+both over every pixel of the images with any valid ground truth. A pixel without ground truth is labelled
+not transparent: the ground truth is defined on the whole transparent mask in TransCG and in our renders
+(the data's mask is cut to `depth_gt > 0`, which removes almost nothing there), while outside the mask
+the ground truth is the raw depth, so its holes (stereo shadows, dark and specular dropout, the sensor's
+image border) are exactly the non-glass pixels the head must learn to reject. (Scoring only the pixels
+with ground truth, as before, left those holes untaught: the shipped network marked 14% of them as glass.)
+An image with no valid ground truth at all (a failed capture) is left out. Dice keeps small objects from
+being outweighed by the background. Without mask logits the loss and its terms are exactly the paper's.
 """
 
 from __future__ import annotations
@@ -93,6 +98,7 @@ def depth_completion_loss(
         + weights.normal * terms["normal"]
     )
     if "mask_logits" in outputs:
-        terms["mask"] = mask_loss(outputs["mask_logits"], jnp.asarray(batch["mask"], bool), gt > 0)
+        labelled = jnp.broadcast_to(jnp.any(gt > 0, axis=(1, 2), keepdims=True), gt.shape)
+        terms["mask"] = mask_loss(outputs["mask_logits"], jnp.asarray(batch["mask"], bool), labelled)
         total = total + weights.mask * terms["mask"]
     return total, terms

@@ -69,13 +69,14 @@ def test_empty_mask_gives_zero_loss_and_finite_gradients():
     assert float(masked_mean(jnp.ones(3), jnp.zeros(3, bool))) == 0.0
 
 
-def test_mask_term_is_bce_plus_dice_over_valid_pixels_and_weighted():
+def test_mask_term_is_bce_plus_dice_over_labelled_images_and_weighted():
     gt = np.ones((B, H, W), np.float32)
-    gt[:, 0] = 0.0  # no ground truth in the first row: left out of the mask term
+    gt[0, 0] = 0.0  # a raw-depth hole outside the mask (first image, first row): labelled not transparent
+    gt[1] = 0.0  # the second image has no ground truth at all: left out of the mask term
     mask = np.zeros((B, H, W), bool)
-    mask[:, 2:5, 3:7] = True
+    mask[0, 2:5, 3:7] = True
     logits = np.zeros((B, H, W), np.float32)
-    logits[:, 0] = 50.0  # confidently wrong where there is no ground truth: must not count
+    logits[1] = 50.0  # confidently "transparent" where nothing is known: must not count
     depth = np.where(mask, 1.1, 1.0).astype(np.float32)
     paper_total, paper_terms = depth_completion_loss(_outputs(depth, depth, gt), _batch(gt, mask))
     outputs = {**_outputs(depth, depth, gt), "mask_logits": logits}
@@ -83,11 +84,18 @@ def test_mask_term_is_bce_plus_dice_over_valid_pixels_and_weighted():
     assert set(terms) == {*paper_terms, "mask"}
     for k in paper_terms:
         np.testing.assert_allclose(terms[k], paper_terms[k])
-    # Logits 0: p = 0.5, BCE = log 2; Dice with +1 smoothing over the valid pixels.
-    t, v = mask.astype(np.float32), (gt > 0).astype(np.float32)
-    dice = 1 - (2 * np.sum(0.5 * t * v) + 1) / (np.sum((0.5 + t) * v) + 1)
+    # Logits 0 on the first image: p = 0.5, BCE = log 2; Dice with +1 smoothing over its pixels.
+    t = mask[0].astype(np.float32)
+    dice = 1 - (2 * np.sum(0.5 * t) + 1) / (np.sum(0.5 + t) + 1)
     np.testing.assert_allclose(terms["mask"], np.log(2) + dice, rtol=1e-5)
     np.testing.assert_allclose(total, paper_total + 0.3 * terms["mask"], rtol=1e-5)
+    # The hole counts: calling it transparent raises the term.
+    holed = logits.copy()
+    holed[0, 0] = 50.0
+    _, worse = depth_completion_loss(
+        {**outputs, "mask_logits": holed}, _batch(gt, mask), LossWeights(mask=0.3)
+    )
+    assert float(worse["mask"]) > float(terms["mask"]) + 1.0
 
 
 def test_mask_term_is_small_for_confident_right_logits():

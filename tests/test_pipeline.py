@@ -9,7 +9,7 @@ import pickle
 import numpy as np
 import pytest
 
-from tdc_jax.data.pipeline import Augment, flip_sample, make_dataset
+from tdc_jax.data.pipeline import Augment, flip_sample, invalid_border, make_dataset
 from tdc_jax.data.schema import ARRAY_KEYS
 
 H, W = 6, 8
@@ -101,6 +101,31 @@ def test_augment_photometric_changes_rgb_only():
         assert np.array_equal(out[k], s[k])
     flipped = Augment(photometric=False, flip_prob=1.0).random_map(s, np.random.default_rng(0))
     assert np.array_equal(flipped["rgb_ref"], s["rgb_ref"][:, ::-1])  # flip alone: colours untouched
+
+
+def test_invalid_border_zeroes_bands_of_raw_depth_only():
+    """A left band 2-12% of the width (at least one column) and at most 3% bands on other sides; never
+    more, and ground truth, mask and RGB untouched."""
+    depth = np.full((100, 200), 1.5, np.float32)
+    lefts = set()
+    for seed in range(200):
+        out = invalid_border(depth, np.random.default_rng(seed))
+        valid = out > 0
+        cols, rows = np.flatnonzero(valid.any(0)), np.flatnonzero(valid.any(1))
+        left, right = cols[0], 200 - 1 - cols[-1]
+        top, bottom = rows[0], 100 - 1 - rows[-1]
+        assert 4 <= left <= 24 and right <= 6 and top <= 3 and bottom <= 3
+        assert np.all(out[rows[0] : rows[-1] + 1, cols[0] : cols[-1] + 1] == 1.5)  # a clean rectangle inside
+        lefts.add(int(left))
+    assert len(lefts) > 10  # the width varies
+    assert np.all(depth == 1.5)  # the input is not changed in place
+    s = ToySource()[1]
+    out = Augment(photometric=False, border_prob=1.0).random_map(s, np.random.default_rng(0))
+    assert np.all(out["depth_raw"][:, 0] == 0) and not np.array_equal(out["depth_raw"], s["depth_raw"])
+    for k in ("rgb_ref", "depth_gt", "mask", "K_ref"):
+        assert np.array_equal(out[k], s[k])
+    with pytest.raises(ValueError, match="border_prob"):
+        Augment(border_prob=1.5)
 
 
 def test_flip_keeps_correspondences():

@@ -99,3 +99,25 @@ def test_evaluate_and_predict_take_a_shipped_network(shipped, tmp_path, capsys):
     assert json.loads((out / "metrics.json").read_text())["pretrained"] == "tiny-test"
     assert main(args) == 2  # no run directory to write into
     assert "--pretrained needs --out" in capsys.readouterr().err
+
+
+def test_train_init_from_pretrained_name_means_its_verified_weights_file(
+    shipped, tmp_path, monkeypatch, capsys
+):
+    """`tdc-jax train --set init_from=pretrained:NAME` fine-tunes the shipped network: the loop gets its
+    weights file, which holds the shipped weights (the loop's own use of init_from: tests/test_train.py)."""
+    import tdc_jax.train.loop as loop
+    from tdc_jax.cli import main
+    from tdc_jax.inference import weights_of
+    from tdc_jax.train.checkpoint import start_weights
+
+    folder, model = shipped
+    seen = {}
+    monkeypatch.setattr(loop, "train", lambda config, *a, **k: seen.setdefault("config", config) and {})
+    args = ["train", "--config", "smoke", "--workdir", str(tmp_path / "run"), "--no-progress"]
+    assert main([*args, "--set", "init_from=pretrained:tiny-test"]) == 0
+    assert seen["config"].init_from == str(folder / "weights.npz")
+    weights, want = start_weights(seen["config"].init_from), weights_of(model)
+    assert set(weights) == set(want) and all(np.array_equal(weights[k], want[k]) for k in want)
+    assert main([*args, "--set", "init_from=pretrained:nope"]) == 2
+    assert "no pretrained network 'nope'" in capsys.readouterr().err

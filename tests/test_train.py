@@ -173,6 +173,46 @@ def test_load_run_gives_the_trained_network(reference):
         load_run(workdir / "images")
 
 
+def test_init_from_starts_from_a_runs_weights_with_a_fresh_optimizer(reference, tmp_path):
+    import jax
+
+    from tdc_jax.inference import weights_of
+    from tdc_jax.train.checkpoint import load_run, start_weights
+    from tdc_jax.train.config import load_config
+    from tdc_jax.train.loop import _restore_or_init
+    from tdc_jax.train.state import make_optimizer, merge_model, train_graphdef
+
+    workdir, _ = reference
+    config = load_config("smoke", SMOKE).replace(init_from=str(workdir))
+    tx, _ = make_optimizer(config, config.steps)
+    repl = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    step, state = _restore_or_init(None, 0, config, tx, repl, None, workdir=tmp_path)
+    assert step == 0 and int(state.step) == 0
+    trained = weights_of(load_run(workdir)[0])
+    got = weights_of(merge_model(train_graphdef(config.model), state, train=False))
+    assert set(got) == set(trained)
+    for key in trained:
+        np.testing.assert_array_equal(got[key], trained[key], err_msg=key)
+    moments = [x for x in jax.tree.leaves(state.opt_state) if np.ndim(x) > 0]
+    assert moments and not any(np.any(np.asarray(x)) for x in moments)  # Adam starts from zero
+    _, seeded = _restore_or_init(None, 0, config.replace(init_from=None), tx, repl, None, workdir=tmp_path)
+    assert not np.array_equal(
+        jax.tree.leaves(seeded.params)[0], jax.tree.leaves(state.params)[0]
+    )  # without init_from: the seeded init
+    with pytest.raises(ValueError, match="neither a run directory"):
+        start_weights(str(tmp_path))
+    np.savez(tmp_path / "weights.npz", **trained)  # the shipped networks' layout
+    from_file = start_weights(str(tmp_path / "weights.npz"))
+    assert set(from_file) == set(trained) and all(np.array_equal(from_file[k], trained[k]) for k in trained)
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="bad.npz is not a readable weights file"):
+        start_weights(str(tmp_path / "bad.npz"))
+    other = config.replace(model=config.model.replace(feat_channels=config.model.feat_channels * 2))
+    tx_other, _ = make_optimizer(other, other.steps)
+    with pytest.raises(ValueError, match=r"init_from=.*has shape"):
+        _restore_or_init(None, 0, other, tx_other, repl, None, workdir=tmp_path)
+
+
 def test_workdir_rules(reference, tmp_path, capsys):
     from tdc_jax.cli import main
     from tdc_jax.train.config import load_config

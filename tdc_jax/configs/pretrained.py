@@ -25,6 +25,8 @@ Expected: the model card, tdc_jax/pretrained/tabletop/MODEL_CARD.md (measured fi
 `fill`).
 """
 
+import dataclasses
+
 from tdc_jax.losses import LossWeights
 from tdc_jax.model import ModelConfig
 from tdc_jax.train.config import DataConfig, TrainConfig
@@ -32,12 +34,13 @@ from tdc_jax.train.config import DataConfig, TrainConfig
 WORK_SIZE = (320, 180)
 CROP_SIZE = (256, 144)
 STEPS = 1700  # 4.4 s a step on the 2-core Intel machine (measured): 2.1 h
+STAGE2_STEPS = 800
 
 
 def get_config(variant: str | None = None) -> TrainConfig:
-    if variant is not None:
-        raise ValueError(f"config pretrained has no variants, got {variant!r}")
-    return TrainConfig(
+    if variant not in (None, "stage2"):
+        raise ValueError(f"config pretrained has one variant, 'stage2'; got {variant!r}")
+    config = TrainConfig(
         name="pretrained",
         model=ModelConfig.preset("small", image_size=WORK_SIZE, num_planes=45, depth_min=0.25, depth_max=2.0),
         loss=LossWeights(mask=0.5),
@@ -68,4 +71,16 @@ def get_config(variant: str | None = None) -> TrainConfig:
         eval_batches=25,
         eval_batch_size=4,
         eval_images=8,
+    )
+    if variant is None:
+        return config
+    return config.replace(
+        init_from="runs/pretrained",
+        loss=LossWeights(mask=1.0),
+        data=dataclasses.replace(config.data, border_prob=0.5),
+        steps=STAGE2_STEPS,
+        learning_rate=5e-4,
+        warmup_steps=50,
+        seed=1,
+        eval_every=400,
     )

@@ -47,15 +47,28 @@ class Augment(grain.transforms.RandomMap):
     Flip (probability `flip_prob`): every image and map is mirrored left-right together with the geometry:
     cx' = W - 1 - cx in every K, and T_src_ref' = F T F with F = diag(-1, 1, 1, 1) (the mirrored world), so
     plane-sweep correspondences stay exact.
+
+    Invalid border (probability `border_prob`, after the flip): the reference's raw depth is zeroed in a
+    left band U(2%, 12%) of the width wide, and each other side, with probability 0.5, in a band of up to
+    3% of its length. Real sensors leave such bands: a D435's depth aligned to its left imager has no
+    stereo match on the left, as wide as the disparity at the scene's depth (fx B / z: 7% of the width at
+    0.5 m), and Kinect frames have invalid margins. Our sensor model has none, and a network trained
+    without them marks them as glass. Ground truth and mask stay: the band hides depth, not objects.
     """
 
     def __init__(
-        self, photometric: bool = True, flip_prob: float = 0.0, crop_size: tuple[int, int] | None = None
+        self,
+        photometric: bool = True,
+        flip_prob: float = 0.0,
+        crop_size: tuple[int, int] | None = None,
+        border_prob: float = 0.0,
     ):
-        if not 0.0 <= flip_prob <= 1.0:
-            raise ValueError(f"flip_prob must be in [0, 1], got {flip_prob}")
+        for name, p in (("flip_prob", flip_prob), ("border_prob", border_prob)):
+            if not 0.0 <= p <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {p}")
         self.photometric = bool(photometric)
         self.flip_prob = float(flip_prob)
+        self.border_prob = float(border_prob)
         self.crop_size = None if crop_size is None else (int(crop_size[0]), int(crop_size[1]))
 
     @staticmethod
@@ -79,7 +92,26 @@ class Augment(grain.transforms.RandomMap):
             out["rgb_src"] = np.stack([self._jitter(v, rng) for v in out["rgb_src"]])
         if self.flip_prob > 0 and rng.random() < self.flip_prob:
             out = flip_sample(out)
+        if self.border_prob > 0 and rng.random() < self.border_prob:
+            out["depth_raw"] = invalid_border(out["depth_raw"], rng)
         return out
+
+
+def invalid_border(depth_raw: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A copy of (H, W) `depth_raw` with a sensor's invalid image border: see `Augment`."""
+    h, w = depth_raw.shape
+    out = depth_raw.copy()
+    out[:, : max(1, round(rng.uniform(0.02, 0.12) * w))] = 0.0
+    for side, length in (("top", h), ("bottom", h), ("right", w)):
+        if rng.random() < 0.5:
+            band = int(rng.integers(1, max(2, round(0.03 * length) + 1)))
+            if side == "top":
+                out[:band] = 0.0
+            elif side == "bottom":
+                out[-band:] = 0.0
+            else:
+                out[:, -band:] = 0.0
+    return out
 
 
 def crop_sample(
@@ -139,6 +171,7 @@ def make_dataset(
     num_workers: int = 0,
     flip_prob: float = 0.0,
     crop_size: tuple[int, int] | None = None,
+    border_prob: float = 0.0,
     read_threads: int | None = None,
 ) -> grain.IterDataset:
     """Batched grain IterDataset over a random-access `source` (len + getitem of sample dicts).
@@ -151,6 +184,7 @@ def make_dataset(
         augment: photometric jitter of the RGB (see Augment).
         flip_prob: probability of a left-right flip with intrinsics and poses transformed to match.
         crop_size: (W, H) of a random window of every sample (intrinsics moved to match; see Augment).
+        border_prob: probability of a sensor's invalid image border in the raw depth (see Augment).
         num_epochs: passes over the data; None = repeat forever (training).
         drop_remainder: drop a last partial batch (keep it for evaluation).
         shard_by_process: each JAX process reads a disjoint equal-size slice (grain ShardByJaxProcess).
@@ -169,8 +203,8 @@ def make_dataset(
         ds = ds.shuffle(seed=seed)
     if num_epochs != 1:
         ds = ds.repeat(num_epochs)
-    if augment or flip_prob > 0 or crop_size is not None:
-        ds = ds.random_map(Augment(augment, flip_prob, crop_size), seed=seed + 1)
+    if augment or flip_prob > 0 or crop_size is not None or border_prob > 0:
+        ds = ds.random_map(Augment(augment, flip_prob, crop_size, border_prob), seed=seed + 1)
     threads = read_threads or min(4, os.cpu_count() or 1)
     # A small prefetch buffer: grain's default of 500 samples would hold gigabytes of 640x480 views.
     it = ds.to_iter_dataset(

@@ -66,6 +66,12 @@ def verified_folder(name: str | None = None) -> Path:
     return d
 
 
+def weights_file(name: str | None = None) -> Path:
+    """The verified weights.npz of shipped network `name`: what `TrainConfig.init_from` takes to fine-tune
+    it (`tdc-jax train --set init_from=pretrained:NAME`)."""
+    return verified_folder(name) / "weights.npz"
+
+
 def load(name: str | None = None) -> tuple[Any, Any]:
     """(TDCNet in eval mode on the first local device, its TrainConfig) of shipped network `name`."""
     from flax import nnx
@@ -95,4 +101,13 @@ def load_network(name: str | None = None) -> tuple[Any, Any]:
         return Network(config.model, {k: weights[k] for k in weights.files}), config
 
 
-__all__ = ["DEFAULT_NAME", "PretrainedError", "folder", "load", "load_network", "names", "verified_folder"]
+__all__ = [
+    "DEFAULT_NAME",
+    "PretrainedError",
+    "folder",
+    "load",
+    "load_network",
+    "names",
+    "verified_folder",
+    "weights_file",
+]

@@ -36,7 +36,8 @@ class DataConfig:
       frame_gap: ClearPose source frame = reference frame + frame_gap (the paper: 40).
       extrinsic_path: TransCG D435->L515 extrinsic when not at its standard place.
       augment: photometric augmentation of training samples (tdc_jax.data.pipeline); flip_prob: with
-        augment, the probability of a geometry-consistent horizontal flip.
+        augment, the probability of a geometry-consistent horizontal flip; border_prob: the probability
+        of a sensor's invalid image border in a training sample's raw depth.
       crop_size: (W, H) of a random window of every training sample at the read size (intrinsics moved
         to match; None = whole views): the network is fully convolutional, so it trains on crops and runs
         on whole frames.
@@ -59,6 +60,7 @@ class DataConfig:
     extrinsic_path: str | None = None
     augment: bool = False
     flip_prob: float = 0.0
+    border_prob: float = 0.0
     crop_size: tuple[int, int] | None = None
     resize: str = "stretch"
     both_cameras: bool = False
@@ -77,8 +79,9 @@ class DataConfig:
             raise ValueError(f"data.dataset={self.dataset!r}: expected one of {DATASETS}")
         if self.dataset != "synthetic" and not self.root:
             raise ValueError(f"data.dataset={self.dataset!r} needs data.root (the dataset directory)")
-        if not 0.0 <= self.flip_prob <= 1.0:
-            raise ValueError(f"data.flip_prob={self.flip_prob}: must be in [0, 1]")
+        for name in ("flip_prob", "border_prob"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"data.{name}={getattr(self, name)}: must be in [0, 1]")
         if self.num_workers < 0:
             raise ValueError(f"data.num_workers={self.num_workers}: must be >= 0")
         if self.resize not in ("stretch", "crop"):
@@ -107,6 +110,11 @@ class TrainConfig:
       learning_rate: peak Adam learning rate; lr_schedule: "constant" or "cosine" (decay to 0 at the end);
         warmup_steps: linear warm-up from 0; grad_clip_norm: global-norm clipping (None = off).
       seed: parameter init, data order and step RNG all derive from it.
+      init_from: start from trained weights instead of the seeded init (fine-tuning; the optimizer starts
+        fresh): a run directory (its latest checkpoint) or a weights file (`inference.weights_of`'s layout
+        in an .npz, as `tdc_jax.pretrained.weights_file(NAME)` ships; `tdc-jax train` also takes
+        "pretrained:NAME"). The network must have the same weight shapes. A resumed run ignores it: its
+        checkpoint holds the weights.
       log_every: steps between metrics.jsonl / TensorBoard records (each is the mean over those steps).
       checkpoint_every: steps between checkpoints (one is always written at the end);
         keep_checkpoints: how many recent checkpoints survive.
@@ -127,6 +135,7 @@ class TrainConfig:
     warmup_steps: int = 0
     grad_clip_norm: float | None = None
     seed: int = 0
+    init_from: str | None = None
     log_every: int = 10
     checkpoint_every: int = 500
     keep_checkpoints: int = 3
@@ -160,6 +169,8 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name}={getattr(self, name)}: must be >= 0")
         if self.eval_batches is not None and self.eval_batches < 0:
             raise ValueError(f"TrainConfig.eval_batches={self.eval_batches}: must be >= 0 or None")
+        if self.init_from is not None and not str(self.init_from).strip():
+            raise ValueError("TrainConfig.init_from='': expected a run directory, a weights file or None")
         if not 0 <= self.seed < 2**32:
             raise ValueError(f"TrainConfig.seed={self.seed}: must be in [0, 2**32) (the data order's seed)")
         if self.data.dataset != "clearpose" and self.model.num_source_views != 1:

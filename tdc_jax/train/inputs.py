@@ -33,6 +33,7 @@ def train_iterator(source: Any, config: TrainConfig, local_batch_size: int) -> A
         augment=config.data.augment,
         flip_prob=config.data.flip_prob,
         crop_size=config.data.crop_size,
+        border_prob=config.data.border_prob,
         num_epochs=None,
         drop_remainder=True,
         shard_by_process=True,

@@ -36,7 +36,13 @@ from tdc_jax.data import sources
 from tdc_jax.data.check import raw_depth_in_range_problem
 from tdc_jax.data.schema import ARRAY_KEYS
 from tdc_jax.train import distributed, inputs, rundir, signals
-from tdc_jax.train.checkpoint import CHECKPOINT_DIR, Checkpointer, CorruptCheckpointError, check_same_model
+from tdc_jax.train.checkpoint import (
+    CHECKPOINT_DIR,
+    Checkpointer,
+    CorruptCheckpointError,
+    check_same_model,
+    start_weights,
+)
 from tdc_jax.train.config import TrainConfig
 from tdc_jax.train.state import (
     TrainState,
@@ -216,12 +222,19 @@ def _restore_or_init(
     ckpt: Checkpointer, latest: int, config: TrainConfig, tx: Any, repl: Any, iterator: Any, **check: Any
 ) -> tuple[int, TrainState]:
     """(step, state) of the newest checkpoint that verifies (corrupt newer ones are named and moved
-    aside), with `iterator` moved to its position; (0, a fresh state) without checkpoints."""
+    aside), with `iterator` moved to its position; (0, a fresh state: seeded, or config.init_from's
+    weights) without checkpoints."""
     restored = (
         ckpt.restore_latest(abstract_train_state(config, tx, repl), iterator, warn=_warn) if latest else None
     )
     if restored is None:
-        return 0, create_train_state(config, tx, repl)
+        if config.init_from is None:
+            return 0, create_train_state(config, tx, repl)
+        _say(f"starting from the weights of {config.init_from}")
+        try:
+            return 0, create_train_state(config, tx, repl, start_weights(config.init_from))
+        except ValueError as e:
+            raise ValueError(f"init_from={config.init_from!r}: {e}") from e
     start, state = restored
     if start != latest:
         _check_resume(ckpt.read_config(start), config, **check)

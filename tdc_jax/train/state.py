@@ -12,7 +12,7 @@ random initialisers of the network as one program, while op-by-op they take seco
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 import jax
 import jax.numpy as jnp
@@ -20,6 +20,7 @@ import numpy as np
 import optax
 from flax import nnx, struct
 
+from tdc_jax.inference import set_weights
 from tdc_jax.model import ModelConfig, TDCNet
 from tdc_jax.train.config import TrainConfig
 
@@ -70,22 +71,32 @@ def train_graphdef(model_config: ModelConfig) -> nnx.GraphDef:
     return graphdef
 
 
-def make_init_fn(config: TrainConfig, tx: optax.GradientTransformation) -> Callable[[], TrainState]:
-    """A pure function () -> TrainState (seeded by config.seed); jit or eval_shape it."""
+def make_init_fn(
+    config: TrainConfig, tx: optax.GradientTransformation, weights: Mapping[str, np.ndarray] | None = None
+) -> Callable[[], TrainState]:
+    """A pure function () -> TrainState (seeded by config.seed, or holding `weights`, in
+    `inference.weights_of`'s layout, with a fresh optimizer); jit or eval_shape it."""
 
     def init() -> TrainState:
-        _, params, rest = nnx.split(_build(config.model, config.seed), nnx.Param, ...)
+        model = _build(config.model, config.seed)
+        if weights is not None:
+            set_weights(model, weights)
+        _, params, rest = nnx.split(model, nnx.Param, ...)
         return TrainState(step=jnp.zeros((), jnp.int32), params=params, rest=rest, opt_state=tx.init(params))
 
     return init
 
 
 def create_train_state(
-    config: TrainConfig, tx: optax.GradientTransformation, sharding: jax.sharding.Sharding
+    config: TrainConfig,
+    tx: optax.GradientTransformation,
+    sharding: jax.sharding.Sharding,
+    weights: Mapping[str, np.ndarray] | None = None,
 ) -> TrainState:
-    """Initialise the state (eagerly, identically on every process) and place it with `sharding`
-    (replicated over the mesh in data parallelism; it may span devices of several processes)."""
-    host = jax.device_get(make_init_fn(config, tx)())
+    """Initialise the state (eagerly, identically on every process; from `weights` when given) and place
+    it with `sharding` (replicated over the mesh in data parallelism; it may span devices of several
+    processes)."""
+    host = jax.device_get(make_init_fn(config, tx, weights)())
 
     def place(x: np.ndarray) -> jax.Array:
         x = np.asarray(x)
