@@ -19,6 +19,8 @@ import dataclasses
 import functools
 import hashlib
 import json
+import pickle
+import platform
 import threading
 from collections.abc import Mapping
 from pathlib import Path
@@ -121,9 +123,66 @@ def _source_digest() -> str:
     return h.hexdigest()
 
 
-_PROGRAMS: dict[str, jax.stages.Wrapped] = {}  # this process's loaded programs, by key
-MAX_PROGRAMS = 64  # kept in the user cache, the newest (one is 0.2-2 MB)
+@functools.cache
+def _host_digest() -> str:
+    """The machine an executable was compiled for: XLA compiles CPU code for this processor's features, so
+    a cache shared by other machines (a home directory on a cluster) must not hand theirs to this one."""
+    flags = ""
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = next((line for line in f if line.startswith(("flags", "Features"))), "")
+    except OSError:
+        pass
+    device = jax.devices()[0]
+    return hashlib.sha256(f"{platform.machine()}|{flags}|{device.device_kind}".encode()).hexdigest()[:16]
+
+
+_PROGRAMS: dict[str, jax.stages.Compiled | jax.stages.Wrapped] = {}  # this process's programs, by key
+MAX_PROGRAMS = 64  # of each kind kept in the user cache, the newest (a program 0.2-2 MB, an executable 1-3)
 _PROGRAMS_LOCK = threading.Lock()
+
+
+def _keep_newest(folder: Path, pattern: str) -> None:
+    for old in sorted(folder.glob(pattern), key=lambda f: f.stat().st_mtime)[:-MAX_PROGRAMS]:
+        old.unlink(missing_ok=True)
+
+
+def _compile_uncached(lowered: jax.stages.Lowered) -> jax.stages.Compiled:
+    """Compile past JAX's persistent cache: an executable it hands back serialises without its code (the
+    reload fails with "Function ... not found"). The cache is back on for every other compile."""
+    from jax.experimental.compilation_cache import compilation_cache
+
+    enabled = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    compilation_cache.reset_cache()  # the cache's on/off is decided once per process, at its first use
+    try:
+        return lowered.compile()
+    finally:
+        jax.config.update("jax_enable_compilation_cache", enabled)
+        compilation_cache.reset_cache()
+
+
+def _executable(blob: bytes) -> jax.stages.Compiled:
+    from jax.experimental import serialize_executable
+
+    return serialize_executable.deserialize_and_load(*pickle.loads(blob))
+
+
+def _load_executable(key: str) -> jax.stages.Compiled | None:
+    """The executable of `key` in the user cache; None when there is none or it is damaged."""
+    try:
+        return _executable((user_cache_dir() / "programs" / f"{key}.xla").read_bytes())
+    except Exception:  # a cache: the caller compiles again
+        return None
+
+
+def _run_checked(program: jax.stages.Compiled, *args: object) -> dict[str, jax.Array] | None:
+    """program(*args), finished; None when it fails at run time (an executable from disk that lacks its
+    code, "Function ... not found"): the caller compiles again."""
+    try:
+        return jax.block_until_ready(program(*args))
+    except jax.errors.JaxRuntimeError:
+        return None
 
 
 @dataclasses.dataclass
@@ -131,12 +190,15 @@ class Network:
     """An eval-mode network as `predict` runs it: its ModelConfig and its weights (`weights_of`).
 
     Calling it runs `forward_split`'s pass through a program exported with `jax.export` into
-    `<user cache>/programs/`, keyed by all it depends on (the config, the weights' paths, shapes and
-    dtypes, the batch's shapes, the outputs asked for, jax / jaxlib / flax and tdc_jax's source). A later
-    process on the same shapes deserialises the program instead of tracing the network, and the persistent
-    compilation cache supplies its executable; the module (`model`) is built only when a program must be
-    traced, so that process never builds it either. The weights are the program's inputs, not constants:
-    other weights of the same shapes share it.
+    `<user cache>/programs/KEY.jax`, and its compiled executable beside it (KEY.xla, serialised with
+    `jax.experimental.serialize_executable`), keyed by all they depend on (the config, the weights' paths,
+    shapes and dtypes, the batch's shapes, the outputs asked for, jax / jaxlib / flax, tdc_jax's source and
+    the machine). A later process on the same shapes loads the executable: it neither traces, lowers nor
+    compiles (0.15 s against 0.85 s for the exported program per pass on the 2-core CPU), and builds no
+    module (`model`, built only when a program must be traced). The weights are the program's inputs, not
+    constants: other weights of the same shapes share it. Both files are a cache: a damaged or unusable one
+    is made again. (An executable is loaded with pickle: like JAX's own compilation cache, the cache
+    directory must be the user's.)
     """
 
     config: object  # ModelConfig
@@ -163,9 +225,39 @@ class Network:
         batch = {k: np.asarray(v) for k, v in batch.items()}
         key = self.program_key(batch, mode)
         with _PROGRAMS_LOCK:
-            if key not in _PROGRAMS:
-                _PROGRAMS[key] = jax.jit(self._exported(key, batch, mode).call)
-        return _PROGRAMS[key](self.weights, batch)
+            program = _PROGRAMS.get(key)
+            if program is None:
+                loaded = _load_executable(key)
+                maps = None if loaded is None else _run_checked(loaded, self.weights, batch)
+                _PROGRAMS[key] = loaded if maps is not None else self._compile(key, batch, mode)
+                if maps is not None:
+                    return maps
+                program = _PROGRAMS[key]
+        return program(self.weights, batch)
+
+    def _compile(
+        self, key: str, batch: Mapping[str, np.ndarray], mode: str
+    ) -> jax.stages.Compiled | jax.stages.Wrapped:
+        """The program of `key`, compiled here, and its executable written for later processes once a copy
+        reloaded from the bytes has run (a backend that cannot serialise executables: later processes
+        compile again, through JAX's persistent cache)."""
+        from jax.experimental import serialize_executable
+
+        compiled = _compile_uncached(
+            jax.jit(self._exported(key, batch, mode).call).lower(self.weights, batch)
+        )
+        try:
+            blob = pickle.dumps(serialize_executable.serialize(compiled))
+        except (ValueError, NotImplementedError):
+            return compiled
+        if _run_checked(_executable(blob), self.weights, batch) is not None:
+            folder = user_cache_dir() / "programs"
+            try:
+                files.write_bytes(folder / f"{key}.xla", blob)
+                _keep_newest(folder, "*.xla")
+            except OSError:  # an unwritable cache costs the next process a compile, nothing else
+                pass
+        return compiled
 
     def program_key(self, batch: Mapping[str, np.ndarray], mode: str) -> str:
         """The cache key of the program of `mode` ("maps", "predicted_mask" or "mask") on batch's shapes."""
@@ -176,6 +268,7 @@ class Network:
             "mode": mode,
             "versions": [jax.__version__, jaxlib.__version__, flax.__version__, jax.default_backend()],
             "source": _source_digest(),
+            "host": _host_digest(),
         }
         return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:40]
 
@@ -192,8 +285,7 @@ class Network:
         )
         try:
             files.write_bytes(path, bytes(exported.serialize()))
-            for old in sorted(folder.glob("*.jax"), key=lambda f: f.stat().st_mtime)[:-MAX_PROGRAMS]:
-                old.unlink(missing_ok=True)
+            _keep_newest(folder, "*.jax")
         except OSError:  # an unwritable cache costs the next process a trace, nothing else
             pass
         return exported

@@ -1,7 +1,8 @@
 """`inference.Network`: the forward pass through a program exported into the user cache gives the jitted
-forward's maps; a later process (here: the in-process memo cleared) deserialises it instead of tracing,
-with no module built, and other weights of the same shapes run through the same file; a damaged file is
-traced again and replaced; anything the program depends on changes its key."""
+forward's maps; a later process (here: the in-process memo cleared) loads its compiled executable instead
+of tracing or compiling, with no module built, and other weights of the same shapes run through the same
+files; a damaged file, or an executable that does not run, is made again; anything the program depends
+on changes its key."""
 
 from __future__ import annotations
 
@@ -42,13 +43,19 @@ def test_network_gives_the_jitted_forwards_maps_and_reuses_its_program_from_disk
     model = _model(0)
     batch = {k: np.asarray(v) for k, v in example_batch(1, 1, model.config.image_size).items()}
     _assert_same(Network.of(model)(batch), forward_maps(model, batch))
-    assert len(list(cache.glob("*.jax"))) == 1
+    assert len(list(cache.glob("*.jax"))) == 1 and len(list(cache.glob("*.xla"))) == 1
 
     other = _model(1)  # other weights, the same shapes: a later process with no module built
     monkeypatch.setattr(inference, "_PROGRAMS", {})
     network = Network(other.config, weights_of(other))
     want = forward_maps(other, batch)
-    got = network(batch)
+
+    def no_compile(*args, **kwargs):
+        raise AssertionError("compiled although the executable was on disk")
+
+    with monkeypatch.context() as m:
+        m.setattr(Network, "_compile", no_compile)
+        got = network(batch)
     assert network.model is None, "the module was built although the program was on disk"
     _assert_same(got, want)
     assert len(list(cache.glob("*.jax"))) == 1
@@ -61,12 +68,36 @@ def test_a_damaged_program_is_traced_again_and_replaced(cache, monkeypatch):
     Network.of(model)(batch)
     (path,) = cache.glob("*.jax")
     path.write_bytes(path.read_bytes()[:100])
+    path.with_suffix(".xla").unlink()  # else the executable serves, and the program is not read
     monkeypatch.setattr(inference, "_PROGRAMS", {})
     _assert_same(Network(model.config, weights_of(model))(batch), forward_maps(model, batch))
     jax.export.deserialize(bytearray(path.read_bytes()))  # whole again
 
 
-def test_the_program_key_follows_everything_the_program_depends_on():
+def test_a_damaged_or_unrunnable_executable_is_compiled_again_and_replaced(cache, monkeypatch):
+    model = _model(0)
+    batch = {k: np.asarray(v) for k, v in example_batch(1, 1, model.config.image_size).items()}
+    want = forward_maps(model, batch)
+    network = Network.of(model)
+    network(batch)
+    (path,) = cache.glob("*.xla")
+    key = path.stem
+    path.write_bytes(path.read_bytes()[:1000])
+    monkeypatch.setattr(inference, "_PROGRAMS", {})
+    assert inference._load_executable(key) is None
+    _assert_same(network(batch), want)
+    assert inference._load_executable(key) is not None  # whole again
+
+    def unrunnable(*args):  # as an executable made for another machine's processor would fail
+        raise jax.errors.JaxRuntimeError("NOT_FOUND: Function fusion not found")
+
+    monkeypatch.setattr(inference, "_PROGRAMS", {})
+    with monkeypatch.context() as m:
+        m.setattr(inference, "_load_executable", lambda key: unrunnable)
+        _assert_same(network(batch), want)
+
+
+def test_the_program_key_follows_everything_the_program_depends_on(monkeypatch):
     model = _model(0)
     network = Network.of(model)
     batch = {k: np.asarray(v) for k, v in example_batch(1, 1, model.config.image_size).items()}
@@ -78,6 +109,8 @@ def test_the_program_key_follows_everything_the_program_depends_on():
     assert Network(other, network.weights).program_key(batch, "maps") != key
     weights = {**network.weights, "extra": np.zeros(3, np.float32)}
     assert Network(model.config, weights).program_key(batch, "maps") != key
+    monkeypatch.setattr(inference, "_host_digest", lambda: "another processor")
+    assert network.program_key(batch, "maps") != key
 
 
 def test_set_weights_refuses_weights_that_do_not_fit_before_changing_anything():
