@@ -619,38 +619,64 @@ def _predict(args: argparse.Namespace) -> int:
             raise
         print(f"error: {e}; use another checkpoint with --step", file=sys.stderr)
         return 2
+    from concurrent.futures import Future, ThreadPoolExecutor
+
     from tqdm import tqdm
 
-    failed = []
-    bar = tqdm(jobs, unit="frame", disable=args.no_progress or len(jobs) == 1)
-    for i, (folder, job) in enumerate(bar):
+    failed: list[str] = []
+
+    def refused(folder: Path, e: Exception) -> bool:
+        """Say why a frame failed; True when that ends the call (a single frame)."""
+        if len(jobs) == 1:
+            print(f"error: {e}", file=sys.stderr)
+            return True
+        failed.append(folder.name)
+        tqdm.write(f"error: frame {folder.name}: {e}", file=sys.stderr)
+        return False
+
+    def written(folder: Path, writing: Future, warnings: list[str]) -> bool:
+        """Wait for a frame's files; False when writing them failed (said by `refused`)."""
         try:
-            kw = first if i == 0 else pred.read_inputs(**job)
-            result = pred.complete(
-                model,
-                **kw,
-                keep_raw=args.keep_raw,
-                ply_stride=args.ply_stride,
-                min_inliers=args.min_inliers,
-                work_size=args.work_size,
-                single_view_fallback=args.frames is not None,
-                warn=False,
-            )
+            writing.result()
+        except (ValueError, OSError) as e:
+            refused(folder, e)
+            return False
+        for line in warnings:
+            tqdm.write(f"warning: {line}", file=sys.stderr)
+        return True
+
+    bar = tqdm(jobs, unit="frame", disable=args.no_progress or len(jobs) == 1)
+    pending = None  # (folder, future, warnings) of the frame whose files are being written
+    # One frame's files (PNG encoding, fsync) are written while the next frame is computed.
+    with ThreadPoolExecutor(max_workers=1) as writer:
+        for i, (folder, job) in enumerate(bar):
+            try:
+                kw = first if i == 0 else pred.read_inputs(**job)
+                result = pred.complete(
+                    model,
+                    **kw,
+                    keep_raw=args.keep_raw,
+                    ply_stride=args.ply_stride,
+                    min_inliers=args.min_inliers,
+                    work_size=args.work_size,
+                    single_view_fallback=args.frames is not None,
+                    warn=False,
+                )
+            except (ValueError, FileNotFoundError, OSError) as e:
+                if refused(folder, e):
+                    return 2
+                continue
             inputs = {
                 k: [str(p) for p in v] if isinstance(v, list) else str(v)
                 for k, v in job.items()
                 if v is not None and (k not in common or k == "intrinsics")
             }
-            pred.write_outputs(folder, result, {**run, "inputs": inputs})
-        except (ValueError, FileNotFoundError, OSError) as e:
-            if len(jobs) == 1:
-                print(f"error: {e}", file=sys.stderr)
-                return 2
-            failed.append(folder.name)
-            tqdm.write(f"error: frame {folder.name}: {e}", file=sys.stderr)
-            continue
-        for line in result.info["warnings"]:
-            tqdm.write(f"warning: {line}", file=sys.stderr)
+            if pending is not None:
+                written(*pending)
+            future = writer.submit(pred.write_outputs, folder, result, {**run, "inputs": inputs})
+            pending = (folder, future, result.info["warnings"])
+        if pending is not None and not written(*pending) and len(jobs) == 1:
+            return 2
     if len(jobs) > 1:
         print(
             f"completed {len(jobs) - len(failed)} of {len(jobs)} frames with {_network_label(run)} "

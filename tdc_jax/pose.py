@@ -11,7 +11,10 @@ numpy + cv2 only.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
+import hashlib
+import threading
 
 import cv2
 import numpy as np
@@ -61,9 +64,33 @@ def _gray(rgb: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(np.ascontiguousarray(rgb, np.uint8), cv2.COLOR_RGB2GRAY)
 
 
+_FEATURES: collections.OrderedDict[bytes, tuple[np.ndarray, np.ndarray | None]] = collections.OrderedDict()
+_FEATURES_KEPT = 4  # a frame sequence: frame k's source is frame k + gap's reference
+_FEATURES_LOCK = threading.Lock()
+
+
 def _features(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     """The MAX_FEATURES strongest SIFT keypoints (N, 2) at full-resolution pixel coordinates (pixel
-    centres at integers) and their descriptors, found at most FEATURE_MAX_SIDE px on the longer side."""
+    centres at integers) and their descriptors, found at most FEATURE_MAX_SIDE px on the longer side.
+    The last few images' are kept, by content: along a sequence every image is a source and then a
+    reference (SIFT is a quarter of a frame's time at 1280x720)."""
+    rgb = np.ascontiguousarray(rgb)
+    h = hashlib.blake2b(repr((rgb.shape, rgb.dtype.str)).encode(), digest_size=16)
+    h.update(rgb.data)
+    key = h.digest()
+    with _FEATURES_LOCK:
+        if key in _FEATURES:
+            _FEATURES.move_to_end(key)
+            return _FEATURES[key]
+    found = _find_features(rgb)
+    with _FEATURES_LOCK:
+        _FEATURES[key] = found
+        while len(_FEATURES) > _FEATURES_KEPT:
+            _FEATURES.popitem(last=False)
+    return found
+
+
+def _find_features(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     gray = _gray(rgb)
     s = min(1.0, FEATURE_MAX_SIDE / max(gray.shape))
     if s < 1.0:

@@ -102,3 +102,22 @@ def test_features_are_found_at_most_640_px_and_mapped_back(scene):
     uv, _ = pose._features(np.repeat(np.repeat(scene["rgb_ref"], 2, axis=0), 2, axis=1))  # 640x480
     assert len(uv_big) == len(uv) > 100
     np.testing.assert_allclose(uv_big, (uv + 0.5) * 2 - 0.5, atol=1e-3)
+
+
+def test_an_images_features_are_found_once_along_a_sequence(scene, monkeypatch):
+    """Frame k's source is frame k + 1's reference: its SIFT features are kept (by content, a few images)."""
+    found = []
+    real = pose._find_features
+    monkeypatch.setattr(pose, "_FEATURES", type(pose._FEATURES)())
+    monkeypatch.setattr(pose, "_find_features", lambda rgb: found.append(rgb.shape) or real(rgb))
+    a, b = scene["rgb_ref"], scene["rgb_src"]
+    first = pose._features(a)
+    pose._features(b)
+    again = pose._features(a.copy())  # the same pixels in another array
+    assert len(found) == 2 and again is first
+    pose._features(a[:, ::-1])  # other pixels: found
+    assert len(found) == 3
+    for k in range(pose._FEATURES_KEPT + 1):
+        pose._features(np.roll(b, k + 1, axis=1))
+    pose._features(a)  # pushed out by newer images: found again
+    assert len(found) == 3 + pose._FEATURES_KEPT + 2
