@@ -3,10 +3,12 @@
     tdc-jax render --out data/tabletop --scenes 300 --perspectives 5 --size 320x240 --aspects 4:3,16:9 \\
         --spp 8 --seed 0 --test-fraction 0.1                    # 3,000 views; 66 min on 2 cores
     tdc-jax train --config pretrained --workdir runs/pretrained --set data.root=data/tabletop
-    python -m tdc_jax.pretrained export runs/pretrained tabletop   # the weights into the package
+    tdc-jax train --config pretrained:stage2 --workdir runs/pretrained_stage2 --set data.root=data/tabletop
+    python -m tdc_jax.pretrained export runs/pretrained_stage2 tabletop   # the weights into the package
 
-(Without `--set data.root` the same set is rendered into the user cache first.) Rerunning the train
-command resumes from the latest checkpoint, exactly.
+(Without `--set data.root` the same set is rendered into the user cache first.) Rerunning a train
+command resumes from its latest checkpoint, exactly. Stage 2 starts from stage 1's run directory
+(`init_from`; run it from the same directory, or `--set init_from=...`).
 
 Data: 300 scenes x 5 perspectives of the generator's version 4 (pinned: the set this network was trained
 on; version 5's glass casts no stereo shadow), half at 4:3 (320x240) and half at 16:9 (320x180);
@@ -21,6 +23,14 @@ samples every 500. (The shipped network's run was planned at 2,000 steps and sho
 resumed at step 546, to finish inside a session: its learning rate stepped from 1.74e-3 down to 1.64e-3
 there and then followed this schedule. A fresh run follows this schedule throughout.)
 
+Stage 2 (variant `stage2`): 800 more steps from stage 1's weights with a fresh Adam, cosine from 5e-4
+after 50 warm-up steps, data order seed 1. It fixes what stage 1 left untaught: its mask loss counted
+only pixels with ground truth, so the raw-depth holes outside the glass (stereo shadows, dropouts) were
+never labelled, and the head called 14% of them glass. Now every pixel counts (tdc_jax/losses.py), the
+mask term's weight is 1.0, and half the samples get a sensor's invalid image border in the raw depth
+(`data.border_prob`: a D435's left band, a Kinect's margins), which stage 1 marked as glass on the real
+frame.
+
 Expected: the model card, tdc_jax/pretrained/tabletop/MODEL_CARD.md (measured figures, with `raw` and
 `fill`).
 """
@@ -34,7 +44,7 @@ from tdc_jax.train.config import DataConfig, TrainConfig
 WORK_SIZE = (320, 180)
 CROP_SIZE = (256, 144)
 STEPS = 1700  # 4.4 s a step on the 2-core Intel machine (measured): 2.1 h
-STAGE2_STEPS = 800
+STAGE2_STEPS = 800  # 2.7 s a step alone on the same machine: 36 min (83 min with the tests sharing it)
 
 
 def get_config(variant: str | None = None) -> TrainConfig:
