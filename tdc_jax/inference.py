@@ -239,18 +239,20 @@ class Network:
         self, key: str, batch: Mapping[str, np.ndarray], mode: str
     ) -> jax.stages.Compiled | jax.stages.Wrapped:
         """The program of `key`, compiled here, and its executable written for later processes once a copy
-        reloaded from the bytes has run (a backend that cannot serialise executables: later processes
-        compile again, through JAX's persistent cache)."""
+        reloaded from the bytes has run. A backend that cannot serialise executables compiles through
+        JAX's persistent cache instead, as every later process on it then does."""
         from jax.experimental import serialize_executable
 
-        compiled = _compile_uncached(
-            jax.jit(self._exported(key, batch, mode).call).lower(self.weights, batch)
-        )
+        wrapped = jax.jit(self._exported(key, batch, mode).call)
+        if not getattr(jax.devices()[0].client, "supports_executable_serialization", True):
+            return wrapped
+        compiled = _compile_uncached(wrapped.lower(self.weights, batch))
         try:
             blob = pickle.dumps(serialize_executable.serialize(compiled))
-        except (ValueError, NotImplementedError):
+            reloaded_runs = _run_checked(_executable(blob), self.weights, batch) is not None
+        except Exception:  # not serialisable after all: later processes compile again
             return compiled
-        if _run_checked(_executable(blob), self.weights, batch) is not None:
+        if reloaded_runs:
             folder = user_cache_dir() / "programs"
             try:
                 files.write_bytes(folder / f"{key}.xla", blob)

@@ -205,8 +205,19 @@ def test_init_from_starts_from_a_runs_weights_with_a_fresh_optimizer(reference, 
     from_file = start_weights(str(tmp_path / "weights.npz"))
     assert set(from_file) == set(trained) and all(np.array_equal(from_file[k], trained[k]) for k in trained)
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
-    with pytest.raises(ValueError, match="bad.npz is not a readable weights file"):
+    with pytest.raises(ValueError, match="not a readable weights file"):
         start_weights(str(tmp_path / "bad.npz"))
+    import shutil
+
+    from tdc_jax.train.loop import train
+
+    kept = tmp_path / "kept"
+    shutil.copytree(workdir, kept)
+    with pytest.raises(ValueError, match=r"init_from='/no/such/run': neither a run directory"):
+        train(config.replace(init_from="/no/such/run"), kept, overwrite=True, progress=False)
+    assert sorted(p.name for p in kept.iterdir()) == sorted(
+        p.name for p in workdir.iterdir()
+    )  # nothing cleared
     other = config.replace(model=config.model.replace(feat_channels=config.model.feat_channels * 2))
     tx_other, _ = make_optimizer(other, other.steps)
     with pytest.raises(ValueError, match=r"init_from=.*has shape"):

@@ -572,22 +572,30 @@ def load_run(workdir: str | Path, step: int | None = None) -> tuple[TDCNet, Trai
     return merge_model(train_graphdef(config.model), state, train=False), config, step
 
 
+def init_source(init_from: str) -> Path:
+    """The path `TrainConfig.init_from` names, checked: a weights .npz file or a run directory with
+    checkpoints; ValueError otherwise (the caller names `init_from`)."""
+    path = Path(init_from)
+    if path.suffix == ".npz" and path.is_file():
+        return path
+    if not (path / CHECKPOINT_DIR).is_dir():
+        raise ValueError(
+            f"neither a run directory with checkpoints (no {path / CHECKPOINT_DIR}/) nor a weights .npz file"
+        )
+    return path
+
+
 def start_weights(init_from: str) -> dict[str, np.ndarray]:
     """The weights `TrainConfig.init_from` names (a run directory, or a weights file in
     `inference.weights_of`'s layout such as a shipped network's weights.npz); ValueError when it names
-    nothing usable."""
+    nothing usable (the caller names `init_from`)."""
     from tdc_jax.inference import weights_of
 
-    path = Path(init_from)
+    path = init_source(init_from)
     if path.suffix == ".npz" and path.is_file():
         try:
             with np.load(path, allow_pickle=False) as weights:
                 return {k: weights[k] for k in weights.files}
         except (OSError, ValueError) as e:
-            raise ValueError(f"{path} is not a readable weights file ({e})") from e
-    if not (path / CHECKPOINT_DIR).is_dir():
-        raise ValueError(
-            f"{path}: neither a run directory with checkpoints (no {path / CHECKPOINT_DIR}/) nor a "
-            "weights .npz file"
-        )
+            raise ValueError(f"not a readable weights file ({e})") from e
     return weights_of(load_run(path)[0])

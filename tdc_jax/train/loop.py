@@ -41,6 +41,7 @@ from tdc_jax.train.checkpoint import (
     Checkpointer,
     CorruptCheckpointError,
     check_same_model,
+    init_source,
     start_weights,
 )
 from tdc_jax.train.config import TrainConfig
@@ -256,6 +257,11 @@ def open_run(
     main = distributed.is_main_process()
     if main:
         rundir.check_workdir(workdir, overwrite)
+    if config.init_from is not None:  # before --overwrite clears anything
+        try:
+            init_source(config.init_from)
+        except ValueError as e:
+            raise ValueError(f"init_from={config.init_from!r}: {e}") from e
     if train_source is None:
         train_source = sources.build(config.data, config.model, config.data.train_split)
     if val_source is None:
