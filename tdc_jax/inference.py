@@ -113,6 +113,12 @@ def set_weights(model: nnx.Module, weights: Mapping[str, np.ndarray]) -> None:
     nnx.update(model, state)
 
 
+def read_weights(path: str | Path) -> dict[str, np.ndarray]:
+    """The weights in an .npz file of `weights_of`'s layout (a shipped network's weights.npz)."""
+    with np.load(path, allow_pickle=False) as weights:
+        return {k: weights[k] for k in weights.files}
+
+
 @functools.cache
 def _source_digest() -> str:
     """SHA-256 of tdc_jax's Python source: a cached program is never run by other code than traced it."""
@@ -229,37 +235,42 @@ class Network:
             if program is None:
                 loaded = _load_executable(key)
                 maps = None if loaded is None else _run_checked(loaded, self.weights, batch)
-                _PROGRAMS[key] = loaded if maps is not None else self._compile(key, batch, mode)
+                if maps is None:
+                    loaded, maps = self._compile(key, batch, mode)
+                _PROGRAMS[key] = loaded
                 if maps is not None:
                     return maps
-                program = _PROGRAMS[key]
+                program = loaded
         return program(self.weights, batch)
 
     def _compile(
         self, key: str, batch: Mapping[str, np.ndarray], mode: str
-    ) -> jax.stages.Compiled | jax.stages.Wrapped:
-        """The program of `key`, compiled here, and its executable written for later processes once a copy
-        reloaded from the bytes has run. A backend that cannot serialise executables compiles through
-        JAX's persistent cache instead, as every later process on it then does."""
+    ) -> tuple[jax.stages.Compiled | jax.stages.Wrapped, dict[str, jax.Array] | None]:
+        """(the program of `key` compiled here, its maps on `batch` when they were computed). Its
+        executable is written for later processes once a copy reloaded from the bytes has run (that run's
+        maps are the ones returned). A backend that cannot serialise executables compiles through JAX's
+        persistent cache instead, as every later process on it then does."""
         from jax.experimental import serialize_executable
 
         wrapped = jax.jit(self._exported(key, batch, mode).call)
         if not getattr(jax.devices()[0].client, "supports_executable_serialization", True):
-            return wrapped
+            return wrapped, None
         compiled = _compile_uncached(wrapped.lower(self.weights, batch))
         try:
             blob = pickle.dumps(serialize_executable.serialize(compiled))
-            reloaded_runs = _run_checked(_executable(blob), self.weights, batch) is not None
+            reloaded = _executable(blob)
+            maps = _run_checked(reloaded, self.weights, batch)
         except Exception:  # not serialisable after all: later processes compile again
-            return compiled
-        if reloaded_runs:
-            folder = user_cache_dir() / "programs"
-            try:
-                files.write_bytes(folder / f"{key}.xla", blob)
-                _keep_newest(folder, "*.xla")
-            except OSError:  # an unwritable cache costs the next process a compile, nothing else
-                pass
-        return compiled
+            return compiled, None
+        if maps is None:
+            return compiled, None
+        folder = user_cache_dir() / "programs"
+        try:
+            files.write_bytes(folder / f"{key}.xla", blob)
+            _keep_newest(folder, "*.xla")
+        except OSError:  # an unwritable cache costs the next process a compile, nothing else
+            pass
+        return reloaded, maps
 
     def program_key(self, batch: Mapping[str, np.ndarray], mode: str) -> str:
         """The cache key of the program of `mode` ("maps", "predicted_mask" or "mask") on batch's shapes."""
@@ -320,6 +331,7 @@ __all__ = [
     "eval_split",
     "forward_maps",
     "forward_split",
+    "read_weights",
     "set_weights",
     "weights_of",
 ]

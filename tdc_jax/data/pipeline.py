@@ -102,15 +102,9 @@ def invalid_border(depth_raw: np.ndarray, rng: np.random.Generator) -> np.ndarra
     h, w = depth_raw.shape
     out = depth_raw.copy()
     out[:, : max(1, round(rng.uniform(0.02, 0.12) * w))] = 0.0
-    for side, length in (("top", h), ("bottom", h), ("right", w)):
-        if rng.random() < 0.5:
-            band = int(rng.integers(1, max(2, round(0.03 * length) + 1)))
-            if side == "top":
-                out[:band] = 0.0
-            elif side == "bottom":
-                out[-band:] = 0.0
-            else:
-                out[:, -band:] = 0.0
+    for length, window in ((h, lambda b: np.s_[:b]), (h, lambda b: np.s_[-b:]), (w, lambda b: np.s_[:, -b:])):
+        if rng.random() < 0.5:  # top, bottom, right
+            out[window(int(rng.integers(1, max(2, round(0.03 * length) + 1))))] = 0.0
     return out
 
 

@@ -17,8 +17,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 HERE = Path(__file__).resolve().parent
 DEFAULT_NAME = "tabletop"
 FILES = ("weights.npz", "config.json")
@@ -92,13 +90,12 @@ def load(name: str | None = None) -> tuple[Any, Any]:
 def load_network(name: str | None = None) -> tuple[Any, Any]:
     """(`inference.Network`, TrainConfig) of shipped network `name`: what `predict.complete` runs, without
     building the module (a process whose programs are cached never builds it: 2-5 s saved)."""
-    from tdc_jax.inference import Network
+    from tdc_jax.inference import Network, read_weights
     from tdc_jax.train.config import TrainConfig
 
     d = verified_folder(name)
     config = TrainConfig.from_dict(json.loads((d / "config.json").read_text()))
-    with np.load(d / "weights.npz", allow_pickle=False) as weights:
-        return Network(config.model, {k: weights[k] for k in weights.files}), config
+    return Network(config.model, read_weights(d / "weights.npz")), config
 
 
 __all__ = [

@@ -589,13 +589,12 @@ def start_weights(init_from: str) -> dict[str, np.ndarray]:
     """The weights `TrainConfig.init_from` names (a run directory, or a weights file in
     `inference.weights_of`'s layout such as a shipped network's weights.npz); ValueError when it names
     nothing usable (the caller names `init_from`)."""
-    from tdc_jax.inference import weights_of
+    from tdc_jax.inference import read_weights, weights_of
 
     path = init_source(init_from)
-    if path.suffix == ".npz" and path.is_file():
-        try:
-            with np.load(path, allow_pickle=False) as weights:
-                return {k: weights[k] for k in weights.files}
-        except (OSError, ValueError) as e:
-            raise ValueError(f"not a readable weights file ({e})") from e
-    return weights_of(load_run(path)[0])
+    if path.is_dir():
+        return weights_of(load_run(path)[0])
+    try:
+        return read_weights(path)
+    except (OSError, ValueError) as e:
+        raise ValueError(f"not a readable weights file ({e})") from e
