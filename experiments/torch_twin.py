@@ -117,15 +117,21 @@ def pixel_shuffle(x: torch.Tensor, factor: int = 2) -> torch.Tensor:
 
 
 class SubPixelUp(nn.Module):
-    """Twin of `layers.SubPixelUp`: conv to 2**k x channels, shuffle, crop, BN, ReLU."""
+    """Twin of `layers.SubPixelUp`: conv to 2**k x channels and shuffle ("icnr", "subpixel": the same layers,
+    initialised otherwise), or a half-pixel (bi/tri)linear 2x resize and a conv ("resize"); crop, BN, ReLU."""
 
-    def __init__(self, cin, cout, *, ndim=2):
+    def __init__(self, cin, cout, *, ndim=2, mode="icnr"):
         super().__init__()
-        self.conv = Conv(cin, cout * 2**ndim, 3, ndim=ndim)
+        self.resize = mode == "resize"
+        self.conv = Conv(cin, cout * (1 if self.resize else 2**ndim), 3, ndim=ndim)
         self.bn = (nn.BatchNorm2d if ndim == 2 else nn.BatchNorm3d)(cout, eps=1e-5, momentum=0.1)
 
     def forward(self, x, out_shape):
-        y = pixel_shuffle(self.conv(x), 2)
+        if self.resize:
+            linear = "bilinear" if x.ndim == 4 else "trilinear"
+            y = self.conv(F.interpolate(x, scale_factor=2, mode=linear, align_corners=False))
+        else:
+            y = pixel_shuffle(self.conv(x), 2)
         y = y[(slice(None), slice(None), *[slice(0, n) for n in out_shape])]
         return F.relu(self.bn(y))
 
@@ -170,13 +176,13 @@ class DenseBlock(nn.Module):
 
 
 class DenseStage(nn.Module):
-    def __init__(self, cin, width, layers, growth, out):
+    def __init__(self, cin, width, layers, growth, out, upsampling="icnr"):
         super().__init__()
         self.conv_in = ConvBN(cin, width, 3)
         self.dense = DenseBlock(width + 1, layers, growth)
         self.upsamples = out == "up"
         if self.upsamples:
-            self.conv_out = SubPixelUp(growth, width)
+            self.conv_out = SubPixelUp(growth, width, mode=upsampling)
         else:
             self.conv_out = ConvBN(growth, width, 3, 2 if out == "down" else 1, padding="symmetric")
 
@@ -197,7 +203,9 @@ class SingleViewUNet(nn.Module):
         self.skips = nn.ModuleList(DenseStage(c, c, n, k, "same") for _ in range(levels - 1))
         self.downs = nn.ModuleList(DenseStage(c, c, n, k, "down") for _ in range(levels - 1))
         self.bottom = DenseStage(c, c, n, k, "same")
-        self.ups = nn.ModuleList(DenseStage(c if i == 0 else 2 * c, c, n, k, "up") for i in range(levels))
+        self.ups = nn.ModuleList(
+            DenseStage(c if i == 0 else 2 * c, c, n, k, "up", cfg.upsampling) for i in range(levels)
+        )
         self.head = ConvBN(c, c, 3)
         self.logits = Conv(c, cfg.num_planes, 3, bias=True)
 
@@ -317,7 +325,8 @@ class CostRegularizer(nn.Module):
                 for i in range(len(widths) - 1)
             )
             self.dec = nn.ModuleList(
-                SubPixelUp(widths[i + 1], widths[i], ndim=3) for i in reversed(range(len(widths) - 1))
+                SubPixelUp(widths[i + 1], widths[i], ndim=3, mode=cfg.upsampling)
+                for i in reversed(range(len(widths) - 1))
             )
             self.plain = None
         else:

@@ -67,9 +67,10 @@ def test_a_16_9_frame_gives_the_depth_of_its_4_3_crop(model):
 
     A 256x144 frame at 128x72 and its 192x144 centre crop at 96x72 (the same scale, 1/2) see the same
     pixels around the transparent disk in the middle; the crop's edges, 17 working pixels away from the
-    disk, reach into it only through the network's zero-padded convolutions, and by at most 0.8 mm in this
-    network (measured), hence 2 mm. The same frame stretched into 4:3 (96x72) moves the depth in the disk
-    by 12 mm (median): the tolerance tells the two apart."""
+    disk, reach into it only through the network's zero-padded convolutions, by at most 0.06-0.28 mm in
+    this network at init seeds 0-2 (measured; ICNR upsampling: 0.24-1.02 mm), hence 1 mm. The same frame
+    stretched into 4:3 (96x72) moves the depth in the disk by 3.3-16 mm (median; 6.3 mm at seed 0): 3
+    tolerances tell the two apart."""
     h, w, x0 = 144, 256, 32
     s = two_view_scene(h, w)
     yy, xx = np.mgrid[:h, :w]
@@ -87,8 +88,8 @@ def test_a_16_9_frame_gives_the_depth_of_its_4_3_crop(model):
     stretched = pred.complete(model, s["rgb_ref"], raw, s["K"], mask=mask, work_size=(96, 72), warn=False)
     inside = crop(mask)
     assert full.info["work_size"] == [128, 72] and full.info["image_size"] == [256, 144]
-    assert np.abs(crop(full.depth) - part.depth)[inside].max() < 0.002
-    assert np.median(np.abs(crop(stretched.depth) - part.depth)[inside]) > 4 * 0.002
+    assert np.abs(crop(full.depth) - part.depth)[inside].max() < 0.001
+    assert np.median(np.abs(crop(stretched.depth) - part.depth)[inside]) > 3 * 0.001
 
 
 def test_a_source_without_baseline_falls_back_to_single_view(model, scene):

@@ -29,9 +29,9 @@ from tdc_jax.model import layers as flax_layers  # noqa: E402
 DEPTH_TOL_M = 2e-4
 
 
-@pytest.mark.parametrize("preset", ["tiny", "small"])
-def test_twin_outputs_equal_flax_in_float32(preset):
-    diffs = torch_twin.check_twin(ModelConfig.preset(preset))
+@pytest.mark.parametrize("preset, upsampling", [("tiny", "resize"), ("small", "resize"), ("tiny", "icnr")])
+def test_twin_outputs_equal_flax_in_float32(preset, upsampling):
+    diffs = torch_twin.check_twin(ModelConfig.preset(preset, upsampling=upsampling))
     assert diffs["depth_max_abs_diff"] <= DEPTH_TOL_M, diffs
     assert diffs["depth_multi_max_abs_diff"] <= DEPTH_TOL_M, diffs
     assert diffs["depth_single_max_abs_diff"] <= DEPTH_TOL_M, diffs

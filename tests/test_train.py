@@ -82,10 +82,11 @@ def _background_jobs(request, cache_dir, tmp_path_factory):
 
     workdir = tmp / "two_processes"
     jobs = {
+        # Optimised, unlike the others: at XLA's optimisation level 0 the 4-device step's gradients of the
+        # resize + conv network differ from one device's by 4% of the largest (measured 2026-12-21: an
+        # unoptimised-code effect; optimised, 2e-6 of it, as with the sub-pixel decoders at either level).
         "data_parallel": start(
-            "data_parallel",
-            [str(WORKERS / "data_parallel.py")],
-            f"--xla_force_host_platform_device_count=4 {FAST_COMPILE}",
+            "data_parallel", [str(WORKERS / "data_parallel.py")], "--xla_force_host_platform_device_count=4"
         ),
         # The interrupted run, which the test resumes, and an uninterrupted one to compare with.
         "processes": _two_processes(start, "process", workdir, interrupt_after=3),

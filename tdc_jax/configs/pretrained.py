@@ -52,7 +52,10 @@ def get_config(variant: str | None = None) -> TrainConfig:
         raise ValueError(f"config pretrained has one variant, 'stage2'; got {variant!r}")
     config = TrainConfig(
         name="pretrained",
-        model=ModelConfig.preset("small", image_size=WORK_SIZE, num_planes=45, depth_min=0.25, depth_max=2.0),
+        # ICNR, as the shipped network was trained (before the presets moved to resize + conv).
+        model=ModelConfig.preset(
+            "small", image_size=WORK_SIZE, num_planes=45, depth_min=0.25, depth_max=2.0, upsampling="icnr"
+        ),
         loss=LossWeights(mask=0.5),
         data=DataConfig(
             synthetic_scenes=300,

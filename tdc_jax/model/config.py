@@ -54,8 +54,10 @@ class ModelConfig:
       mask_rgb: the mask head also sees the full-resolution RGB and raw-depth cues (`model.mask_head`);
         every preset sets it, the default False keeps checkpoints made before it loadable.
       upsampling: the 2x upsampling of the single-view decoder (DFNet's DUC) and the cost-volume
-        decoder (`layers.SubPixelUp`): "icnr" (sub-pixel conv, ICNR initialisation), "resize" (bilinear
-        resize + conv) or "subpixel" (sub-pixel conv, plain initialisation: the grid artefact).
+        decoder (`layers.SubPixelUp`): "icnr" (sub-pixel conv, ICNR initialisation: no grid at
+        initialisation, part of it regrows in training), "resize" (bilinear resize + conv: no grid after
+        training either; every preset sets it) or "subpixel" (sub-pixel conv, plain initialisation: the
+        grid artefact). The default "icnr" keeps checkpoints saved before the field loadable.
     """
 
     image_size: tuple[int, int] = (320, 240)
@@ -177,12 +179,16 @@ class ModelConfig:
         return cls(**d)
 
 
+# Every preset upsamples by resize + conv: the one choice with no grid after training, within a spread of ICNR
+# (docs/study.md, "The upsampling"); the field's default stays "icnr" so checkpoints saved without the
+# field (the sub-pixel layout) still load.
 PRESETS: dict[str, dict[str, Any]] = {
-    "paper": dict(mask_rgb=True),
+    "paper": dict(mask_rgb=True, upsampling="resize"),
     # Same modules, about 1/15 of the paper's FLOPs per pixel: for the built-in demo, notebooks and tests on
     # a CPU. At 64x48 by default; any size works (multiples of 8, e.g. 128x96, need no padding).
     "small": dict(
         mask_rgb=True,
+        upsampling="resize",
         image_size=(64, 48),
         num_planes=16,
         sv_width=16,
@@ -201,6 +207,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     # 32x24 works because the total downsampling is 4 (sv_levels=2).
     "tiny": dict(
         mask_rgb=True,
+        upsampling="resize",
         image_size=(32, 24),
         num_planes=8,
         sv_width=8,
