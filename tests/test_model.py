@@ -9,6 +9,7 @@ compiled value-and-grad serves both the output checks and the gradient checks.
 import json
 import os
 import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -18,6 +19,9 @@ from flax import nnx
 
 from tdc_jax.losses import LossWeights, depth_completion_loss
 from tdc_jax.model import ModelConfig, TDCNet, example_batch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # experiments/ is not installed
+from experiments.grid import amplitude, flat_scene, spectral_peak  # noqa: E402
 
 TINY = ModelConfig.preset("tiny")
 (W, H), D = TINY.image_size, TINY.num_planes
@@ -396,35 +400,16 @@ def test_ynn_fusions_are_turned_off_unless_asked_or_already_named(monkeypatch):
         assert not _xla_flags.turn_off_ynn_fusions()
 
 
-def _flat_scene(w: int, h: int) -> dict:
-    """A grey, constant-depth scene seen by two cameras 10 cm apart: nothing in it has a period."""
-    K = np.array([[0.8 * w, 0, (w - 1) / 2], [0, 0.8 * w, (h - 1) / 2], [0, 0, 1]], np.float32)
-    T = np.eye(4, dtype=np.float32)
-    T[0, 3] = 0.1
-    grey = np.full((1, h, w, 3), 0.5, np.float32)
-    return {
-        "rgb_ref": grey,
-        "rgb_src": grey[:, None],
-        "depth_raw": np.full((1, h, w), 0.8, np.float32),
-        "mask": np.zeros((1, h, w), bool),
-        "K_ref": K[None],
-        "K_src": K[None, None],
-        "T_src_ref": T[None, None],
-    }
-
-
-def _spectral_peak(m: np.ndarray, period: int) -> float:
-    """Power at the frequency of `period` pixels over the median power of its neighbours (the larger of
-    the x and y spectra): about 1 for a map with no pattern at that period."""
-    m = np.asarray(m, np.float64) - np.mean(m)
-    ratios = []
-    for axis in (1, 0):
-        n = m.shape[axis]
-        power = (np.abs(np.fft.rfft(m, axis=axis)) ** 2).mean(axis=1 - axis)
-        f = round(n / period)
-        neighbours = np.r_[power[max(1, f - 4) : f - 1], power[f + 2 : f + 5]]
-        ratios.append(power[f] / (np.median(neighbours) + 1e-30))
-    return float(max(ratios))
+def test_grid_measures_find_a_planted_grid():
+    """A 2 mm checkerboard along x and a 1 mm cosine of period 8 along y over 1 mm of noise: the amplitudes
+    come back at their periods, and the peaks stand out there and nowhere else."""
+    y, x = np.mgrid[:48, :64]
+    noise = np.random.default_rng(0).normal(0, 0.001, x.shape)
+    m = 0.8 + noise + 0.002 * np.cos(np.pi * x) + 0.001 * np.cos(2 * np.pi * y / 8)
+    assert amplitude(m, 2) == pytest.approx(0.002, rel=0.05)
+    assert amplitude(m, 8) == pytest.approx(0.001, rel=0.05)
+    assert amplitude(m, 4) < 2e-4
+    assert spectral_peak(m, 2) > 100 and spectral_peak(m, 8) > 10 and spectral_peak(m, 4) < 4
 
 
 @pytest.mark.parametrize("upsampling", ["icnr", "resize", "subpixel"])
@@ -436,9 +421,9 @@ def test_untrained_maps_have_no_grid_at_the_upsampling_periods(upsampling):
     from tdc_jax.inference import forward_maps
 
     cfg = ModelConfig.preset("tiny", image_size=(64, 48), upsampling=upsampling)
-    maps = forward_maps(TDCNet(cfg, rngs=nnx.Rngs(0)), _flat_scene(64, 48))
+    maps = forward_maps(TDCNet(cfg, rngs=nnx.Rngs(0)), flat_scene(64, 48))
     peaks = {
-        (k, p): _spectral_peak(np.asarray(maps[k][0]), p)
+        (k, p): spectral_peak(np.asarray(maps[k][0]), p)
         for k in ("depth_single", "depth_multi")
         for p in (2, 4, 8)
     }
