@@ -119,6 +119,13 @@ def orderings(variants: Mapping[str, Any]) -> list[str]:
             f"{len(wins)} of 6 ({', '.join(wins) or 'none'}): "
             + ("holds" if len(wins) >= 5 else "does not hold")
         )
+    for other in ("no_icnr", "icnr_up"):  # ours: what the grid fix costs or buys in accuracy
+        if other in variants:
+            wins = [k for k in METRIC_KEYS if better(("full", "depth"), (other, "depth"), k)]
+            lines.append(
+                f"Upsampling (ours), full (resize) vs {other}, fused depth: better on {len(wins)} of 6; "
+                f"RMSE {cell('full', 'depth', 'rmse')} vs {cell(other, 'depth', 'rmse')}"
+            )
     for branch in ("depth_multi", "depth_single"):
         wins = [k for k in METRIC_KEYS if better(("full", "depth"), ("full", branch), k)]
         lines.append(
@@ -173,10 +180,16 @@ def markdown(study: Mapping[str, Any], runs: Mapping[str, Any]) -> str:
             lines.append(f"| {name} | {key} | " + " | ".join(cells) + " |")
         iou = mean_std([r["mask_iou"] for r in seeds])
         lines.append(f"| {name} | mask IoU {iou['mean']:.3f} | " + " | ".join("" for _ in METRIC_KEYS) + " |")
+    reused = sum(not r["trained"] for r in runs.values())
     lines += [
         "",
         f"Command: `{cfg['command']}`; wall time {cfg['timing']['wall_s'] / 60:.1f} min "
-        f"({cfg['timing']['machine']}).",
+        f"({cfg['timing']['machine']})"
+        + (
+            f"; {reused} of {len(runs)} runs were trained by an earlier command (not in that time)."
+            if reused
+            else "."
+        ),
         "",
     ]
     return "\n".join(lines)

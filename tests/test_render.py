@@ -163,7 +163,7 @@ def test_ctrl_c_keeps_only_complete_perspectives_and_resume_completes_the_set(re
         "scalar_rgb",
     ]
     settings = None
-    for delay in (2.0, 4.0, 6.0, 9.0, 13.0):
+    for delay in (0.5, 1.0, 1.5, 2.0, 4.0, 6.0, 9.0, 13.0):  # a fast machine renders the set in under 2 s
         out = tmp_path / f"cut{delay}"
         # SIGINT at its default in the child: a shell's background job would start it ignored.
         restore = lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)  # noqa: E731

@@ -67,12 +67,13 @@ def test_learning_rate_choice_skips_non_finite_results():
 def test_orderings_read_the_means():
     variants = {
         name: study.aggregate([_rows(value)])
-        for name, value in (("full", 1.0), ("no_injection", 2.0), ("no_refinement", 0.5))
+        for name, value in (("full", 1.0), ("no_injection", 2.0), ("no_refinement", 0.5), ("no_icnr", 1.5))
     }
     lines = study.orderings(variants)
     assert "full vs no_injection: depth_multi RMSE 2.0000 vs 3.0000: holds" in lines[0]
     # no_refinement's rmse/rel/mae are lower (better) and its deltas lower (worse): 3 of 6 for full.
     assert "better on 3 of 6 (delta_1.05, delta_1.10, delta_1.25): does not hold" in lines[1]
+    assert lines[2].endswith("full (resize) vs no_icnr, fused depth: better on 3 of 6; RMSE 1.0000 vs 1.5000")
 
 
 def _run_study(args: list[str], tmp_path: Path) -> None:
@@ -123,6 +124,15 @@ def test_study_at_the_test_scale(tmp_path):
     assert all(scene_sets) and sum(map(len, scene_sets)) == len(set.union(*scene_sets))
     assert config["tuning"]["chosen"] in config["tuning"]["candidates"]
     assert config["command"] == "python experiments/study.py " + " ".join(args)
+    assert "trained by an earlier command" not in out.with_suffix(".md").read_text()
+
+    # Again: every run is reused from its run directory, with the same results, and the report says so.
+    _run_study(args, tmp_path)
+    assert json.loads(out.read_text())["variants"] == result["variants"]
+    assert (
+        f"{len(runs)} of {len(runs)} runs were trained by an earlier command"
+        in out.with_suffix(".md").read_text()
+    )
     for suffix in (".md", ".png"):
         assert out.with_suffix(suffix).stat().st_size > 0
     assert "| baseline | fill |" in out.with_suffix(".md").read_text()

@@ -150,3 +150,15 @@ def test_a_config_file_that_fails_is_one_error_naming_the_file_and_line(
     monkeypatch.chdir(tmp_path)  # a relative path: the line is still found, the file named once
     with pytest.raises(ValueError, match=message.replace(r"bad\.py", r"^config( file)? bad\.py")):
         load_config("bad.py")
+
+
+def test_demo_and_study_configs_match_the_committed_study():
+    """The demo trains at the learning rate the study chose, on the render the study's numbers came from:
+    a rerun of the study that changes either must change the configs with it."""
+    from tdc_jax.data.sources import synthetic_render_params
+
+    record = json.loads((Path(__file__).parents[1] / "experiments/results/study.json").read_text())
+    study = load_config("study:full")
+    assert load_config("demo").learning_rate == record["config"]["tuning"]["chosen"]
+    rendered = json.loads(json.dumps(synthetic_render_params(study.data, study.model)))
+    assert rendered == record["config"]["data"]["render"]

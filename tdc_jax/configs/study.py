@@ -1,12 +1,12 @@
 """Study config: the recipe of the reproduction study (`experiments/study.py`), one variant per ablation.
 
-    python experiments/study.py --json experiments/results/study.json     # 4 variants x 3 seeds
+    python experiments/study.py --json experiments/results/study.json     # 6 variants x 3 seeds
     tdc-jax train --config study:full --workdir runs/study-full            # one run of the recipe
 
 Data: the built-in synthetic set at 128x96, 48 scenes x 4 perspectives (the render holds out its last
 10 scenes as the test split); the study holds out the last `val_scenes` training scenes (6) as its
 validation split and trains on the other 32 scenes (128 samples). Network: the `small` preset at 128x96
-(mask head on). Schedule: Adam, batch 4, 300 steps, cosine decay after a 20-step warm-up; the peak
+(mask head on). Schedule: Adam, batch 4, 200 steps, cosine decay after a 20-step warm-up; the peak
 learning rate is chosen by the study from `Scale.learning_rates` on the `full` variant's validation
 split (never on the test scenes) and recorded in study.json; `get_config` uses `DEFAULT_LEARNING_RATE`.
 
@@ -18,16 +18,18 @@ choice, `experiments/study.py`). Variants (the paper's ablations, Tables 3 and 4
     no_injection       the paper's "w/o injection": plain 3D convolutions instead of the injection U-Net
     no_injection_unet  the same 3D U-Net as `full`, without the single-view probability volume
     no_refinement      no confidence fusion: depth = depth_multi
+    no_icnr            ours, not the paper's: sub-pixel upsamplings initialised plainly (the grid artefact)
+    icnr_up            ours: sub-pixel upsamplings with ICNR initialisation, in place of the presets' resize
 
 `study:quick-VARIANT` and `study:test-VARIANT` are the smaller scales of `experiments/study.py --quick`
 (tiny network at 64x48, minutes) and of its test (tiny at 32x24, seconds); their numbers mean nothing.
 Expected result of the full study: experiments/results/study.md. Its size was set from measurements on
 the 2-core project machine while 3-4 others shared it (load 5-20): the small preset at 128x96, batch 4,
-trains at 0.5-1.0 steps/s (first step, i.e. compile, 40-120 s per variant); the render took 7.3 min. At
-1 step/s the 13 runs (2 tuning runs, one of them also the `full` seed-0 run, + 11) take about 60 min.
-Measured (shared machine, load 4-10): the study took 62.7 min after the 7.3-min render (runs 2-7 min
-each; the first, at load 10, 14.5 min); it chose lr 2e-3 and gave, on the 40 test views, fused RMSE
-0.070 +- 0.005 m against fill 0.163 (0.43x), multi-view 0.076, single-view 0.089.
+trains at 0.5-1.0 steps/s (first step, i.e. compile, 40-120 s per variant). Measured 2026-12-21 (the
+2-core Intel machine, renderer version 5, resize + conv upsampling): 46.6 min for the 19 runs, most of it
+beside a test run (78-92 s a run alone, about 2 steps/s; the render, 35 s, was cached); it chose lr 2e-3
+and gave, on the 40 test views, fused RMSE 0.096 +- 0.009 m against fill 0.153 (0.62x), multi-view
+0.099, single-view 0.119.
 """
 
 # No `from __future__ import annotations`: load_config may run this file by its path, outside sys.modules,
@@ -44,8 +46,11 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "no_injection": dict(injection=False, cost_regularizer="plain"),
     "no_injection_unet": dict(injection=False, cost_regularizer="unet"),
     "no_refinement": dict(refinement=False),
+    "no_icnr": dict(upsampling="subpixel"),
+    "icnr_up": dict(upsampling="icnr"),
 }
 DEFAULT_LEARNING_RATE = 1e-3  # the demo's; the study tunes it
+STUDY_RENDER_VERSION = 5  # the render of experiments/results/study.json
 
 
 @dataclasses.dataclass(frozen=True)
@@ -146,8 +151,13 @@ def make_config(
     return TrainConfig(
         name=f"study-{variant}" if scale == "full" else f"study-{scale}-{variant}",
         model=ModelConfig.preset(s.preset, image_size=s.image_size, **VARIANTS[variant]),
+        # Pinned: a newer renderer must not move the study's data under its published numbers (bump it
+        # with a rerun).
         data=DataConfig(
-            synthetic_scenes=s.scenes, synthetic_perspectives=s.perspectives, synthetic_spp=s.spp
+            synthetic_scenes=s.scenes,
+            synthetic_perspectives=s.perspectives,
+            synthetic_spp=s.spp,
+            synthetic_version=STUDY_RENDER_VERSION,
         ),
         batch_size=s.batch_size,
         learning_rate=learning_rate if learning_rate is not None else DEFAULT_LEARNING_RATE,
