@@ -373,12 +373,16 @@ def test_data_parallel_step_equals_single_device(background):
     assert result["n"] > 10
     np.testing.assert_allclose(result["loss"][0], result["loss"][1], rtol=1e-5)
     # Gradients (all-reduced over 4 devices vs computed on one), BatchNorm statistics, parameters. The
-    # gradients differ by float32 rounding (another summation order), amplified where BatchNorm's backward
-    # pass cancels: measured 1.5e-5 of the largest gradient, spread over every layer. A sharding mistake
-    # (statistics per device, a missing all-reduce) makes them differ by the order of the gradient itself.
-    assert result["grad_diff"] < 1e-4 * result["grad_scale"], result
+    # gradients differ by float32 rounding (another summation order), amplified in the single-view U-Net:
+    # with resize + conv upsampling, one device's own gradients on the batch in another sample order differ
+    # by up to 1.7% of the largest (the floor; measured 2026-12-21: 6e-5 relative at its logits, 2e-3 at
+    # its head, 5e-2 in its decoder; 4 devices 2.0%; sub-pixel ICNR 1.5e-5). A sharding mistake (statistics
+    # per device, a missing all-reduce) moves them by the order of the gradient itself: other samples in
+    # the batch move them by 95-140% of the largest.
+    assert result["grad_floor"] < 0.05 * result["grad_scale"], result  # the test can still see a mistake
+    assert result["grad_diff"] < 3 * result["grad_floor"] + 1e-4 * result["grad_scale"], result
     assert result["batch_stats_diff"] < 1e-5, result
-    assert result["param_diff"] < 1e-6, result
+    assert result["param_diff"] < 1e-6 and result["params_compared"] > 0.1, result
 
 
 def _two_processes(start, name: str, workdir: Path, interrupt_after: int) -> list:
