@@ -109,6 +109,24 @@ def test_roofline_asks_for_the_rate_that_halves_pytorchs_time():
     assert "goal_train_bfloat16" not in roof  # PyTorch's bfloat16 step was not timed
 
 
+def test_network_benchmark_runs_float32_alone_for_cpus_without_bfloat16():
+    import argparse
+
+    from experiments.bench.network import _dtypes, roofline
+
+    assert _dtypes("bfloat16, float32") == ("float32", "bfloat16") and _dtypes("float32") == ("float32",)
+    for bad in ("bfloat16", "float16", ""):
+        with pytest.raises(argparse.ArgumentTypeError, match="float32 is the reference"):
+            _dtypes(bad)
+    raw = {
+        "jax_float32": {**worker(20.0, 2.0, 80.0), "train_gflop": 1000.0, "infer_gflop": 100.0},
+        "torch_float32": worker(10.0, 1.0, 125.0),
+    }
+    roof = roofline(raw)
+    assert roof["goal_train_float32"]["gflops_needed"] == 200.0
+    assert not any("bfloat16" in key for key in roof)
+
+
 def test_scaling_fits_recover_known_exponents():
     from experiments.bench.scaling import fit_exponents
 

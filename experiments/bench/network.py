@@ -16,9 +16,9 @@ side and dtype runs in its own subprocess, so peak memory (the RSS high-water ma
   (`tdc_jax.losses.depth_completion_loss`: the paper's three masked L1 terms + 0.0005 x normal term + the
   mask head's 0.1 x (BCE + Dice)), plus the gradient norm the JAX step also reports. JAX runs the real
   jitted, donated `tdc_jax.train.step`; PyTorch runs backward + torch.optim.Adam.step (eager).
-- float32, then bfloat16: JAX `ModelConfig(dtype="bfloat16")` (float32 parameters, bfloat16 compute);
-  PyTorch `torch.autocast("cpu", dtype=torch.bfloat16)` (the same split). Sweep and variance stay
-  float32 on both sides.
+- float32, then bfloat16 (unless `--dtypes float32`): JAX `ModelConfig(dtype="bfloat16")` (float32
+  parameters, bfloat16 compute); PyTorch `torch.autocast("cpu", dtype=torch.bfloat16)` (the same split).
+  Sweep and variance stay float32 on both sides.
 PyTorch runs with torch.set_num_threads(2), the thread count of XLA's CPU client on this 2-core machine.
 Ratios are JAX time / PyTorch time (below 1: JAX is faster).
 
@@ -58,6 +58,7 @@ from experiments.bench.common import (
 NEEDS = ("torch",)
 QUICK = {"preset": "tiny", "repeats": 1}
 DEPTH_TOLERANCE_M = 1e-4
+DTYPES = ("float32", "bfloat16")
 TRAIN_BATCH, INFER_BATCH = 4, 1
 
 
@@ -69,6 +70,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--strict-check", action="store_true", help="require the twin within 1e-4 m whatever the noise floor"
     )
+    parser.add_argument(
+        "--dtypes",
+        type=_dtypes,
+        default=DTYPES,
+        help="float32,bfloat16 (default) or float32: float32 alone where the CPU has no native bfloat16 "
+        "(PyTorch's autocast inference then takes minutes a call)",
+    )
+
+
+def _dtypes(text: str) -> tuple[str, ...]:
+    dtypes = tuple(d.strip() for d in text.split(",") if d.strip())
+    if "float32" not in dtypes or any(d not in DTYPES for d in dtypes):
+        raise argparse.ArgumentTypeError(
+            f"{text!r}: expected float32 or float32,bfloat16 (float32 is the reference)"
+        )
+    return tuple(d for d in DTYPES if d in dtypes)
 
 
 def run(args: argparse.Namespace) -> dict:
@@ -307,6 +324,7 @@ def compare(args) -> dict:
         "train_batch_size": args.train_batch,
         "infer_batch_size": INFER_BATCH,
         "repeats": args.repeats,
+        "dtypes": list(args.dtypes),
         "torch_threads": TORCH_THREADS,
         "bf16_jax": 'ModelConfig(dtype="bfloat16"): float32 parameters, bfloat16 compute',
         "bf16_torch": 'torch.autocast("cpu", dtype=torch.bfloat16), float32 parameters',
@@ -339,7 +357,7 @@ def compare(args) -> dict:
         _save_state(model, state)
         del model
         raw, depths = {}, {}
-        for dtype in ("float32", "bfloat16"):
+        for dtype in args.dtypes:
             for side in ("jax", "torch"):
                 name = f"{side}_{dtype}"
                 print(f"== {name}", flush=True)
@@ -351,13 +369,16 @@ def compare(args) -> dict:
     def diff(a, b):
         return float(np.max(np.abs(depths[a] - depths[b])))
 
-    result["depth_max_abs_diff_m"] = {
-        "jax_vs_torch_float32": diff("jax_float32", "torch_float32"),
-        "jax_vs_torch_bfloat16": diff("jax_bfloat16", "torch_bfloat16"),
-        "jax_bfloat16_vs_float32": diff("jax_bfloat16", "jax_float32"),
-        "torch_bfloat16_vs_float32": diff("torch_bfloat16", "torch_float32"),
+    pairs = {
+        "jax_vs_torch_float32": ("jax_float32", "torch_float32"),
+        "jax_vs_torch_bfloat16": ("jax_bfloat16", "torch_bfloat16"),
+        "jax_bfloat16_vs_float32": ("jax_bfloat16", "jax_float32"),
+        "torch_bfloat16_vs_float32": ("torch_bfloat16", "torch_float32"),
     }
+    result["depth_max_abs_diff_m"] = {k: diff(a, b) for k, (a, b) in pairs.items() if a in raw and b in raw}
     for suffix, dtype in (("", "float32"), ("_bf16", "bfloat16")):
+        if dtype not in args.dtypes:
+            continue
         jax_raw, torch_raw = raw[f"jax_{dtype}"], raw[f"torch_{dtype}"]
         result[f"train_step_ratio{suffix}"] = jax_raw["train_step_s"] / torch_raw["train_step_s"]
         result[f"infer_ratio{suffix}"] = jax_raw["infer_s"] / torch_raw["infer_s"]
@@ -382,7 +403,7 @@ def roofline(raw: dict) -> dict:
             for name, r in raw.items()
         },
     }
-    for dtype in ("float32", "bfloat16"):
+    for dtype in (d for d in DTYPES if f"jax_{d}" in raw):
         ceiling = max(raw[f"{side}_{dtype}"]["matmul_gflops"] for side in ("jax", "torch"))
         for what, key in keys.items():
             torch_s = raw[f"torch_{dtype}"].get(key)
@@ -414,9 +435,12 @@ def print_table(result: dict) -> None:
             f"{r['train_first_call_s']:>15.1f}{r['infer_first_call_s']:>15.1f}{r['peak_rss_gib']:>10.2f}"
         )
     print(
-        f"JAX / PyTorch: train {result['train_step_ratio']:.2f} infer {result['infer_ratio']:.2f} "
-        f"(float32); train {result['train_step_ratio_bf16']:.2f} infer {result['infer_ratio_bf16']:.2f} "
-        "(bfloat16)"
+        f"JAX / PyTorch: train {result['train_step_ratio']:.2f} infer {result['infer_ratio']:.2f} (float32)"
+        + (
+            f"; train {result['train_step_ratio_bf16']:.2f} infer {result['infer_ratio_bf16']:.2f} (bfloat16)"
+            if "train_step_ratio_bf16" in result
+            else ""
+        )
     )
     roof = result["roofline"]
     print(
