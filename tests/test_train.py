@@ -83,8 +83,9 @@ def _background_jobs(request, cache_dir, tmp_path_factory):
     workdir = tmp / "two_processes"
     jobs = {
         # Optimised, unlike the others: at XLA's optimisation level 0 the 4-device step's gradients of the
-        # resize + conv network differ from one device's by 4% of the largest (measured 2026-12-21: an
-        # unoptimised-code effect; optimised, 2e-6 of it, as with the sub-pixel decoders at either level).
+        # resize + conv network differed from one device's by 4% of the largest on the Intel machine
+        # (2026-12-21), near the 5% the test allows its rounding floor; optimised, 2e-6 there and 2.0% on
+        # the AVX2 AMD machine (the floor, 1.7%, explains it: test_data_parallel_step_equals_single_device).
         "data_parallel": start(
             "data_parallel", [str(WORKERS / "data_parallel.py")], "--xla_force_host_platform_device_count=4"
         ),
