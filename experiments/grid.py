@@ -15,12 +15,13 @@ the seeds. `tests/test_model.py` uses the same scene and measure on untrained ne
 from __future__ import annotations
 
 import argparse
-import json
 import re
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
+
+from tdc_jax.files import write_json
 
 PERIODS = (2, 4, 8)
 MAPS = ("depth_single", "depth_multi")
@@ -43,38 +44,34 @@ def flat_scene(w: int, h: int) -> dict[str, np.ndarray]:
     }
 
 
-def _spectrum(m: np.ndarray, axis: int) -> tuple[np.ndarray, int]:
-    """(mean power over the other axis of the rfft along `axis`, that axis' length) of `m` less its mean."""
+def _at_period(m: np.ndarray, period: int):
+    """For the x then the y spectrum of `m` less its mean (power averaged over the other axis): (the
+    power at `period` pixels' frequency, its neighbours' median power, the frequency index, the length)."""
     m = np.asarray(m, np.float64) - np.mean(m)
-    return (np.abs(np.fft.rfft(m, axis=axis)) ** 2).mean(axis=1 - axis), m.shape[axis]
+    for axis in (1, 0):
+        power = (np.abs(np.fft.rfft(m, axis=axis)) ** 2).mean(axis=1 - axis)
+        n = m.shape[axis]
+        f = round(n / period)
+        neighbours = np.r_[power[max(1, f - 4) : f - 1], power[f + 2 : f + 5]]
+        yield power[f], np.median(neighbours), f, n
 
 
 def spectral_peak(m: np.ndarray, period: int) -> float:
     """Power of map `m` (H, W) at the frequency of `period` pixels over the median power of its
     neighbours, the larger of the x and y spectra: about 1 for a map with no pattern at that period."""
-    ratios = []
-    for axis in (1, 0):
-        power, n = _spectrum(m, axis)
-        f = round(n / period)
-        ratios.append(power[f] / (np.median(_neighbours(power, f)) + 1e-30))
-    return float(max(ratios))
-
-
-def _neighbours(power: np.ndarray, f: int) -> np.ndarray:
-    return np.r_[power[max(1, f - 4) : f - 1], power[f + 2 : f + 5]]
+    return float(max(p / (med + 1e-30) for p, med, _, _ in _at_period(m, period)))
 
 
 def amplitude(m: np.ndarray, period: int) -> float:
     """Amplitude (in m's units) of a sinusoid at `period` pixels along x or y, the larger, from the power
     there above its neighbours' median (the map's own content at that frequency): how deep a grid is,
     where `spectral_peak` says how much it stands out."""
-    out = []
-    for axis in (1, 0):
-        power, n = _spectrum(m, axis)
-        f = round(n / period)
-        excess = max(power[f] - np.median(_neighbours(power, f)), 0.0)
-        out.append(np.sqrt(excess) * (1 if 2 * f == n else 2) / n)  # a cosine A: |X_f| = A n / 2
-    return float(max(out))
+    return float(
+        max(  # a cosine of amplitude A: |X_f| = A n / 2 (A n at the Nyquist frequency)
+            np.sqrt(max(p - med, 0.0)) * (1 if 2 * f == n else 2) / n
+            for p, med, f, n in _at_period(m, period)
+        )
+    )
 
 
 def grid_peaks(model) -> dict[str, float]:
@@ -86,8 +83,8 @@ def grid_peaks(model) -> dict[str, float]:
     maps = forward_maps(model, flat_scene(w, h))
     out = {}
     for k in MAPS:
+        m = np.asarray(maps[k][0])
         for p in PERIODS:
-            m = np.asarray(maps[k][0])
             out[f"{k}@{p}"] = spectral_peak(m, p)
             out[f"{k}@{p}_mm"] = 1000 * amplitude(m, p)
     return out
@@ -145,8 +142,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, dict]:
         print(f"| {g} | {s['runs']} | " + " | ".join(cells) + " |")
     result = {"runs": per_run, "variants": summary}
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=1) + "\n")
+        write_json(args.json, result)
     return result
 
 
