@@ -1,12 +1,17 @@
 """Relative pose of two RGB-D frames with OpenCV: T_src_ref (X_src = T @ X_ref, metres).
 
-SIFT features matched with Lowe's ratio test; each reference keypoint gets a 3D point from the reference
-raw depth (bilinear where its four neighbours agree, so points lie on the surface at sub-pixel keypoint
-positions), away from the transparent mask (raw depth is wrong there: that is what the network completes);
-PnP with RANSAC against the source keypoints, then rounds of Levenberg-Marquardt refinement, each
-re-selecting the inliers: reprojection error under 2 px and, where the source frame has raw depth, the
-point's depth predicted in the source camera within 5% of it.
-numpy + cv2 only.
+RootSIFT features matched with Lowe's ratio test and a mutual check; each reference keypoint gets a 3D
+point from the reference raw depth (bilinear where its four neighbours agree, so points lie on the surface
+at sub-pixel keypoint positions), away from the transparent mask (raw depth is wrong there: that is what
+the network completes). Two starts: PnP with RANSAC on the matches with a 3D point, and the essential
+matrix (RANSAC on all matches, depth or not) with its scale from the reference depth; the one more
+matches with a 3D point agree with wins. Guided matching then pairs every reference keypoint with a 3D
+point with the best source keypoint near where the start puts it (wide baselines leave few ratio-test
+matches), and rounds of Levenberg-Marquardt refinement re-select the inliers: reprojection error under
+2 px and, where the source frame has raw depth, the point's depth predicted in the source camera within
+5% of it. Where too few matches have reference depth for `min_inliers` PnP inliers, fewer do when at least
+`min_inliers` of all matches lie on the pose's epipolar lines.
+numpy, scipy and cv2 only.
 """
 
 from __future__ import annotations
@@ -18,19 +23,30 @@ import threading
 
 import cv2
 import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial import cKDTree
 
 MIN_INLIERS = 30
-RATIO = 0.75  # Lowe's ratio test
-REPROJECTION_PX = 2.0  # RANSAC inlier threshold in source pixels
+# The fewest PnP inliers taken when the frames have too few matches with reference depth for min_inliers
+# and at least min_inliers of all matches agree with the pose's epipolar geometry.
+MIN_PNP_INLIERS = 12
+RATIO = 0.85  # Lowe's ratio test (with the mutual check; 0.75 alone kept 6 good matches on a real pair)
+REPROJECTION_PX = 2.0  # inlier threshold in source pixels
+START_PX = 4.0  # RANSAC threshold of the starts, before guided matching and refinement
+EPIPOLAR_PX = 2.0  # Sampson distance of a match that agrees with a pose's epipolar geometry
+GUIDE_PX = 12.0  # guided matching: source keypoints this close to where the pose puts a reference point
+GUIDE_CANDIDATES = 8  # the nearest this many of those
+GUIDE_RATIO = 0.9  # the best candidate's descriptor distance under this times the second's
+GUIDE_MAX_DISTANCE = 0.7  # RootSIFT (unit length) descriptor distance; unrelated pairs lie near 1
 MASK_MARGIN_PX = 3  # keypoints this close to the transparent mask are not used (mixed-depth edges)
 DEPTH_AGREEMENT = 0.05  # relative: an inlier's depth predicted in the source camera vs the source's raw depth
 REFINE_ROUNDS = 3
 # Features are found on images whose longer side is at most this (keypoints mapped back to full
-# resolution), the MAX_FEATURES strongest of each: the whole estimate on two textured 1280x720 frames took
-# 5.9-6.5 s at full resolution with every feature (5,300 per image), 1.4-1.6 s so (the 2-core CPU at a
-# load average of 7; the translation 0.04 mm further off, of 20 mm).
-FEATURE_MAX_SIDE = 640
-MAX_FEATURES = 2000
+# resolution), the MAX_FEATURES strongest of each. At half of TransCG's 1280x720 (as before) its two
+# cameras, 34 degrees apart, shared 18 ratio-test matches with reference depth, 6 of them right; at full
+# resolution guided matching finds 47 inliers. SIFT of the two images takes 0.4 s so (0.13 s at half).
+FEATURE_MAX_SIDE = 1280
+MAX_FEATURES = 4000
 # A source depth this many times the depth the RANSAC pose predicts (or its inverse) is in other units.
 UNITS_RATIO = 1.25
 
@@ -41,9 +57,9 @@ class PoseEstimationError(ValueError):
 
 @dataclasses.dataclass(frozen=True)
 class PoseEstimate:
-    """T_src_ref (4, 4) float64; matches: ratio-test matches with a reference 3D point; inliers: RANSAC
-    inliers; reprojection_px: RMS reprojection error of the inliers after refinement; depth_residual_m:
-    median |z predicted - source raw depth| over the inliers with source depth (None without source depth)."""
+    """T_src_ref (4, 4) float64; matches: guided matches with a reference 3D point; inliers: PnP inliers
+    after refinement; reprojection_px: RMS reprojection error of the inliers; depth_residual_m: median
+    |z predicted - source raw depth| over the inliers with source depth (None without source depth)."""
 
     T_src_ref: np.ndarray
     matches: int
@@ -71,11 +87,11 @@ _FEATURES_LOCK = threading.Lock()
 
 def _features(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     """The MAX_FEATURES strongest SIFT keypoints (N, 2) at full-resolution pixel coordinates (pixel
-    centres at integers) and their descriptors, found at most FEATURE_MAX_SIDE px on the longer side.
-    The last few images' are kept, by content: along a sequence every image is a source and then a
+    centres at integers) and their RootSIFT descriptors, found at most FEATURE_MAX_SIDE px on the longer
+    side. The last few images' are kept, by content: along a sequence every image is a source and then a
     reference (SIFT is a quarter of a frame's time at 1280x720)."""
     rgb = np.ascontiguousarray(rgb)
-    h = hashlib.blake2b(repr((rgb.shape, rgb.dtype.str)).encode(), digest_size=16)
+    h = hashlib.blake2b(repr((rgb.shape, rgb.dtype.str, FEATURE_MAX_SIDE)).encode(), digest_size=16)
     h.update(rgb.data)
     key = h.digest()
     with _FEATURES_LOCK:
@@ -99,6 +115,8 @@ def _find_features(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     kp, des = cv2.SIFT_create(nfeatures=MAX_FEATURES).detectAndCompute(gray, None)
     scale = np.array([rgb.shape[1] / gray.shape[1], rgb.shape[0] / gray.shape[0]])
     uv = (np.array([k.pt for k in kp], np.float64).reshape(-1, 2) + 0.5) * scale - 0.5
+    if des is not None:  # RootSIFT (Arandjelovic & Zisserman 2012): Hellinger distances, unit length
+        des = np.sqrt(des / np.maximum(des.sum(axis=1, keepdims=True), 1e-9)).astype(np.float32)
     return uv, des
 
 
@@ -140,11 +158,13 @@ def estimate_pose(
     rgb_ref, rgb_src: uint8 (H, W, 3) RGB (sizes may differ); depth_ref, depth_src: float (H, W) metres
     (0 = no measurement); K_ref, K_src (3, 3) at each image's size; exclude: bool (H, W) of the reference,
     pixels whose raw depth must not be used (the transparent mask). Raises PoseEstimationError naming
-    `name` and the count when fewer than `min_inliers` survive.
+    `name` and the count when fewer than `min_inliers` survive (MIN_PNP_INLIERS where fewer than
+    `min_inliers` matches have reference depth and `min_inliers` matches agree with the epipolar geometry).
     """
     K_ref = np.asarray(K_ref, np.float64)
     K_src = np.asarray(K_src, np.float64)
     min_inliers = max(min_inliers, 6)  # the least PnP with RANSAC and its refinement work with
+    floor = min(min_inliers, MIN_PNP_INLIERS)
     kp_r, des_r = _features(rgb_ref)
     kp_s, des_s = _features(rgb_src)
     if des_r is None or des_s is None or len(kp_r) < 2 or len(kp_s) < 2:
@@ -152,71 +172,233 @@ def estimate_pose(
             f"{name}: too few features to estimate the pose ({len(kp_r)} in the reference, {len(kp_s)} in "
             f"the source image; at least {min_inliers} matches are needed): give the pose with --pose"
         )
-    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(des_r, des_s, k=2)
-    good = [m[0] for m in pairs if len(m) == 2 and m[0].distance < RATIO * m[1].distance]
-    uv_r = kp_r[[m.queryIdx for m in good]].reshape(-1, 2)
-    uv_s = kp_s[[m.trainIdx for m in good]].reshape(-1, 2)
-    z = sample_depth(np.asarray(depth_ref, np.float64), uv_r)
+    qi, ti = _match(des_r, des_s)
+    z = sample_depth(np.asarray(depth_ref, np.float64), kp_r)
     if exclude is not None and exclude.any():
         near = cv2.dilate(exclude.astype(np.uint8), np.ones((2 * MASK_MARGIN_PX + 1,) * 2, np.uint8)) > 0
-        px = np.clip(np.round(uv_r).astype(int), 0, [exclude.shape[1] - 1, exclude.shape[0] - 1])
+        px = np.clip(np.round(kp_r).astype(int), 0, [exclude.shape[1] - 1, exclude.shape[0] - 1])
         z = np.where(near[px[:, 1], px[:, 0]], 0.0, z)
-    keep = z > 0
-    obj, img = backproject(uv_r[keep], z[keep], K_ref), uv_s[keep]
-    n = len(obj)
-    if n < min_inliers:
+    X = backproject(kp_r, z, K_ref)  # zero where the keypoint has no usable depth
+    has = z[qi] > 0
+    n0 = int(has.sum())
+    if n0 < floor:
         raise PoseEstimationError(
-            f"{name}: only {n} feature matches have reference raw depth outside the mask (need at least "
-            f"{min_inliers}); the frames overlap too little or lack texture: give the pose with --pose"
+            f"{name}: only {n0} feature matches have reference raw depth outside the mask (need at least "
+            f"{floor}); the frames overlap too little or lack texture: give the pose with --pose"
         )
+    obj0, img0 = X[qi[has]], kp_s[ti[has]]
+    starts = [_pnp_start(obj0, img0, K_src), _essential_start(kp_r[qi], kp_s[ti], X[qi], K_ref, K_src)]
+    starts = [T for T in starts if T is not None]
+    z_src_map = np.asarray(depth_src, np.float64) if depth_src is not None else None
+    count, n, units, keep = 0, n0, "", np.zeros(0, bool)
+    if starts:
+        T = max(starts, key=lambda T: int((_reprojection_px(T, obj0, img0, K_src) < START_PX).sum()))
+        with_depth = np.flatnonzero(z > 0)
+        tree = cKDTree(kp_s)
+        for _ in range(2):  # the second round matches along the refined pose
+            j = _guided(T, X[with_depth], des_r[with_depth], kp_s, des_s, tree, K_src)
+            obj, img = X[with_depth[j >= 0]], kp_s[j[j >= 0]]
+            z_src = sample_depth(z_src_map, img) if z_src_map is not None else None
+            T, keep, hint = _refine(T, obj, img, K_src, z_src)
+            units = units or hint
+        count, n = int(keep.sum()), len(obj)
+    enough = count >= min_inliers
+    epipolar = 0
+    if not enough and n < min_inliers and count >= floor:
+        epipolar = int((np.abs(_sampson_px(T, kp_r[qi], kp_s[ti], K_ref, K_src)) < EPIPOLAR_PX).sum())
+        enough = epipolar >= min_inliers
+    if not enough:
+        fewer = (
+            f"; {floor} will do where {min_inliers} of all matches agree with the pose's epipolar geometry "
+            f"(here {epipolar})"
+            if n < min_inliers and count >= floor
+            else ""
+        )
+        raise PoseEstimationError(
+            f"{name}: only {count} PnP inliers of {n} matches (need at least {min_inliers}){fewer}; the pose "
+            f"cannot be trusted: {units or 'give it with --pose, or use frames closer together'}"
+        )
+    agree = np.abs(_sampson_px(T, kp_r[qi], kp_s[ti], K_ref, K_src)) < EPIPOLAR_PX
+    T = _joint_refine(T, obj[keep], img[keep], kp_r[qi[agree]], kp_s[ti[agree]], K_ref, K_src)
+    cam = obj[keep] @ T[:3, :3].T + T[:3, 3]
+    rms = float(np.sqrt(np.mean(_reprojection_px(T, obj[keep], img[keep], K_src) ** 2)))
+    residual = None
+    if z_src is not None and (z_src[keep] > 0).any():
+        has = z_src[keep] > 0
+        residual = float(np.median(np.abs(cam[has, 2] - z_src[keep][has])))
+    return PoseEstimate(T, n, count, rms, residual)
+
+
+def _match(des_r: np.ndarray, des_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Reference and source keypoint indices of the matches that pass the ratio test and are each
+    other's nearest neighbours."""
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    back = np.array([m.trainIdx for m in matcher.match(des_s, des_r)])
+    pairs = [
+        p[0]
+        for p in matcher.knnMatch(des_r, des_s, k=2)
+        if len(p) == 2 and p[0].distance < RATIO * p[1].distance
+    ]
+    pairs = [m for m in pairs if back[m.trainIdx] == m.queryIdx]
+    return np.array([m.queryIdx for m in pairs], int), np.array([m.trainIdx for m in pairs], int)
+
+
+def _pose(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = cv2.Rodrigues(rvec)[0], np.ravel(tvec)
+    return T
+
+
+def _rvec_tvec(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return cv2.Rodrigues(T[:3, :3])[0], T[:3, 3:].copy()
+
+
+def _project(T: np.ndarray, X: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels (N, 2) and depths (N,) of reference points X (N, 3) in the camera T, K; far off-image
+    (-1e6) behind it."""
+    cam = X @ T[:3, :3].T + T[:3, 3]
+    front = cam[:, 2] > 1e-6
+    uv = (cam @ K.T)[:, :2] / np.where(front, cam[:, 2], 1.0)[:, None]
+    return np.where(front[:, None], uv, -1e6), cam[:, 2]
+
+
+def _reprojection_px(T: np.ndarray, obj: np.ndarray, img: np.ndarray, K: np.ndarray) -> np.ndarray:
+    return np.linalg.norm(_project(T, obj, K)[0] - img, axis=1)
+
+
+def _pnp_start(obj: np.ndarray, img: np.ndarray, K_src: np.ndarray) -> np.ndarray | None:
+    """PnP with RANSAC on the matches with a reference 3D point, refined on its inliers, or None."""
+    # SQPnP: EPnP's final fit on all the inliers of a plane came out 42 degrees off (OpenCV 5.1).
     ok, rvec, tvec, inl = cv2.solvePnPRansac(
         obj,
         img,
         K_src,
         None,
         iterationsCount=2000,
-        reprojectionError=REPROJECTION_PX,
+        reprojectionError=START_PX,
         confidence=0.999,
-        flags=cv2.SOLVEPNP_EPNP,
+        flags=cv2.SOLVEPNP_SQPNP,
     )
-    count = 0 if inl is None else len(inl)
-    z_src = sample_depth(np.asarray(depth_src, np.float64), img) if depth_src is not None else None
-    units = ""
-    if ok and count >= 6:  # refine whenever RANSAC found a pose; the count is checked after
-        keep = np.zeros(n, bool)
-        keep[inl[:, 0]] = True
-        # RANSAC can settle on a compromise pose that takes in part of a wrongly measured region; the
-        # source depth exposes those points (their depth in the source camera disagrees), and the refined
-        # pose then re-selects the inliers by reprojection.
-        for _ in range(REFINE_ROUNDS):
-            if keep.sum() < 6:  # too few left to refine on (the count is refused below)
-                break
-            rvec, tvec = cv2.solvePnPRefineLM(obj[keep], img[keep], K_src, None, rvec, tvec)
-            R, _ = cv2.Rodrigues(rvec)
-            proj = (obj @ R.T + tvec[:, 0]) @ K_src.T
-            err = np.linalg.norm(proj[:, :2] / proj[:, 2:] - img, axis=1)
-            keep = err < REPROJECTION_PX
-            if z_src is not None:
-                units = units or _units_hint(proj[keep, 2], z_src[keep])
-                keep &= (z_src == 0) | (np.abs(proj[:, 2] - z_src) < DEPTH_AGREEMENT * z_src)
-        count = int(keep.sum())
-    if not ok or count < min_inliers:
-        raise PoseEstimationError(
-            f"{name}: only {count} PnP inliers of {n} matches (need at least {min_inliers}); the pose cannot "
-            f"be trusted: {units or 'give it with --pose, or use frames closer together'}"
+    if not ok or inl is None or len(inl) < 6:
+        return None
+    return _pose(*cv2.solvePnPRefineLM(obj[inl[:, 0]], img[inl[:, 0]], K_src, None, rvec, tvec))
+
+
+def _essential_start(
+    uv_r: np.ndarray, uv_s: np.ndarray, X: np.ndarray, K_ref: np.ndarray, K_src: np.ndarray
+) -> np.ndarray | None:
+    """The pose of the essential matrix of all matches (RANSAC, recoverPose), its translation scaled by
+    the median over its inliers with a reference 3D point X (zero rows: none) of the scale that puts the
+    point on its source ray; None without an essential matrix or three such inliers."""
+    if len(uv_r) < 5:
+        return None
+    ray_r, ray_s = (
+        np.linalg.solve(K, np.column_stack([uv, np.ones(len(uv))]).T).T
+        for K, uv in ((K_ref, uv_r), (K_src, uv_s))
+    )
+    f = (K_ref[0, 0] + K_ref[1, 1] + K_src[0, 0] + K_src[1, 1]) / 4
+    try:
+        E, inl = cv2.findEssentialMat(
+            ray_r[:, :2], ray_s[:, :2], np.eye(3), cv2.RANSAC, 0.999, EPIPOLAR_PX / f
         )
-    rvec, tvec = cv2.solvePnPRefineLM(obj[keep], img[keep], K_src, None, rvec, tvec)
-    R, _ = cv2.Rodrigues(rvec)
+    except cv2.error:  # no parallax (the same image twice): the five-point polynomial has no leading term
+        return None
+    if E is None or inl is None:
+        return None
+    _, R, t, inl = cv2.recoverPose(E[:3], ray_r[:, :2], ray_s[:, :2], np.eye(3), mask=inl)
+    use = (inl.ravel() > 0) & (X[:, 2] > 0)
+    if use.sum() < 3:
+        return None
+    # ray_s x (R X + s t) = 0: least squares in s for each point
+    a, b = np.cross(ray_s[use], X[use] @ R.T), np.cross(ray_s[use], t.ravel())
+    s = float(np.median(-(a * b).sum(axis=1) / np.maximum((b * b).sum(axis=1), 1e-12)))
+    if not s > 0:
+        return None
     T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, tvec[:, 0]
-    cam = obj[keep] @ R.T + tvec[:, 0]
-    proj = cam @ K_src.T
-    rms = float(np.sqrt(np.mean(np.sum((proj[:, :2] / proj[:, 2:] - img[keep]) ** 2, axis=1))))
-    residual = None
-    if z_src is not None and (z_src[keep] > 0).any():
-        has = z_src[keep] > 0
-        residual = float(np.median(np.abs(cam[has, 2] - z_src[keep][has])))
-    return PoseEstimate(T, n, count, rms, residual)
+    T[:3, :3], T[:3, 3] = R, s * t.ravel()
+    return T
+
+
+def _guided(
+    T: np.ndarray,
+    X: np.ndarray,
+    des: np.ndarray,
+    kp_s: np.ndarray,
+    des_s: np.ndarray,
+    tree: cKDTree,
+    K_src: np.ndarray,
+) -> np.ndarray:
+    """For each reference point X (N, 3) with descriptor des, the index of its source keypoint, -1 for
+    none: of the GUIDE_CANDIDATES source keypoints nearest to where T puts it (within GUIDE_PX), the one
+    of the closest descriptor, under GUIDE_MAX_DISTANCE and GUIDE_RATIO times the next one's."""
+    uv, _ = _project(T, X, K_src)
+    _, idx = tree.query(uv, k=GUIDE_CANDIDATES, distance_upper_bound=GUIDE_PX)
+    found = idx < len(kp_s)
+    idx = np.where(found, idx, 0)
+    d = np.where(found, np.linalg.norm(des[:, None, :] - des_s[idx], axis=2), np.inf)
+    order = np.argsort(d, axis=1)[:, :2]
+    best, second = np.take_along_axis(d, order, axis=1).T
+    ok = (best < GUIDE_MAX_DISTANCE) & (best < GUIDE_RATIO * second)
+    return np.where(ok, np.take_along_axis(idx, order[:, :1], axis=1)[:, 0], -1)
+
+
+def _refine(
+    T: np.ndarray, obj: np.ndarray, img: np.ndarray, K_src: np.ndarray, z_src: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, str]:
+    """Rounds of Levenberg-Marquardt from T on the matches within START_PX, each re-selecting the
+    inliers; the pose, the inliers (bool) and a units hint (`_units_hint`) or ""."""
+    keep = _reprojection_px(T, obj, img, K_src) < START_PX
+    units = ""
+    rvec, tvec = _rvec_tvec(T)
+    # A start can be a compromise pose that takes in part of a wrongly measured region; the source depth
+    # exposes those points (their depth in the source camera disagrees), and the refined pose then
+    # re-selects the inliers by reprojection.
+    for _ in range(REFINE_ROUNDS):
+        if keep.sum() < 6:  # too few left to refine on (the count is refused by the caller)
+            break
+        rvec, tvec = cv2.solvePnPRefineLM(obj[keep], img[keep], K_src, None, rvec, tvec)
+        uv, z_pred = _project(_pose(rvec, tvec), obj, K_src)
+        keep = np.linalg.norm(uv - img, axis=1) < REPROJECTION_PX
+        if z_src is not None:
+            units = units or _units_hint(z_pred[keep], z_src[keep])
+            keep &= (z_src == 0) | (np.abs(z_pred - z_src) < DEPTH_AGREEMENT * z_src)
+    return _pose(rvec, tvec), keep, units
+
+
+def _sampson_px(
+    T: np.ndarray, uv_r: np.ndarray, uv_s: np.ndarray, K_ref: np.ndarray, K_src: np.ndarray
+) -> np.ndarray:
+    """Signed Sampson distances (N,) in pixels of matches uv_r <-> uv_s from the epipolar geometry of T."""
+    t = T[:3, 3]
+    cross_t = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    F = np.linalg.inv(K_src).T @ cross_t @ T[:3, :3] @ np.linalg.inv(K_ref)
+    x_r, x_s = (np.column_stack([uv, np.ones(len(uv))]) for uv in (uv_r, uv_s))
+    line_s, line_r = x_r @ F.T, x_s @ F
+    den = line_s[:, 0] ** 2 + line_s[:, 1] ** 2 + line_r[:, 0] ** 2 + line_r[:, 1] ** 2
+    return np.sum(x_s * line_s, axis=1) / np.sqrt(np.maximum(den, 1e-300))
+
+
+def _joint_refine(
+    T: np.ndarray,
+    obj: np.ndarray,
+    img: np.ndarray,
+    uv_r: np.ndarray,
+    uv_s: np.ndarray,
+    K_ref: np.ndarray,
+    K_src: np.ndarray,
+) -> np.ndarray:
+    """T refined on the reprojection errors of the PnP inliers obj -> img and the Sampson distances of the
+    matches uv_r <-> uv_s (Huber, 1 px): the matches without depth steady the rotation and the direction of
+    the translation where the points with depth are few or bunched, which these fix the scale of."""
+    rvec, tvec = _rvec_tvec(T)
+
+    def residuals(x: np.ndarray) -> np.ndarray:
+        Tx = _pose(x[:3], x[3:])
+        reprojection = (_project(Tx, obj, K_src)[0] - img).ravel()
+        return np.concatenate([reprojection, _sampson_px(Tx, uv_r, uv_s, K_ref, K_src)])
+
+    x = least_squares(residuals, np.concatenate([rvec.ravel(), tvec.ravel()]), loss="huber", f_scale=1.0).x
+    return _pose(x[:3], x[3:])
 
 
 def _units_hint(z_pred: np.ndarray, z_src: np.ndarray) -> str:

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
-from predict_inputs import two_view_scene
+from predict_inputs import PLANE_POINT, _texture, intrinsics, render_plane, two_view_scene
 
 from tdc_jax import pose
 
@@ -94,14 +95,45 @@ def test_the_plane_sweep_fit_tells_a_pose_from_its_inverse(scene):
     assert pose.sweep_fit(s["rgb_ref"], s["K"], s["rgb_ref"], s["K"], [np.eye(4)], (0.3, 1.5)) == [0.0]
 
 
-def test_features_are_found_at_most_640_px_and_mapped_back(scene):
-    """1280x720 SIFT took 3.6 s on the 2-core CPU: features come from a copy at most 640 px wide, their
-    positions mapped back to full resolution (pixel centres at integers)."""
+def test_features_are_found_at_most_feature_max_side_px_and_mapped_back(scene, monkeypatch):
+    """1280x720 SIFT took 3.6 s on the 2-core CPU: features come from a copy at most FEATURE_MAX_SIDE px
+    wide (640 here, for speed), their positions mapped back to full resolution (pixel centres at integers)."""
+    monkeypatch.setattr(pose, "FEATURE_MAX_SIDE", 640)
+    monkeypatch.setattr(pose, "_FEATURES", type(pose._FEATURES)())
     big = np.repeat(np.repeat(scene["rgb_ref"], 4, axis=0), 4, axis=1)  # 1280x960, each pixel 4x4
     uv_big, _ = pose._features(big)
     uv, _ = pose._features(np.repeat(np.repeat(scene["rgb_ref"], 2, axis=0), 2, axis=1))  # 640x480
     assert len(uv_big) == len(uv) > 100
     np.testing.assert_allclose(uv_big, (uv + 0.5) * 2 - 0.5, atol=1e-3)
+
+
+def test_a_wide_baseline_with_reference_depth_in_a_small_patch(monkeypatch):
+    """Issue 34.6: TransCG's two cameras, 34 degrees and 0.23 m apart, shared 18 ratio-test matches with
+    reference depth, and the pose was refused. Here the source turns 35 degrees about the plane's centre
+    (0.48 m) and only a 24 px square of the reference has depth: 17 matches with a 3D point, fewer than
+    MIN_INLIERS, are taken because 1,100 of the 1,119 matches agree with the pose's epipolar geometry, and
+    those steady it (PnP on the patch alone: 0.65 degrees, 9 mm off)."""
+    h, w = 240, 320
+    K = intrinsics(h, w)
+    axis = np.array([0.1, 1.0, 0.05]) / np.linalg.norm([0.1, 1.0, 0.05])
+    T = np.eye(4)
+    T[:3, :3] = cv2.Rodrigues(axis * np.radians(35.0))[0]
+    T[:3, 3] = PLANE_POINT - T[:3, :3] @ PLANE_POINT  # still looking at the plane's centre
+    tex = _texture()
+    rgb_ref, depth_ref = render_plane(K, np.eye(4), h, w, tex)
+    rgb_src, depth_src = render_plane(K, T, h, w, tex)
+    patch = np.zeros_like(depth_ref)
+    patch[100:124, 150:174] = np.round(depth_ref[100:124, 150:174] * 1000) / 1000
+    est = pose.estimate_pose(rgb_ref, patch, K, rgb_src, K, depth_src=depth_src)
+    assert pose.MIN_PNP_INLIERS <= est.inliers <= est.matches < pose.MIN_INLIERS
+    assert pose.rotation_angle_deg(est.T_src_ref[:3, :3] @ T[:3, :3].T) < 0.2
+    assert np.linalg.norm(est.T_src_ref[:3, 3] - T[:3, 3]) < 0.003
+    assert est.depth_residual_m < 0.002
+    # Without that agreement (too few matches in all for min_inliers) the count is refused.
+    with pytest.raises(pose.PoseEstimationError, match=rf"only {est.inliers} PnP inliers of {est.matches} "
+                       rf"matches \(need at least 5000\); {pose.MIN_PNP_INLIERS} will do where 5000 of all "
+                       r"matches agree with the pose's epipolar geometry \(here \d+\)"):  # fmt: skip
+        pose.estimate_pose(rgb_ref, patch, K, rgb_src, K, depth_src=depth_src, min_inliers=5000)
 
 
 def test_an_images_features_are_found_once_along_a_sequence(scene, monkeypatch):
