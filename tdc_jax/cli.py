@@ -357,7 +357,9 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
         description="Load a checkpoint of --workdir and report RMSE, REL, MAE and delta accuracies over the "
         "transparent mask for the restored depth, both branches and the raw input depth. Default data: the "
         "run's own test split (for the built-in synthetic set, its cached render). Writes OUT/metrics.json "
-        "and OUT/images/ (default OUT: WORKDIR/eval/<dataset>-<split>-step<N>).",
+        "and OUT/images/ (default OUT: WORKDIR/eval/<dataset>-<split>-step<N>). --frames DIR instead scores "
+        "camera frames with ground truth at the camera's resolution, completed as predict completes them, "
+        "fed the mask given and the network's own, single view and with a source view.",
     )
     _add_network_arguments(p)
     p.add_argument("--data", help="dataset root directory (default: the run's own data)")
@@ -376,8 +378,16 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--extrinsic", help="TransCG T_camera2_camera1.npy when not at its standard place")
     p.add_argument(
+        "--frames",
+        help="instead of --data: camera frames with ground truth, one folder per frame (rgb.png or .jpg, "
+        "depth.png, gt.png, intrinsics.json, optionally mask.png and a source view; docs/usage.md), "
+        "completed as predict completes them",
+    )
+    _add_camera_arguments(p)
+    p.add_argument(
         "--out",
-        help="output directory (default: WORKDIR/eval/<dataset>-<split>-step<N>; needed with --pretrained)",
+        help="output directory (default: WORKDIR/eval/<dataset>-<split>-step<N>; needed with --pretrained "
+        "and --frames)",
     )
     p.add_argument("--batch-size", type=int, help="batch size (default: the run's eval_batch_size)")
     p.add_argument("--max-batches", type=int, help="score only the first N batches")
@@ -388,6 +398,8 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
+    if args.frames is not None:
+        return _evaluate_frames(args)
     from tdc_jax.train.checkpoint import Checkpointer, CorruptCheckpointError
     from tdc_jax.train.evaluate import evaluate_run, format_metrics_table, format_result
 
@@ -459,6 +471,83 @@ def _evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _evaluate_frames(args: argparse.Namespace) -> int:
+    """`evaluate --frames`: the network's completions of camera frames scored against their ground truth."""
+    from tdc_jax import predict as pred
+    from tdc_jax.cache import enable_compilation_cache
+    from tdc_jax.train.evaluate import format_result
+
+    dataset_flags = {"--data": args.data, "--dataset": args.dataset, "--category": args.category,
+                     "--extrinsic": args.extrinsic, "--batch-size": args.batch_size,
+                     "--max-batches": args.max_batches, "--split": args.split != "test"}  # fmt: skip
+    try:
+        if given := [flag for flag, value in dataset_flags.items() if value]:
+            raise ValueError(f"{', '.join(given)} apply to a dataset (--data), not to --frames")
+        if not args.out:
+            raise ValueError("--frames needs --out (where metrics.json and images/ go)")
+        if args.max_images < 0:
+            raise ValueError(f"--max-images must be >= 0, got {args.max_images}")
+        _check_camera_arguments(args)
+        out = Path(args.out)
+        if Path(args.frames).resolve() in out.resolve().parents:
+            raise ValueError(
+                f"--out {out} is inside --frames {args.frames}: a later run would take it for a frame"
+            )
+        pred.refuse_out_holding_inputs(out, pred.frame_folders(args.frames))
+        _refuse_existing_out(out, args.overwrite)
+        enable_compilation_cache()
+        network, _, run = _load_network(args, module=False)
+        report = pred.evaluate_frames(
+            network,
+            args.frames,
+            out,
+            depth_scale=args.depth_scale,
+            source_depth_scale=args.source_depth_scale,
+            work_size=args.work_size,
+            max_images=args.max_images,
+            extra_info=run,
+            progress=not args.no_progress,
+        )
+    except (ValueError, OSError, RuntimeError) as e:
+        return _refused(e, "evaluate another checkpoint")
+    n = report["num_frames"]
+    print(f"{_network_label(run)} on {n} frame{'s' if n != 1 else ''} of {args.frames}:")
+    print("\n".join([format_result(report), *pred.frames_summary_lines(report)]))
+    print(f"wrote {out / 'metrics.json'}" + (f" and {out / 'images'}" if args.max_images else ""))
+    return 1 if report["frames_failed"] else 0
+
+
+def _add_camera_arguments(p: argparse.ArgumentParser) -> None:
+    """predict's and evaluate --frames' camera flags (see `_check_camera_arguments`)."""
+    p.add_argument(
+        "--work-size",
+        type=_parse_size,
+        help="WxH the network runs at (default: the camera's aspect ratio within the trained size)",
+    )
+    p.add_argument(
+        "--depth-scale",
+        type=float,
+        default=1000.0,
+        help="depth units per metre (default: 1000 = millimetres; TransCG L515: 4000)",
+    )
+    p.add_argument(
+        "--source-depth-scale",
+        type=float,
+        help="units per metre of the source view's depth (default: --depth-scale)",
+    )
+
+
+def _check_camera_arguments(args: argparse.Namespace) -> None:
+    """Refuse bad camera flags before the model loads (with frames, each frame would fail alike)."""
+    from tdc_jax import camera, predict
+
+    camera.check_depth_scale(args.depth_scale)
+    if args.source_depth_scale is not None:
+        camera.check_depth_scale(args.source_depth_scale, "--source-depth-scale")
+    if args.work_size is not None:
+        predict.check_work_size(args.work_size)
+
+
 def _add_predict(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "predict",
@@ -470,10 +559,11 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
         "--source-depth; without, the single-view depth. --frames DIR --gap K does this for every "
         "NNNNNN-color.png / NNNNNN-depth.png frame of a folder (ClearPose naming), paired with the frame K "
         "later (without --gap, single view; a frame whose pose cannot be estimated falls back to single "
-        "view, with a warning). The network runs at the camera's aspect ratio within its trained size "
-        "(--work-size overrides). Writes OUT/depth.png (uint16, the input's depth units), depth.npy "
-        "(metres), points.ply, colour PNGs, mask_pred.png (a predicted mask) and prediction.json (which "
-        "case ran).",
+        "view, with a warning; a frame that cannot be read or completed is skipped and named, exit 1). "
+        "The network runs at the camera's aspect ratio within its trained size (--work-size overrides; "
+        "a stretched, enlarged or tiny one gets a warning). Writes OUT/depth.png (uint16, the input's "
+        "depth units), depth.npy (metres), points.ply, colour PNGs, mask_pred.png (a predicted mask) and "
+        "prediction.json (which case ran).",
     )
     _allow_negative_sizes(p)
     _add_network_arguments(p)
@@ -510,20 +600,7 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--gap", type=int, help="with --frames: pair frame i with frame i+GAP (default: single view)"
     )
-    p.add_argument(
-        "--work-size",
-        type=_parse_size,
-        help="WxH the network runs at (default: the camera's aspect ratio within the trained size)",
-    )
-    p.add_argument(
-        "--depth-scale",
-        type=float,
-        default=1000.0,
-        help="depth units per metre (default: 1000 = millimetres; TransCG L515: 4000)",
-    )
-    p.add_argument(
-        "--source-depth-scale", type=float, help="units per metre of --source-depth (default: --depth-scale)"
-    )
+    _add_camera_arguments(p)
     p.add_argument(
         "--no-keep-raw",
         dest="keep_raw",
@@ -545,6 +622,15 @@ def _corrupt_checkpoint(e: BaseException) -> bool:
     return module is not None and isinstance(e, module.CorruptCheckpointError)
 
 
+def _refused(e: Exception, retry: str) -> int:
+    """Exit status 2 with the one line of an error that ends predict or evaluate --frames before any frame
+    runs; a corrupt checkpoint's says to `retry` with --step. Other RuntimeErrors are bugs: raised."""
+    if isinstance(e, RuntimeError) and not _corrupt_checkpoint(e):
+        raise e
+    print(f"error: {e}" + (f"; {retry} with --step" if isinstance(e, RuntimeError) else ""), file=sys.stderr)
+    return 2
+
+
 def _predict(args: argparse.Namespace) -> int:
     from tdc_jax import predict as pred
     from tdc_jax.cache import enable_compilation_cache
@@ -563,11 +649,13 @@ def _predict(args: argparse.Namespace) -> int:
         ):
             if value < least:
                 raise ValueError(f"{flag} must be >= {least}, got {value}")
+        _check_camera_arguments(args)
         if args.frames is not None:
             if args.rgb or args.depth or args.mask or args.source or args.source_depth or args.pose:
                 raise ValueError("--frames replaces --rgb, --depth, --mask, --source, --source-depth, --pose")
             jobs = [
-                (
+                pred.FrameJob(
+                    color.name.split("-")[0],
                     out / color.name.split("-")[0],
                     {
                         "rgb": color,
@@ -584,106 +672,44 @@ def _predict(args: argparse.Namespace) -> int:
         elif args.gap is not None:
             raise ValueError("--gap applies to --frames")
         else:
-            jobs = [
-                (
-                    out,
-                    {
-                        "rgb": args.rgb,
-                        "depth": args.depth,
-                        "mask": args.mask,
-                        "sources": args.source,
-                        "source_depths": args.source_depth,
-                        "poses": args.pose,
-                        **common,
-                    },
-                )
-            ]
-        inputs = [args.intrinsics, *args.source_intrinsics]
-        for _, job in jobs:
-            inputs += [job["rgb"], job["depth"], *job["sources"], *job["source_depths"]]
-            inputs += [*job.get("poses", []), *([job["mask"]] if job.get("mask") else [])]
-        pred.refuse_out_holding_inputs(out, inputs)
+            files = {"rgb": args.rgb, "depth": args.depth, "mask": args.mask, "sources": args.source,
+                     "source_depths": args.source_depth, "poses": args.pose, **common}  # fmt: skip
+            jobs = [pred.FrameJob(Path(args.rgb).stem, out, files)]
+        pred.refuse_out_holding_inputs(out, [p for job in jobs for p in job.paths()])
         _refuse_existing_out(out, args.overwrite)
-        first = pred.read_inputs(**jobs[0][1])  # the inputs are validated before the (slower) model load
+        # A lone frame is read and checked before the (slower) model load. Frames are read one by one as
+        # they run, so a bad first frame is skipped and reported like any later one.
+        first = pred.read_inputs(**jobs[0].files) if args.frames is None else None
         enable_compilation_cache()  # a second process on the same camera shape loads the network's program
-        model, config, run = _load_network(
-            args,
-            lambda cfg: pred.check_inputs(**first, depth_range=(cfg.model.depth_min, cfg.model.depth_max)),
-            module=False,
-        )
-    except (ValueError, OSError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    except RuntimeError as e:
-        if not _corrupt_checkpoint(e):
-            raise
-        print(f"error: {e}; use another checkpoint with --step", file=sys.stderr)
-        return 2
-    from concurrent.futures import Future, ThreadPoolExecutor
 
-    from tqdm import tqdm
+        def check(cfg) -> None:
+            if first is not None:
+                pred.check_inputs(**first, depth_range=(cfg.model.depth_min, cfg.model.depth_max))
 
-    failed: list[str] = []
-
-    def refused(folder: Path, e: Exception) -> bool:
-        """Say why a frame failed; True when that ends the call (a single frame)."""
-        if len(jobs) == 1:
-            print(f"error: {e}", file=sys.stderr)
-            return True
-        failed.append(folder.name)
-        tqdm.write(f"error: frame {folder.name}: {e}", file=sys.stderr)
-        return False
-
-    def written(folder: Path, writing: Future, warnings: list[str]) -> bool:
-        """Wait for a frame's files; False when writing them failed (said by `refused`)."""
-        try:
-            writing.result()
-        except (ValueError, OSError) as e:
-            refused(folder, e)
-            return False
-        for line in warnings:
-            tqdm.write(f"warning: {line}", file=sys.stderr)
-        return True
-
-    bar = tqdm(jobs, unit="frame", disable=args.no_progress or len(jobs) == 1)
-    pending = None  # (folder, future, warnings) of the frame whose files are being written
-    # One frame's files (PNG encoding, fsync) are written while the next frame is computed.
-    with ThreadPoolExecutor(max_workers=1) as writer:
-        for i, (folder, job) in enumerate(bar):
-            try:
-                kw = first if i == 0 else pred.read_inputs(**job)
-                result = pred.complete(
-                    model,
-                    **kw,
-                    keep_raw=args.keep_raw,
-                    ply_stride=args.ply_stride,
-                    min_inliers=args.min_inliers,
-                    work_size=args.work_size,
-                    single_view_fallback=args.frames is not None,
-                    warn=False,
-                )
-            except (ValueError, FileNotFoundError, OSError) as e:
-                if refused(folder, e):
-                    return 2
-                continue
-            inputs = {
-                k: [str(p) for p in v] if isinstance(v, list) else str(v)
-                for k, v in job.items()
-                if v is not None and (k not in common or k == "intrinsics")
-            }
-            if pending is not None:
-                written(*pending)
-            future = writer.submit(pred.write_outputs, folder, result, {**run, "inputs": inputs})
-            pending = (folder, future, result.info["warnings"])
-        if pending is not None and not written(*pending) and len(jobs) == 1:
-            return 2
-    if len(jobs) > 1:
+        model, config, run = _load_network(args, check, module=False)
+    except (ValueError, OSError, RuntimeError) as e:
+        return _refused(e, "use another checkpoint")
+    done, failed = pred.predict_frames(
+        model,
+        jobs,
+        first=first,
+        extra_info=run,
+        progress=not args.no_progress,
+        keep_raw=args.keep_raw,
+        ply_stride=args.ply_stride,
+        min_inliers=args.min_inliers,
+        work_size=args.work_size,
+        single_view_fallback=args.frames is not None,
+    )
+    if args.frames is not None:
         print(
-            f"completed {len(jobs) - len(failed)} of {len(jobs)} frames with {_network_label(run)} "
-            f"into {out}/NNNNNN/" + (f"; failed: {', '.join(failed)}" if failed else "")
+            f"completed {len(done)} of {len(jobs)} frames with {_network_label(run)} into {out}/NNNNNN/"
+            + (f"; failed: {', '.join(failed)}" if failed else "")
         )
         return 1 if failed else 0
-    info = result.info
+    if failed:
+        return 2
+    info = done[jobs[0].name]
     w, h = info["image_size"]
     poses = "" if info["views"] == "single" else f", {info['pose_source']} pose"
     inliers = [e["inliers"] for e in info["pose_estimates"] if e]

@@ -8,6 +8,11 @@ entry point works on arrays (for notebooks); the command line reads files into i
     result = complete(model, rgb, depth, K, mask=mask, source_rgb=[src], T_src_ref=[T])   # all given
     write_outputs(out_dir, result)
 
+Over many frames, `run_frames` is the loop of both commands (each frame's files written while the next is
+computed; a frame that fails is skipped and named): `predict_frames` for `tdc-jax predict`,
+`evaluate_frames` for `tdc-jax evaluate --frames` (frames with ground truth, scored with TransCG's metrics
+beside the raw depth and the fill baseline).
+
 The cases:
 - views: with source images the fused multi-view depth is delivered ("multi"). Without one ("single"),
   the single-view branch's depth is: the network still takes a source tensor, so the reference is fed as
@@ -32,21 +37,29 @@ The cases:
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
+import sys
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import jax
 import numpy as np
 from flax import nnx
+from tqdm.auto import tqdm
 
 from tdc_jax import camera, composite, files, pointcloud
 from tdc_jax import pose as pose_mod
 from tdc_jax import visualize as vis
+from tdc_jax.baselines import nearest_fill
 from tdc_jax.data import io
+from tdc_jax.data.render import MAX_PIXELS
 from tdc_jax.inference import Network
+from tdc_jax.metrics import METRIC_KEYS, MetricAccumulator, depth_metrics
 from tdc_jax.model.network import FEATURE_SCALE
 
 DEFAULT_DEPTH_SCALE = 1000.0  # depth units per metre (millimetres)
@@ -310,6 +323,46 @@ def fit_work_size(camera_wh: tuple[int, int], trained_wh: tuple[int, int]) -> tu
     return max(1, round(cw * s)), max(1, round(ch * s))
 
 
+def check_work_size(
+    size: tuple[int, int] | None,
+    camera_wh: tuple[int, int] | None = None,
+    trained_wh: tuple[int, int] | None = None,
+) -> tuple[tuple[int, int], list[str]]:
+    """The size (W, H) the network runs at, and warning lines. None: `fit_work_size` (of camera_wh in
+    trained_wh). A requested size is validated: ValueError over MAX_PIXELS (OpenCV would fail to allocate
+    the resized inputs); warning lines when it stretches the camera's aspect ratio beyond a pixel's rounding,
+    is larger than the camera image, or is under a quarter of the trained size on a side (the network then
+    sees objects far smaller than it was trained on: at 1x1 its 1/4 feature maps hold under one pixel)."""
+    if size is None:
+        return fit_work_size(camera_wh, trained_wh), []
+    w, h = io.validate_image_size(size, "--work-size")
+    if w * h > MAX_PIXELS:
+        raise ValueError(f"--work-size {w}x{h} is over the limit of {MAX_PIXELS} pixels (4096x4096)")
+    notes: list[str] = []
+    if camera_wh is not None:
+        cw, ch = camera_wh
+        if abs(w - h * cw / ch) > 1 and abs(h - w * ch / cw) > 1:
+            stretch = (w / cw) / (h / ch)
+            notes.append(
+                f"--work-size {w}x{h} has another aspect ratio than the {cw}x{ch} camera image "
+                f"({w / h:.3g} against {cw / ch:.3g}): the network sees the scene stretched "
+                f"{max(stretch, 1 / stretch):.2f}x {'horizontally' if stretch > 1 else 'vertically'} (the "
+                "default keeps the camera's aspect ratio)"
+            )
+        if w > cw or h > ch:
+            notes.append(
+                f"--work-size {w}x{h} is larger than the {cw}x{ch} camera image: the network runs on it "
+                "upsampled, which adds no detail and costs more"
+            )
+    if trained_wh is not None and (4 * w < trained_wh[0] or 4 * h < trained_wh[1]):
+        notes.append(
+            f"--work-size {w}x{h} is under a quarter of the network's trained size {trained_wh[0]}x"
+            f"{trained_wh[1]} on a side: objects appear far smaller than any it was trained on, and its "
+            "depth there means little"
+        )
+    return (w, h), notes
+
+
 def _exclusion_mask(
     network: Network, x: CameraInputs, size: tuple[int, int], d_range, notes: list[str]
 ) -> np.ndarray | None:
@@ -405,6 +458,57 @@ def _usable_views(
     return kept
 
 
+def _network_sample(
+    network: Network, x: CameraInputs, size, d_range, min_inliers: int, fallback: bool, notes: list[str]
+) -> tuple[dict[str, np.ndarray], list[int], list, list]:
+    """The network's input for `x` at `size` with the sources it can use: (sample, kept: the indices of the
+    sources in it, Ts: every source's pose or None, estimates: every source's PoseEstimate or None). Poses
+    not given are estimated; sources left out are said in `notes`."""
+    v = len(x.srcs)
+    if x.Ts is None:  # (only with sources: check_inputs)
+        exclude = _exclusion_mask(network, x, size, d_range, notes)
+        estimates = _estimate_poses(x, exclude, min_inliers, fallback, notes)
+        Ts = [e.T_src_ref if e is not None else None for e in estimates]
+    else:
+        estimates, Ts = [None] * v, list(x.Ts)
+    posed = [i for i in range(v) if Ts[i] is not None]
+    views = [(x.srcs[i], x.Ks[i], Ts[i]) for i in posed] or [(x.rgb, x.K, np.eye(4))]
+    sample = model_sample(x.rgb, x.raw, x.mask, x.K, views, size, d_range)
+    kept = _usable_views(sample, posed, x, x.Ts is not None, d_range, notes) if posed else []
+    if kept != posed:
+        sample = {**sample, **{k: sample[k][[posed.index(i) for i in kept]] for k in _VIEW_KEYS}}
+    if not kept:
+        sample = _single_view(sample)
+    if v and not kept:
+        notes.append(f"{x.name('rgb')}: no source view left; the single-view depth is delivered")
+    return sample, kept, Ts, estimates
+
+
+def _delivered(
+    out: dict[str, np.ndarray], sample: dict[str, np.ndarray], key: str, x: CameraInputs, keep_raw: bool
+) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """The network's maps `out` at the camera's size: (the delivered depth from out[key] composited with
+    the raw depth, the mask used (given, or predicted), the maps upsampled plainly)."""
+    hw = x.raw.shape
+    net_mask = out["mask_input"] if "mask_input" in out else sample["mask"]
+    used_mask = x.mask if x.mask is not None else composite.upsample_mask(out["mask_prob"], hw)
+    depth = composite.composite_depth(out[key], net_mask, x.raw, used_mask, keep_raw)
+    map_keys = (
+        ["depth_single"]
+        + (["depth_multi", "conf_multi"] if key == "depth" else [])
+        + (["mask_prob"] if "mask_prob" in out else [])
+    )
+    return depth, used_mask, {k: composite.upsample_bilinear(out[k], hw) for k in map_keys}
+
+
+def _clipping_note(depth: np.ndarray, clipped: int, scale: float) -> str:
+    return (
+        f"depth.png: {clipped} pixels ({clipped / depth.size:.2%}) are deeper than {PNG16_MAX} units "
+        f"({PNG16_MAX / scale:.5g} m at {scale:g} units per metre) and are clipped to {PNG16_MAX} there; "
+        f"depth.npy holds their depth (up to {float(depth.max()):.4g} m)"
+    )
+
+
 def complete(
     model: nnx.Module | Network,
     rgb: np.ndarray,
@@ -463,50 +567,21 @@ def complete(
         raise ValueError(f"ply_stride must be >= 1, got {ply_stride}")
     if x.mask is None and not getattr(cfg, "mask_head", False):
         raise ValueError(
-            "this run's network has no mask head (model.mask_head=False): give the transparent "
-            "mask with --mask"
+            "this run's network has no mask head (model.mask_head=False): give the mask with --mask"
         )
     rgb, raw, mask, K, hw, v = x.rgb, x.raw, x.mask, x.K, x.rgb.shape[:2], len(x.srcs)
-    size = fit_work_size((hw[1], hw[0]), cfg.image_size) if work_size is None else work_size
-    size = io.validate_image_size(size, "work_size")
-    notes = list(x.notes)
-    if x.Ts is None:  # (only with sources: check_inputs)
-        exclude = _exclusion_mask(network, x, size, d_range, notes)
-        estimates = _estimate_poses(x, exclude, min_inliers, single_view_fallback, notes)
-        Ts = [e.T_src_ref if e is not None else None for e in estimates]
-    else:
-        estimates, Ts = [None] * v, list(x.Ts)
-    posed = [i for i in range(v) if Ts[i] is not None]
-    views = [(x.srcs[i], x.Ks[i], Ts[i]) for i in posed] or [(rgb, K, np.eye(4))]
-    sample = model_sample(rgb, raw, mask, K, views, size, d_range)
-    kept = _usable_views(sample, posed, x, x.Ts is not None, d_range, notes) if posed else []
-    left_out = [x.name(f"source[{i}]") for i in range(v) if i not in kept]
-    if kept != posed:
-        sample = {**sample, **{k: sample[k][[posed.index(i) for i in kept]] for k in _VIEW_KEYS}}
-    if not kept:
-        sample = _single_view(sample)
-    if v and not kept:
-        notes.append(f"{x.name('rgb')}: no source view left; the single-view depth is delivered")
-    out = run_network(network, sample)
-    delivered_key = "depth" if kept else "depth_single"
-    net_mask = out["mask_input"] if "mask_input" in out else sample["mask"]
-    used_mask = mask if mask is not None else composite.upsample_mask(out["mask_prob"], hw)
-    depth_full = composite.composite_depth(out[delivered_key], net_mask, raw, used_mask, keep_raw)
-    map_keys = (
-        ["depth_single"]
-        + (["depth_multi", "conf_multi"] if kept else [])
-        + (["mask_prob"] if "mask_prob" in out else [])
+    size, notes = check_work_size(work_size, (hw[1], hw[0]), tuple(cfg.image_size))
+    notes = x.notes + notes
+    sample, kept, Ts, estimates = _network_sample(
+        network, x, size, d_range, min_inliers, single_view_fallback, notes
     )
-    maps = {k: composite.upsample_bilinear(out[k], hw) for k in map_keys}
+    left_out = [x.name(f"source[{i}]") for i in range(v) if i not in kept]
+    delivered_key = "depth" if kept else "depth_single"
+    depth_full, used_mask, maps = _delivered(run_network(network, sample), sample, delivered_key, x, keep_raw)
     points, colors = pointcloud.depth_to_points(depth_full, K, rgb, ply_stride)
     clipped = int((depth_full * x.depth_scale > PNG16_MAX + 0.5).sum())
     if clipped:
-        notes.append(
-            f"depth.png: {clipped} pixels ({clipped / depth_full.size:.2%}) are deeper than {PNG16_MAX} "
-            f"units ({PNG16_MAX / x.depth_scale:.5g} m at {x.depth_scale:g} units per metre) and are clipped "
-            f"to {PNG16_MAX} there; depth.npy holds their depth (up to {float(depth_full.max()):.4g} m)"
-        )
-
+        notes.append(_clipping_note(depth_full, clipped, x.depth_scale))
     if warn:
         for line in notes:
             warnings.warn(line, stacklevel=2)
@@ -690,20 +765,374 @@ def frame_pairs(frames_dir: str | Path, gap: int | None) -> list[tuple[Path, Pat
     return pairs
 
 
+# ----------------------------------------------------------------------------------------------------------
+# Runs over frames (`tdc-jax predict` and `tdc-jax evaluate --frames`)
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameJob:
+    """One frame of a run: `name` (its messages say "frame NAME"), `out` (where its files go), `files`
+    (what to read: `read_inputs`' arguments for predict, a frame folder's files for evaluate)."""
+
+    name: str
+    out: Path
+    files: Mapping[str, Any]
+
+    def paths(self) -> list[Path]:
+        """Every file named in `files` (depth scales and other numbers left out)."""
+        values = [p for v in self.files.values() for p in (v if isinstance(v, list | tuple) else [v])]
+        return [Path(p) for p in values if isinstance(p, str | Path)]
+
+
+# compute(job) -> (write: the job's file writing, run on the writer thread; its warning lines)
+FrameCompute = Callable[[FrameJob], tuple[Callable[[], Any], list[str]]]
+
+
+def run_frames(jobs: Sequence[FrameJob], compute: FrameCompute, *, progress: bool = True) -> dict[str, str]:
+    """Run compute(job) for every job in order, and each job's write on a writer thread while the next
+    job computes (PNG encoding and fsync overlap the network). A job whose compute or write raises
+    ValueError or OSError (DatasetError, a missing file, a pose that cannot be estimated) is skipped, every
+    job alike: its error is printed as it happens ("error: frame NAME: ..."; a lone job's without the
+    name), its warnings after its files are written. Returns {name: error} of the jobs that failed."""
+    failed: dict[str, str] = {}
+
+    def fail(job: FrameJob, e: Exception) -> None:
+        failed[job.name] = str(e)
+        tqdm.write(f"error: {f'frame {job.name}: ' if len(jobs) > 1 else ''}{e}", file=sys.stderr)
+
+    def finish(job: FrameJob, writing: Future, notes: list[str]) -> None:
+        try:
+            writing.result()
+        except (ValueError, OSError) as e:
+            fail(job, e)
+            return
+        for line in notes:
+            tqdm.write(f"warning: {line}", file=sys.stderr)
+
+    pending = None  # (job, future, warnings) of the job whose files are being written
+    with ThreadPoolExecutor(max_workers=1) as writer:
+        for job in tqdm(jobs, unit="frame", disable=not progress):
+            try:
+                write, notes = compute(job)
+            except (ValueError, OSError) as e:
+                fail(job, e)
+                continue
+            if pending is not None:
+                finish(*pending)
+            pending = (job, writer.submit(write), notes)
+        if pending is not None:
+            finish(*pending)
+    return failed
+
+
+def predict_frames(
+    network: nnx.Module | Network,
+    jobs: Sequence[FrameJob],
+    *,
+    first: Mapping[str, Any] | None = None,
+    extra_info: Mapping[str, Any] | None = None,
+    progress: bool = True,
+    **options: Any,
+) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
+    """`complete` and `write_outputs` for every job (`files`: `read_inputs`' arguments) through
+    `run_frames`; first: jobs[0]'s inputs when already read; options: `complete`'s keywords. Each
+    prediction.json adds `extra_info` and the input files. Returns ({name: info} of the frames written,
+    {name: error} of those that failed)."""
+    infos: dict[str, dict[str, Any]] = {}
+
+    def compute(job: FrameJob) -> tuple[Callable[[], Any], list[str]]:
+        kw = first if first is not None and job is jobs[0] else read_inputs(**job.files)
+        result = complete(network, **kw, warn=False, **options)
+        infos[job.name] = result.info
+        inputs = {
+            k: [str(p) for p in v] if isinstance(v, list) else str(v)
+            for k, v in job.files.items()
+            if v is not None and not k.endswith("depth_scale")
+        }
+        write = partial(write_outputs, job.out, result, {**dict(extra_info or {}), "inputs": inputs})
+        return write, result.info["warnings"]
+
+    failed = run_frames(jobs, compute, progress=progress and len(jobs) > 1)  # a lone frame: its own line
+    return {k: v for k, v in infos.items() if k not in failed}, failed
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Scoring real frames (`tdc-jax evaluate --frames`)
+
+# Without mask.png a frame is scored where the sensor failed: ground truth there, and the raw depth missing
+# or off by more than this (the rule of the TransCG sample's mask1_derived.png, before its clean-up).
+SENSOR_ERROR_M = 0.01
+PRED_MASK = "@pred_mask"  # the rows fed the network's own mask, named as in `tdc-jax evaluate`'s tables
+# The rows in table order: two views (frames with a source), single view, the baselines.
+FRAME_ROWS = (
+    "depth", "depth@pred_mask", "depth_single", "depth_single@pred_mask", "raw", "fill", "fill@pred_mask",
+)  # fmt: skip
+_SOURCE_ARGS = ("source_rgb", "source_depth", "source_K", "T_src_ref")
+
+
+def _rgb_file(folder: Path, stem: str) -> Path | None:
+    return next(
+        (folder / f"{stem}{ext}" for ext in (".png", ".jpg") if (folder / f"{stem}{ext}").is_file()), None
+    )
+
+
+def frame_folders(frames_dir: str | Path) -> list[Path]:
+    """The frame folders of `frames_dir` in name order (hidden ones left out), or the folder itself when it
+    holds rgb.png / rgb.jpg."""
+    d = Path(frames_dir)
+    if not d.is_dir():
+        raise FileNotFoundError(f"--frames directory not found: {d}")
+    if _rgb_file(d, "rgb") is not None:
+        return [d]
+    found = sorted(p for p in d.iterdir() if p.is_dir() and not p.name.startswith("."))
+    if not found:
+        raise ValueError(
+            f"--frames {d}: no frame folders in it (one per frame, each with rgb.png or rgb.jpg, depth.png, "
+            "gt.png and intrinsics.json: docs/usage.md)"
+        )
+    return found
+
+
+def read_frame_folder(
+    folder: str | Path, depth_scale: float = DEFAULT_DEPTH_SCALE, source_depth_scale: float | None = None
+) -> tuple[dict[str, Any], np.ndarray]:
+    """One frame folder -> (`complete`'s keyword arguments, as `read_inputs` gives them; the ground-truth
+    depth (H, W) in metres). Files: rgb.png or rgb.jpg, depth.png (raw) and gt.png (ground truth) in
+    `depth_scale` units per metre, intrinsics.json, optionally mask.png (without it: where gt.png has depth
+    and the raw depth is missing or off by over SENSOR_ERROR_M); a second view: source_rgb.png / .jpg with
+    T_src_ref.npy (its pose) or else source_depth.png (`source_depth_scale`; the pose is estimated), and
+    source_intrinsics.json when its intrinsics differ. Errors name the file."""
+    f = Path(folder)
+    rgb, src = _rgb_file(f, "rgb"), _rgb_file(f, "source_rgb")
+    if rgb is None:
+        raise FileNotFoundError(f"{f}: no rgb.png or rgb.jpg")
+
+    def present(name: str) -> list[Path]:
+        return [f / name] if (f / name).is_file() else []
+
+    views: dict[str, Any] = {}
+    if src is not None:
+        views = {"sources": [src], "source_intrinsics": present("source_intrinsics.json")}
+        if present("T_src_ref.npy"):
+            views["poses"] = present("T_src_ref.npy")
+        elif present("source_depth.png"):
+            views["source_depths"] = present("source_depth.png")
+        else:
+            raise FileNotFoundError(
+                f"{src}: a source view needs T_src_ref.npy (its pose) or source_depth.png"
+            )
+    kw = read_inputs(
+        rgb, f / "depth.png", f / "intrinsics.json", mask=(present("mask.png") or [None])[0],
+        depth_scale=depth_scale, source_depth_scale=source_depth_scale, **views,
+    )  # fmt: skip
+    gt_path = f / "gt.png"
+    gt = camera.depth_to_metres(camera.read_depth_raw(gt_path), depth_scale, str(gt_path))
+    _check_size(gt, kw["rgb"].shape, str(gt_path), str(rgb))
+    if "mask" not in kw:
+        raw = camera.depth_to_metres(kw["depth"], depth_scale, str(f / "depth.png"))
+        kw["mask"] = (gt > 0) & ((raw <= 0) | (np.abs(raw - gt) > SENSOR_ERROR_M))
+    return kw, gt
+
+
+def _frame_runs(network: Network, kw: Mapping[str, Any], options: Mapping[str, Any]) -> dict[str, Completion]:
+    """The completions scored on one frame, by row: depth_single (fed the mask given) and, with a mask head,
+    depth_single@pred_mask (its own); with a source the same from both views (depth, depth@pred_mask); and
+    per view setup the network's own depth (keep_raw=False) as "<row> network"."""
+    setups = {"depth_single": {k: v for k, v in kw.items() if k not in _SOURCE_ARGS}}
+    if "source_rgb" in kw:
+        setups["depth"] = dict(kw)
+    runs = {}
+    for row, inputs in setups.items():
+        runs[row] = complete(network, **inputs, **options)
+        runs[f"{row} network"] = complete(network, **inputs, **{**options, "keep_raw": False})
+        if getattr(network.config, "mask_head", False):
+            runs[row + PRED_MASK] = complete(network, **{**inputs, "mask": None}, **options)
+    return runs
+
+
+def score_frame(
+    network: Network, kw: Mapping[str, Any], gt: np.ndarray, **options: Any
+) -> tuple[dict[str, Any], dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Score one frame (kw, gt: `read_frame_folder`'s; options: `complete`'s keywords) on its mask & gt > 0.
+    Returns (its record: per row TransCG's metrics (`metrics.depth_metrics`) and what ran, the mask IoU, the
+    network / raw depth ratio off the mask (median where the raw depth is valid, the network's own depth)
+    and whether the valid raw depth off each row's mask was delivered unchanged; the depth of each row
+    (for images); the masks: given, and predicted)."""
+    network = network if isinstance(network, Network) else Network.of(network)
+    runs = _frame_runs(network, kw, {**options, "warn": False})
+    given = runs["depth_single"]
+    mask, raw = given.mask, given.raw_depth
+    depths = {row: r.depth for row, r in runs.items() if not row.endswith(" network")}
+    depths.update(raw=raw, fill=nearest_fill(raw, mask))
+    masks, pixels = {"mask": mask}, {"intersection": 0, "union": 0}
+    own = runs.get("depth_single" + PRED_MASK)
+    if own is not None:
+        depths["fill" + PRED_MASK], masks["mask_pred"] = nearest_fill(raw, own.mask), own.mask
+        pixels = {"intersection": int((own.mask & mask).sum()), "union": int((own.mask | mask).sum())}
+    off = (raw > 0) & ~mask
+    ratios = {
+        row[: -len(" network")]: float(np.median(r.depth[off] / raw[off])) if off.any() else None
+        for row, r in runs.items()
+        if row.endswith(" network")
+    }
+    kept = {
+        row: bool(np.array_equal(r.depth[sel], r.raw_depth[sel]))
+        for row, r in runs.items()
+        if r.info["keep_raw"] and (sel := (r.raw_depth > 0) & ~r.mask).any()
+    }
+    outside, scored = io.masked_gt_out_of_range(gt, mask, *given.info["depth_range"])
+    record = {
+        "rows": {row: depth_metrics(depths[row], gt, mask) for row in FRAME_ROWS if row in depths},
+        "mask_iou": pixels["intersection"] / pixels["union"] if pixels["union"] else None,
+        "mask_pixels": pixels,
+        "network_raw_ratio": ratios,
+        "raw_kept": kept,
+        "runs": {row: {k: r.info[k] for k in ("views", "mask_source", "pose_source", "work_size")}
+                 for row, r in runs.items() if not row.endswith(" network")},
+        "outside_planes": {"pixels": outside, "scored_pixels": scored},
+        "warnings": list(dict.fromkeys(w for r in runs.values() for w in r.info["warnings"])),
+    }  # fmt: skip
+    return record, depths, masks
+
+
+def _write_frame_images(directory: Path, rgb, gt, depths, masks, d_range) -> None:
+    shown = {k: v for k, v in depths.items() if k != "raw"}
+    panels, rows = vis.frame_panels(rgb, depths["raw"], gt, masks, shown, masks["mask"], *d_range)
+    for name, img in panels.items():
+        files.write_png(directory / f"{vis.safe_name(name)}.png", img)
+    files.write_png(directory / "sheet.png", vis.image_grid([[panels[k] for k in r] for r in rows], rows))
+
+
+def evaluate_frames(
+    network: nnx.Module | Network,
+    frames_dir: str | Path,
+    out_dir: str | Path,
+    *,
+    depth_scale: float = DEFAULT_DEPTH_SCALE,
+    source_depth_scale: float | None = None,
+    work_size: tuple[int, int] | None = None,
+    max_images: int = 8,
+    extra_info: Mapping[str, Any] | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Score `network` on every frame folder of `frames_dir` (`frame_folders`, `read_frame_folder`) with
+    `score_frame`, and write out_dir/metrics.json (what this returns) and, for the first `max_images`
+    frames, out_dir/images/<frame>/ (a PNG per panel and sheet.png). A frame that fails is skipped and
+    named (`run_frames`) in "frames_failed". The report: `extra_info`; rows (each row's metrics averaged
+    over the frames it scored), mask_iou (over all pixels of all frames), outside_planes, rmse_vs_fill
+    (each network row's RMSE over fill's on the same frames; @pred_mask rows over fill@pred_mask),
+    network_raw_ratio (median over the frames), raw_kept (on every frame), and per frame its record.
+    Raises ValueError when no frame was scored."""
+    network = network if isinstance(network, Network) else Network.of(network)
+    out = Path(out_dir)
+    jobs = [FrameJob(f.name, out / "images" / f.name, {"folder": f}) for f in frame_folders(frames_dir)]
+    frames: dict[str, dict[str, Any]] = {}
+    d_range = (float(network.config.depth_min), float(network.config.depth_max))
+
+    def compute(job: FrameJob) -> tuple[Callable[[], Any], list[str]]:
+        kw, gt = read_frame_folder(job.files["folder"], depth_scale, source_depth_scale)
+        record, depths, masks = score_frame(network, kw, gt, work_size=work_size)
+        frames[job.name] = {"mask_file": kw["names"].get("mask"), **record}  # None: the derived mask
+        write = partial(_write_frame_images, job.out, kw["rgb"], gt, depths, masks, d_range)
+        return (write if len(frames) <= max_images else lambda: None), record["warnings"]
+
+    failed = run_frames(jobs, compute, progress=progress)
+    done = {k: v for k, v in frames.items() if k not in failed}
+    if not any(r["rows"]["depth_single"]["num_images"] for r in done.values()):
+        raise ValueError(
+            f"--frames {frames_dir}: nothing was scored ({len(done)} of {len(jobs)} frames read, none with a "
+            "masked pixel that has ground truth)"
+        )
+    report = {**dict(extra_info or {}), "frames_dir": str(frames_dir), "num_frames": len(done),
+              "frames_failed": failed, "depth_units_per_metre": depth_scale,
+              "source_depth_units_per_metre": source_depth_scale or depth_scale,
+              **_frames_summary(list(done.values())), "frames": done}  # fmt: skip
+    files.write_json(out / "metrics.json", report)
+    return report
+
+
+def _frames_summary(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """What `evaluate_frames` reports over the frames' records (see there)."""
+    rows: dict[str, Any] = {}
+    for row in FRAME_ROWS:
+        acc = MetricAccumulator()
+        for r in (r["rows"][row] for r in records if row in r["rows"]):
+            acc.update(
+                {**{k: np.asarray([r[k]]) for k in METRIC_KEYS}, "valid": np.asarray([r["num_images"] > 0])}
+            )
+        if acc.num_images or acc.num_empty:
+            rows[row] = acc.result()
+    vs_fill = {}
+    for row in (r for r in rows if r.startswith("depth")):
+        base = "fill" + PRED_MASK if row.endswith(PRED_MASK) else "fill"
+        scored = [r["rows"] for r in records if row in r["rows"] and r["rows"][row]["num_images"]]
+        vs_fill[row] = float(
+            np.mean([s[row]["rmse"] for s in scored]) / np.mean([s[base]["rmse"] for s in scored])
+        )
+    pixels = {k: sum(r["mask_pixels"][k] for r in records) for k in ("intersection", "union")}
+    outside, scored_px = (sum(r["outside_planes"][k] for r in records) for k in ("pixels", "scored_pixels"))
+    ratios: dict[str, list[float]] = {}
+    kept: dict[str, bool] = {}
+    for r in records:
+        for row, v in r["network_raw_ratio"].items():
+            ratios.setdefault(row, []).extend([v] if v is not None else [])
+        for row, v in r["raw_kept"].items():
+            kept[row] = kept.get(row, True) and v
+    return {
+        "rows": rows,
+        "mask_iou": pixels["intersection"] / pixels["union"] if pixels["union"] else None,
+        "outside_planes": {"pixels": outside, "scored_pixels": scored_px,
+                           "fraction": outside / scored_px if scored_px else math.nan},
+        "rmse_vs_fill": vs_fill,
+        "network_raw_ratio": {row: float(np.median(v)) for row, v in ratios.items() if v},
+        "raw_kept": kept,
+    }  # fmt: skip
+
+
+def frames_summary_lines(report: Mapping[str, Any]) -> list[str]:
+    """`evaluate_frames`' figures beyond the table and mask IoU, for people."""
+    fill = ", ".join(
+        f"{row} {x:.2f}x" + (" (of fill@pred_mask)" if row.endswith(PRED_MASK) else "")
+        for row, x in report["rmse_vs_fill"].items()
+    )
+    ratio = ", ".join(f"{row} {x:.3f}" for row, x in report["network_raw_ratio"].items())
+    changed = [row for row, ok in report["raw_kept"].items() if not ok]
+    lines = [
+        f"RMSE against fill on the same pixels: {fill}",
+        "network / raw depth off the mask (median where the raw depth is valid; the network's own depth): "
+        + ratio,
+        "valid raw depth off the mask delivered unchanged: "
+        + ("yes, every row" if not changed else f"NO in {', '.join(changed)}"),
+    ]
+    if report["frames_failed"]:
+        lines.append(f"failed frames (not scored): {', '.join(report['frames_failed'])}")
+    return lines
+
+
 __all__ = [
     "DEFAULT_DEPTH_SCALE",
+    "FRAME_ROWS",
     "MIN_SWEEP_PARALLAX_PX",
     "OUTPUT_FILES",
     "CameraInputs",
     "Completion",
+    "FrameJob",
     "check_inputs",
+    "check_work_size",
     "complete",
     "depth_to_png16",
+    "evaluate_frames",
     "fit_work_size",
+    "frame_folders",
     "frame_pairs",
+    "frames_summary_lines",
     "model_sample",
+    "predict_frames",
+    "read_frame_folder",
     "read_inputs",
     "refuse_out_holding_inputs",
+    "run_frames",
     "run_network",
+    "score_frame",
     "write_outputs",
 ]

@@ -134,8 +134,6 @@ def sample_panels(
     """
     gt = np.asarray(sample["depth_gt"], np.float32)
     mask = np.asarray(sample["mask"], bool)
-    scored = mask & (gt > 0)
-    err = np.abs(np.asarray(preds["depth"], np.float32) - gt)
     return {
         "rgb": to_uint8_rgb(np.asarray(sample["rgb_ref"], np.float32)),
         "raw": colorize_depth(sample["depth_raw"], d_min, d_max),
@@ -144,9 +142,45 @@ def sample_panels(
         "depth_single": colorize_depth(preds["depth_single"], d_min, d_max),
         "depth_multi": colorize_depth(preds["depth_multi"], d_min, d_max),
         "conf_multi": colorize_confidence(preds["conf_multi"]),
-        "error": colorize_error(err, ERROR_MAP_MAX_M, mask=scored),
+        "error": error_panel(preds["depth"], gt, mask),
         "mask": to_uint8_rgb(mask),
     }
+
+
+def error_panel(depth: np.ndarray, gt: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """|depth - gt| (H, W) over the scored pixels mask & gt > 0, black elsewhere, full colour at
+    ERROR_MAP_MAX_M."""
+    gt = np.asarray(gt, np.float32)
+    err = np.abs(np.asarray(depth, np.float32) - gt)
+    return colorize_error(err, ERROR_MAP_MAX_M, mask=np.asarray(mask, bool) & (gt > 0))
+
+
+def frame_panels(
+    rgb: np.ndarray,
+    raw: np.ndarray,
+    gt: np.ndarray,
+    masks: Mapping[str, np.ndarray],
+    depths: Mapping[str, np.ndarray],
+    scored: np.ndarray,
+    d_min: float,
+    d_max: float,
+) -> tuple[dict[str, np.ndarray], list[list[str]]]:
+    """uint8 RGB panels of one scored camera frame, and their layout for `image_grid` (rows of keys).
+
+    rgb uint8 (H, W, 3); raw, gt (H, W) metres; masks: named (H, W) bool masks; depths: named depth maps
+    (metres), each also as its error map "error <name>" over `scored` & gt > 0 (`error_panel`). Rows: the
+    inputs and masks, the depths, their errors.
+    """
+    panels = {
+        "rgb": to_uint8_rgb(rgb),
+        "raw": colorize_depth(raw, d_min, d_max),
+        "gt": colorize_depth(gt, d_min, d_max),
+    }
+    panels.update({name: to_uint8_rgb(np.asarray(m, bool)) for name, m in masks.items()})
+    panels.update({name: colorize_depth(d, d_min, d_max) for name, d in depths.items()})
+    panels.update({f"error {name}": error_panel(d, gt, scored) for name, d in depths.items()})
+    rows = [["rgb", "raw", "gt", *masks], [*depths], [f"error {name}" for name in depths]]
+    return panels, rows
 
 
 def _draw_label(width: int, text: str, height: int) -> np.ndarray:
@@ -249,6 +283,8 @@ __all__ = [
     "colorize_confidence",
     "colorize_depth",
     "colorize_error",
+    "error_panel",
+    "frame_panels",
     "image_grid",
     "plot_loss_curve",
     "safe_name",

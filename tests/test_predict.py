@@ -476,3 +476,24 @@ def test_overwrite_removes_an_earlier_runs_files(tmp_path):
     second = {p.name for p in pred.write_outputs(tmp_path, single)}
     assert {p.name for p in tmp_path.iterdir()} == second | {"notes.txt"}
     assert "depth_multi.npy" not in second and "mask_pred.png" not in second
+
+
+def test_work_size_over_the_limit_is_refused_and_odd_ones_warn(tmp_path, scene_dir, capsys):
+    """Issue 35: --work-size 100000x100000 ended in cv2.error "Failed to allocate"; a 3:1 stretch, a size
+    larger than the camera's and 1x1 ran without a word."""
+    args = predict_cli_args(tmp_path / "no_run", scene_dir, tmp_path / "out")
+    assert main([*args, "--work-size", "100000x100000"]) == 2  # before the run directory is looked at
+    assert capsys.readouterr().err.strip() == (
+        "error: --work-size 100000x100000 is over the limit of 16777216 pixels (4096x4096)"
+    )
+    camera_wh, trained = (128, 96), (32, 24)
+    assert pred.check_work_size(None, camera_wh, trained) == ((32, 24), [])
+    assert pred.check_work_size((64, 48), camera_wh, trained) == ((64, 48), [])
+    assert pred.check_work_size((43, 32), camera_wh, trained)[1] == []  # 42.7 rounds to 43: no stretch
+    (stretched,) = pred.check_work_size((96, 32), camera_wh, trained)[1]
+    assert "96x32 has another aspect ratio than the 128x96 camera image (3 against 1.33)" in stretched
+    assert "stretched 2.25x horizontally" in stretched
+    (larger,) = pred.check_work_size((256, 192), camera_wh, trained)[1]
+    assert "256x192 is larger than the 128x96 camera image" in larger
+    (tiny,) = pred.check_work_size((1, 1), camera_wh, trained)[1]
+    assert "1x1 is under a quarter of the network's trained size 32x24 on a side" in tiny

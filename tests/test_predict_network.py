@@ -199,3 +199,25 @@ def test_frames_fall_back_to_single_view_and_pretrained_serves_the_network(pretr
     with pytest.raises(SystemExit):  # argparse: one of --workdir and --pretrained, not both
         main(["predict", "--pretrained", "--workdir", str(tmp_path), *frame])
     assert "not allowed with argument" in capsys.readouterr().err
+
+
+def test_a_bad_first_frame_is_skipped_like_any_other_and_work_size_warnings_are_recorded(
+    pretrained, tmp_path, capsys
+):
+    """Issue 35: in --frames a bad first frame refused the whole run while a bad later frame was skipped
+    and reported; an odd --work-size ran without a word."""
+    d = write_frame_folder(tmp_path / "frames", 3)
+    for k in ("000000", "000002"):
+        (d / f"{k}-color.png").write_bytes((d / f"{k}-color.png").read_bytes()[:100])  # cut short
+    args = ["predict", "--pretrained", "--frames", str(d), "--intrinsics", str(d / "intrinsics.json"),
+            "--no-progress", "--work-size", "96x32", "--out", str(tmp_path / "pred")]  # fmt: skip
+    assert main(args) == 1
+    out, err = capsys.readouterr()
+    assert "completed 1 of 3 frames" in out and "failed: 000000, 000002" in out
+    for k in ("000000", "000002"):
+        assert f"error: frame {k}: {d / f'{k}-color.png'}" in err
+        assert not (tmp_path / "pred" / k).exists()
+    info = json.loads((tmp_path / "pred" / "000001" / "prediction.json").read_text())
+    (line,) = info["warnings"]
+    assert line.startswith("--work-size 96x32 has another aspect ratio than the 128x96 camera image")
+    assert info["work_size"] == [96, 32] and f"warning: {line}" in err
