@@ -270,6 +270,17 @@ def _check_data(args: argparse.Namespace) -> int:
     if args.threads is not None and args.threads < 1:
         print(f"error: --threads must be >= 1, got {args.threads}", file=sys.stderr)
         return 2
+    # Refused before the scan, which can take minutes on a full dataset.
+    if (args.stats or args.stats_figure) and args.format != "transcg":
+        print("error: --stats reads the TransCG layout only", file=sys.stderr)
+        return 2
+    if args.stats_figure and Path(args.stats_figure).is_dir():
+        print(
+            f"error: --stats-figure {args.stats_figure} is a directory; give the PNG file to write, "
+            f"e.g. {Path(args.stats_figure) / 'sensor_stats.png'}",
+            file=sys.stderr,
+        )
+        return 2
     report = check_dataset(
         args.root, args.format, progress=not args.no_progress, threads=args.threads, depth_range=(lo, hi)
     )
@@ -279,9 +290,6 @@ def _check_data(args: argparse.Namespace) -> int:
     if args.stats or args.stats_figure:
         from tdc_jax.data import stats
 
-        if args.format != "transcg":
-            print("error: --stats reads the TransCG layout only", file=sys.stderr)
-            return 2
         rows = stats.transcg_view_stats(args.root, progress=not args.no_progress)
         print(f"sensor statistics over {len(rows)} camera views:")
         print(stats.format_table(stats.summarize(rows)))

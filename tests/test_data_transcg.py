@@ -559,3 +559,20 @@ def test_check_data_fails_where_train_refuses_depth_in_other_units(fresh_root, c
     assert found, problem
     if found.groups():
         assert float(found[1]) < factor * 1000 < float(found[2])
+
+
+# Issue 35 (reliability).
+
+
+def test_check_data_refuses_a_directory_as_stats_figure_before_scanning(transcg_root, tmp_path, capsys):
+    """Issue 35.7: the statistics printed, then an IsADirectoryError."""
+    from tdc_jax.cli import main
+
+    argv = ["check-data", str(transcg_root), "--stats", "--no-progress", "--stats-figure"]
+    assert main([*argv, str(tmp_path)]) == 2
+    out, err = capsys.readouterr()
+    assert out == ""  # refused before the scan and the statistics
+    png = tmp_path / "sensor_stats.png"
+    assert err == f"error: --stats-figure {tmp_path} is a directory; give the PNG file to write, e.g. {png}\n"
+    assert main(["check-data", str(transcg_root), "--stats", "--format", "clearpose", "--no-progress"]) == 2
+    assert capsys.readouterr() == ("", "error: --stats reads the TransCG layout only\n")
