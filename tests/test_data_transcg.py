@@ -576,3 +576,23 @@ def test_check_data_refuses_a_directory_as_stats_figure_before_scanning(transcg_
     assert err == f"error: --stats-figure {tmp_path} is a directory; give the PNG file to write, e.g. {png}\n"
     assert main(["check-data", str(transcg_root), "--stats", "--format", "clearpose", "--no-progress"]) == 2
     assert capsys.readouterr() == ("", "error: --stats reads the TransCG layout only\n")
+
+
+def test_a_complete_jpeg_with_bytes_after_its_end_is_read_and_one_cut_short_is_refused(tmp_path):
+    """Issue 35.12: a JPEG with a trailer (which OpenCV decodes) was refused as truncated, its end marker
+    looked for in the last 64 bytes only. The end is found by walking the segments, so an EXIF thumbnail's
+    end marker does not pass for that of an image cut short."""
+    rgb = expected(1)["rgb"].astype(np.uint8)
+    whole = cv2.imencode(".jpg", rgb[..., ::-1])[1].tobytes()
+    thumbnail = cv2.imencode(".jpg", rgb[:8, :8, ::-1])[1].tobytes()
+    exif = b"Exif\0\0" + thumbnail
+    with_exif = whole[:2] + b"\xff\xe1" + (len(exif) + 2).to_bytes(2, "big") + exif + whole[2:]
+    progressive = cv2.imencode(".jpg", rgb[..., ::-1], [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1].tobytes()
+    for name, data in {"exif": with_exif, "progressive": progressive}.items():
+        path = tmp_path / f"{name}.jpg"
+        path.write_bytes(data + b"\0camera trailer\xff\xd8" + bytes(range(256)) * 4)
+        np.testing.assert_array_equal(io.read_color(path), cv2.imread(str(path))[..., ::-1])
+        for cut in (len(data) - 1, len(data) // 2, len(thumbnail) + 20):
+            path.write_bytes(data[:cut])
+            with pytest.raises(io.DatasetError, match=rf"{name}\.jpg: truncated JPEG \(the file ends before"):
+                io.read_color(path)

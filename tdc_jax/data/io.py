@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,9 @@ _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 # The IEND chunk (length 0, type, CRC) closes every complete PNG: its absence means the file was cut short.
 _PNG_IEND = b"\x00\x00\x00\x00IEND\xaeB`\x82"
 _NPY_MAGIC = b"\x93NUMPY"
-_JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"  # start and end of image
+_JPEG_SOI = b"\xff\xd8"  # start of image
+# A marker in a scan's entropy-coded data: 0xFF followed by neither a stuffed 0x00, a restart nor a fill 0xFF.
+_JPEG_SCAN_END = re.compile(rb"\xff[^\x00\xd0-\xd7\xff]")
 
 
 class DatasetError(ValueError):
@@ -96,6 +99,34 @@ def _rgb_channels(img: np.ndarray, path: PathLike) -> np.ndarray:
     return np.ascontiguousarray(img[..., 2::-1])
 
 
+def _jpeg_reaches_its_end(data: bytes) -> bool:
+    """Whether a JPEG's bytes hold its end-of-image marker. OpenCV decodes a JPEG cut short with a grey
+    lower part, so this is checked here: segment by segment along their lengths and each scan up to its
+    next marker, so that an end marker in an EXIF thumbnail is not taken for it and bytes after it (a
+    camera's trailer, appended images) do not matter."""
+    i = 2
+    while True:
+        i = data.find(b"\xff", i)  # libjpeg skips stray bytes before a marker too
+        while 0 <= i < len(data) - 1 and data[i + 1] == 0xFF:  # fill bytes
+            i += 1
+        if i < 0 or i + 1 >= len(data):
+            return False
+        marker = data[i + 1]
+        if marker == 0xD9:  # end of image
+            return True
+        if 0xD0 <= marker <= 0xD8 or marker == 0x01:  # markers without a length
+            i += 2
+            continue
+        if i + 3 >= len(data):
+            return False
+        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
+        if marker == 0xDA:  # start of scan: its entropy-coded data runs to the next marker
+            scan_end = _JPEG_SCAN_END.search(data, i)
+            if scan_end is None:
+                return False
+            i = scan_end.start()
+
+
 def read_color(path: PathLike) -> np.ndarray:
     """A camera's colour image in any format OpenCV reads (PNG, JPEG, BMP, TIFF, WebP, ...) -> uint8
     (H, W, 3) RGB. PNGs are checked as `read_rgb` checks them; a JPEG without its end marker is refused
@@ -104,8 +135,8 @@ def read_color(path: PathLike) -> np.ndarray:
     data = p.read_bytes()
     if data.startswith(_PNG_SIGNATURE):
         return _rgb_channels(_png_from_bytes(p, data), p)
-    if data.startswith(_JPEG_SOI) and _JPEG_EOI not in data[-64:]:
-        raise DatasetError(p, "truncated JPEG (no end-of-image marker at the end of the file)")
+    if data.startswith(_JPEG_SOI) and not _jpeg_reaches_its_end(data):
+        raise DatasetError(p, "truncated JPEG (the file ends before its end-of-image marker)")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
     if img is None or img.size == 0:
         raise DatasetError(p, "not an image OpenCV can read (PNG, JPEG, BMP, TIFF, WebP, ...)")
