@@ -596,3 +596,23 @@ def test_a_complete_jpeg_with_bytes_after_its_end_is_read_and_one_cut_short_is_r
             path.write_bytes(data[:cut])
             with pytest.raises(io.DatasetError, match=rf"{name}\.jpg: truncated JPEG \(the file ends before"):
                 io.read_color(path)
+
+
+def test_check_data_calls_a_render_without_root_metadata_interrupted(fresh_root, capsys):
+    """Issue 35.13: a render killed with kill -9 (render_config.json, scenes, no root metadata.json) got
+    only "TransCG root metadata.json not found"."""
+    from tdc_jax.cli import main
+
+    (fresh_root / "metadata.json").unlink()
+    (fresh_root / "render_config.json").write_text(json.dumps({"seed": 0}))
+    assert main(["check-data", str(fresh_root), "--no-progress"]) == 1
+    problem, summary = capsys.readouterr().out.splitlines()
+    assert problem == (
+        f"{fresh_root}: an interrupted tdc-jax render (render_config.json but no metadata.json, which the "
+        f"render writes when every scene is done); rerun the same `tdc-jax render --out {fresh_root}` "
+        "command to resume it"
+    )
+    assert summary.endswith("1 problem(s)")
+    (fresh_root / "render_config.json").unlink()  # not a render: the plain message
+    (missing,) = _check(fresh_root).problems
+    assert missing == f"TransCG root metadata.json not found: {fresh_root / 'metadata.json'}"

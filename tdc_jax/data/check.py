@@ -240,6 +240,14 @@ def check_transcg(
         report.problems.append(f"TransCG root directory not found: {root}")
         return report
     meta_path = root / "metadata.json"
+    # A render writes the root metadata.json once every scene is done: without it, it was stopped.
+    if not meta_path.exists() and (root / "render_config.json").is_file():
+        report.problems.append(
+            f"{root}: an interrupted tdc-jax render (render_config.json but no metadata.json, which the "
+            f"render writes when every scene is done); rerun the same `tdc-jax render --out {root}` "
+            "command to resume it"
+        )
+        return report
     meta = _attempt(report, io.read_json, meta_path, "TransCG root metadata.json")
     if meta is None:
         return report
