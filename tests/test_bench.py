@@ -17,7 +17,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # experiments/ is not installed
 from experiments.bench import BENCHMARKS  # noqa: E402
-from experiments.bench.__main__ import main  # noqa: E402
+from experiments.bench.__main__ import listing, main  # noqa: E402
 
 POSITIONAL = {"ab": ["conv3d"]}  # a benchmark's required arguments
 
@@ -49,6 +49,23 @@ def test_listing_and_help_name_every_benchmark_with_its_time(capsys):
             main([name, "--help"])
         assert exit_.value.code == 0
         assert "Takes here" in capsys.readouterr().out, name
+
+
+@pytest.mark.parametrize(
+    "argv, problem",
+    [
+        (["bogus"], "unknown benchmark 'bogus'"),
+        (["--quick"], "a benchmark NAME is required before the options, got '--quick' first"),
+        (["--json", "out.json", "scaling"], "a benchmark NAME is required before the options, got '--json'"),
+    ],
+)
+def test_an_unknown_or_missing_name_is_said_before_the_listing(argv, problem, capsys):
+    """Issue 35.14: the listing alone, exit 2, did not say what was wrong."""
+    assert main(argv) == 2
+    out, err = capsys.readouterr()
+    first, *rest = err.splitlines()
+    assert first.startswith(f"error: {problem}") and first.endswith("(the benchmarks are listed below)")
+    assert "\n".join(rest) == listing() and out == ""
 
 
 @pytest.mark.parametrize("name", BENCHMARKS)

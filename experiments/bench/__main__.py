@@ -33,9 +33,17 @@ def listing() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
-    if not argv or argv[0] not in BENCHMARKS:
-        print(listing(), file=sys.stdout if not argv or argv[0] in ("-h", "--help") else sys.stderr)
-        return 0 if not argv or argv[0] in ("-h", "--help") else 2
+    if not argv or argv[0] in ("-h", "--help"):
+        print(listing())
+        return 0
+    if argv[0] not in BENCHMARKS:
+        if argv[0].startswith("-"):
+            problem = f"a benchmark NAME is required before the options, got {argv[0]!r} first"
+        else:
+            problem = f"unknown benchmark {argv[0]!r}"
+        print(f"error: {problem} (the benchmarks are listed below)", file=sys.stderr)
+        print(listing(), file=sys.stderr)
+        return 2
     name, rest = argv[0], argv[1:]
     module = importlib.import_module(f"experiments.bench.{name}")
     parser = argparse.ArgumentParser(
