@@ -1,4 +1,4 @@
-"""The paper's training loss (§3.3), over the transparent-object mask only.
+"""The paper's training loss (§3.3), over the transparent-object mask only, and our optional whole-map terms.
 
     L = L1(depth) + 0.8 L1(depth_multi) + 0.5 L1(depth_single) + 0.0005 L_normal
 
@@ -18,6 +18,16 @@ image border) are exactly the non-glass pixels the head must learn to reject. (S
 with ground truth, as before, left those holes untaught: the shipped network marked 14% of them as glass.)
 An image with no valid ground truth at all (a failed capture) is left out. Dice keeps small objects from
 being outweighed by the background. Without mask logits the loss and its terms are exactly the paper's.
+
+With `LossWeights.everywhere` > 0 (not in the paper; 0 by default) three more L1 terms, over every pixel
+with ground truth (`depth_gt > 0`), weighted like the paper's:
+
+    everywhere * (L1_all(depth) + 0.8 L1_all(depth_multi) + 0.5 L1_all(depth_single))
+
+(the weights are `restored`, `multi` and `single`). The paper's masked terms leave the network's depth off
+the glass untrained: the shipped network gave 0.86-0.92x the raw depth there on real frames and 0.62-0.71x
+on renders (issue 34). Where the ground truth outside the mask is the raw depth (TransCG, our renders
+before the generator stored the true depth everywhere) these terms teach the network to keep it.
 """
 
 from __future__ import annotations
@@ -33,14 +43,16 @@ from tdc_jax import geometry
 
 @dataclasses.dataclass(frozen=True)
 class LossWeights:
-    """Weights of the paper's four terms (its lambda_1..3 with 1 for the restored depth), and of the mask
-    head's term (ours: used only when the network has a mask head)."""
+    """Weights of the paper's four terms (its lambda_1..3 with 1 for the restored depth), of the mask
+    head's term (ours: used only when the network has a mask head) and of the whole-map L1 terms (ours:
+    `everywhere` times the paper's weights; 0 = the paper's loss)."""
 
     restored: float = 1.0
     multi: float = 0.8
     single: float = 0.5
     normal: float = 0.0005
     mask: float = 0.1
+    everywhere: float = 0.0
 
 
 def masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
@@ -75,15 +87,15 @@ def depth_completion_loss(
       batch: depth_gt (B, H, W) metres (0 = invalid), mask (B, H, W) bool, K_ref (B, 3, 3).
       weights: the term weights.
     Returns:
-      (total scalar float32, {"restored", "multi", "single", "normal"} unweighted scalar terms, and
-      "mask" when outputs hold mask_logits).
+      (total scalar float32, {"restored", "multi", "single", "normal"} unweighted scalar terms,
+      "mask" when outputs hold mask_logits, and "restored_all", "multi_all", "single_all" (the whole-map
+      terms) when `weights.everywhere` > 0).
     """
     gt = jnp.asarray(batch["depth_gt"], jnp.float32)
     m = jnp.asarray(batch["mask"], bool) & (gt > 0)
-    terms = {
-        name: masked_mean(jnp.abs(outputs[key].astype(jnp.float32) - gt), m)
-        for name, key in (("restored", "depth"), ("multi", "depth_multi"), ("single", "depth_single"))
-    }
+    depth_terms = (("restored", "depth"), ("multi", "depth_multi"), ("single", "depth_single"))
+    l1 = {key: jnp.abs(outputs[key].astype(jnp.float32) - gt) for _, key in depth_terms}
+    terms = {name: masked_mean(l1[key], m) for name, key in depth_terms}
     K = jnp.asarray(batch["K_ref"], jnp.float32)
     normals = jax.vmap(geometry.depth_to_normals)
     n_pred = normals(outputs["depth_single"].astype(jnp.float32), K)
@@ -97,6 +109,10 @@ def depth_completion_loss(
         + weights.single * terms["single"]
         + weights.normal * terms["normal"]
     )
+    if weights.everywhere > 0:
+        for name, key in depth_terms:
+            terms[f"{name}_all"] = masked_mean(l1[key], gt > 0)
+            total = total + weights.everywhere * getattr(weights, name) * terms[f"{name}_all"]
     if "mask_logits" in outputs:
         labelled = jnp.broadcast_to(jnp.any(gt > 0, axis=(1, 2), keepdims=True), gt.shape)
         terms["mask"] = mask_loss(outputs["mask_logits"], jnp.asarray(batch["mask"], bool), labelled)

@@ -106,3 +106,29 @@ def test_mask_term_is_small_for_confident_right_logits():
     assert float(mask_loss(jnp.asarray(right), mask, valid)) < 1e-3
     assert float(mask_loss(jnp.asarray(-right), mask, valid)) > 10.0
     assert float(mask_loss(jnp.asarray(right), mask, np.zeros_like(valid))) == 0.0  # no valid pixel
+
+
+def test_everywhere_adds_whole_map_l1_terms_weighted_like_the_papers():
+    """`everywhere` adds L1 over every pixel with ground truth (inside the mask and out, holes left out)
+    for the three depths, times the paper's 1 / 0.8 / 0.5; the masked terms stay; 0 is the paper's loss."""
+    gt = np.full((B, H, W), 1.0, np.float32)
+    gt[:, 0] = 0.0  # no ground truth in the first row: never counted
+    mask = np.zeros((B, H, W), bool)
+    mask[:, 2:4, 2:6] = True
+    off = ~mask & (gt > 0)
+    depth = np.where(mask, 1.1, np.where(off, 1.5, 9.0)).astype(np.float32)  # 0.1 on glass, 0.5 off it
+    multi = np.where(mask, 1.2, 1.0).astype(np.float32)  # 0.2 on glass, 0 off it
+    single = gt.copy()
+    outputs, batch = _outputs(depth, multi, single), _batch(gt, mask)
+    paper_total, paper_terms = depth_completion_loss(outputs, batch)
+    total, terms = depth_completion_loss(outputs, batch, LossWeights(everywhere=2.0))
+    assert set(terms) == {*paper_terms, "restored_all", "multi_all", "single_all"}
+    for k in paper_terms:
+        np.testing.assert_allclose(terms[k], paper_terms[k])
+    share = mask.sum() / (gt > 0).sum()  # the glass's share of the pixels with ground truth
+    np.testing.assert_allclose(terms["restored_all"], 0.1 * share + 0.5 * (1 - share), rtol=1e-5)
+    np.testing.assert_allclose(terms["multi_all"], 0.2 * share, rtol=1e-5)
+    np.testing.assert_allclose(terms["single_all"], 0.0, atol=1e-7)
+    whole = terms["restored_all"] + 0.8 * terms["multi_all"] + 0.5 * terms["single_all"]
+    np.testing.assert_allclose(total, paper_total + 2.0 * whole, rtol=1e-5)
+    assert set(depth_completion_loss(outputs, batch, LossWeights(everywhere=0.0))[1]) == set(paper_terms)
