@@ -431,3 +431,62 @@ def test_untrained_maps_have_no_grid_at_the_upsampling_periods(upsampling):
         assert max(peaks.values()) > 10, peaks  # the artefact the other two remove
     else:
         assert max(peaks.values()) < 4, peaks
+
+
+def test_fill_holes_gives_each_hole_a_nearest_valid_depth():
+    """Against scipy's distance transform (`baselines.nearest_fill`): valid pixels kept, every hole (0 or
+    outside the plane range) filled, from a valid pixel at most 1 px farther than the nearest (ties and
+    jump flooding's rare misses pick another one); no valid pixel leaves the image all 0."""
+    from scipy import ndimage
+
+    from tdc_jax.model.holes import fill_holes
+
+    rng = np.random.default_rng(0)
+    depth = rng.uniform(0.3, 1.5, (2, 60, 80)).astype(np.float32)  # distinct values: a depth names its pixel
+    depth[
+        ndimage.binary_dilation(rng.random(depth.shape) < 0.003, iterations=6)
+        | (rng.random(depth.shape) < 0.3)
+    ] = 0
+    depth[0, :, :15] = 0.0  # a sensor's invalid band
+    depth[0, 5, 40] = 3.0  # out of the plane range: a hole too
+    depth[1] = 0.0  # nothing valid at all
+    filled = np.asarray(jax.jit(lambda d: fill_holes(d, 0.25, 2.0))(depth))
+    valid = (depth >= 0.25) & (depth <= 2.0)
+    np.testing.assert_array_equal(filled[valid], depth[valid])
+    assert not filled[1].any()
+    dist, _ = ndimage.distance_transform_edt(~valid[0], return_indices=True)
+    ys, xs = np.nonzero(~valid[0])
+    ty, tx = np.nonzero(valid[0])
+    source = {float(d): (y, x) for d, y, x in zip(depth[0][valid[0]], ty, tx, strict=True)}
+    picked = np.array([source[float(filled[0, y, x])] for y, x in zip(ys, xs, strict=True)])
+    taken = np.hypot(picked[:, 0] - ys, picked[:, 1] - xs)
+    assert np.all(taken <= dist[ys, xs] + 1.0) and np.mean(taken > dist[ys, xs] + 1e-4) < 0.001
+    assert filled[0, 5, 40] != 3.0 and filled[0, :, :15].all()
+
+
+def test_filled_input_holes_reach_the_single_view_branch_and_not_the_mask_head():
+    """With fill_input_holes the single-view depth is what it is on the raw depth filled beforehand (the
+    given mask fed), while the mask head still sees the holes; the weight shapes are today's, and a
+    config saved before the field loads with it off."""
+    from tdc_jax.model.holes import fill_holes
+
+    cfg = TINY.replace(fill_input_holes=True)
+    net = TDCNet(cfg, rngs=nnx.Rngs(0))
+    net.eval()
+    forward = nnx.jit(lambda m, b: m(b))
+    batch = example_batch(2, 1, (W, H), seed=5)
+    prefilled = {
+        **batch,
+        "depth_raw": np.asarray(fill_holes(batch["depth_raw"], cfg.depth_min, cfg.depth_max)),
+    }
+    assert (prefilled["depth_raw"] > 0).all() and not (batch["depth_raw"] > 0).all()
+    out, out_prefilled = (jax.device_get(forward(net, b)) for b in (batch, prefilled))
+    np.testing.assert_allclose(out["depth_single"], out_prefilled["depth_single"], atol=1e-6)
+    assert np.abs(out["mask_logits"] - out_prefilled["mask_logits"]).max() > 1e-3
+    plain = TDCNet(TINY, rngs=nnx.Rngs(0))
+    plain.eval()
+    assert np.abs(jax.device_get(forward(plain, batch))["depth_single"] - out["depth_single"]).max() > 1e-3
+    shapes = jax.tree.map(np.shape, nnx.state(net, nnx.Param))
+    assert shapes == jax.tree.map(np.shape, nnx.state(plain, nnx.Param))  # init_from old weights works
+    old = {k: v for k, v in cfg.to_dict().items() if k != "fill_input_holes"}
+    assert ModelConfig.from_dict(old) == TINY

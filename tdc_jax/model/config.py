@@ -58,6 +58,12 @@ class ModelConfig:
         initialisation, part of it regrows in training), "resize" (bilinear resize + conv: no grid after
         training either; every preset sets it) or "subpixel" (sub-pixel conv, plain initialisation: the
         grid artefact). The default "icnr" keeps checkpoints saved before the field loadable.
+      fill_input_holes: the single-view branch sees the raw depth with its holes (0 or outside the plane
+        range) filled from the nearest valid pixel (`model.holes`; DFNet's fix of its near bias, TransCG
+        issue 4), in the forward pass, so training and inference fill alike; the mask head still sees the
+        holes (its strongest cue). The branch has no separate validity channel (holes were its -1 depth
+        value), so with the switch on it no longer sees where they were, only the transparent mask. The
+        weight shapes do not change. The default False keeps checkpoints saved before the field loadable.
     """
 
     image_size: tuple[int, int] = (320, 240)
@@ -84,6 +90,7 @@ class ModelConfig:
     mask_head: bool = True
     mask_rgb: bool = False
     upsampling: str = "icnr"
+    fill_input_holes: bool = False
 
     def __post_init__(self) -> None:
         # JSON round trips give lists: store tuples so the config stays hashable (it is a jit static).

@@ -3,7 +3,8 @@
 rgb_ref, rgb_src -> SPPFeatures (shared weights, 1/4 res) -> plane sweep -> variance cost volume
 F0 (reference features), depth_raw -> MaskHead -> mask_logits          (mask_head=True only)
 rgb_ref, depth_raw, mask -> SingleViewUNet -> softmax -> prob_single -> soft-argmin -> depth_single
-  (mask: the given one; the predicted one, sigmoid(mask_logits) > 0.5, when none is given)
+  (mask: the given one; the predicted one, sigmoid(mask_logits) > 0.5, when none is given;
+  depth_raw's holes filled from the nearest valid pixel first with `fill_input_holes`)
 cost volume (+ prob_single avg-pooled to 1/4) -> CostRegularizer (injection) -> softmax -> prob_multi
 prob_multi -> bilinear upsampling -> soft-argmin -> depth_multi
 ConfidenceFusion(F0, prob_multi) -> conf_multi, conf_single (sum to 1)

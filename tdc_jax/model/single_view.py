@@ -23,6 +23,8 @@ Input choices:
   strided convs pad symmetrically (PyTorch's padding=1, as DFNet), so their output i sits on input 2i,
   the pixel the pyramid takes.
 - The transparent mask is a fifth input channel (the paper feeds it; DFNet does not).
+- With `fill_input_holes` the raw depth's holes are filled from the nearest valid pixel first
+  (`model.holes`), input and pyramid alike: DFNet's authors' fix of its near bias (TransCG issue 4).
 - Initialisation: He-normal everywhere (DFNet uses Xavier-normal in its dense layers and PyTorch's
   default elsewhere). Every conv but the logits is followed by BatchNorm, which normalises the initial
   scale away, so one init for the whole network is kept.
@@ -36,6 +38,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from tdc_jax.model.holes import fill_holes
 from tdc_jax.model.layers import Conv2D, ConvBN, SubPixelUp, maybe_remat
 
 BOTTLENECK = 4  # a dense layer's 1x1 conv widens to BOTTLENECK * growth channels (DenseNet-B, as DFNet)
@@ -139,6 +142,8 @@ class SingleViewUNet(nnx.Module):
         cfg = self.config
         dt = jnp.dtype(cfg.dtype)
         levels = cfg.sv_levels
+        if cfg.fill_input_holes:
+            depth_raw = fill_holes(depth_raw, cfg.depth_min, cfg.depth_max)
         depth_n = normalize_depth(depth_raw, cfg.depth_min, cfg.depth_max)
         x = jnp.concatenate([rgb, depth_n, mask[..., None].astype(jnp.float32)], -1).astype(dt)
         # pyramid[l]: the raw depth at 1/2**l by nearest-neighbour subsampling (holes stay holes).
