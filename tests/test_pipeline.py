@@ -9,7 +9,14 @@ import pickle
 import numpy as np
 import pytest
 
-from tdc_jax.data.pipeline import Augment, flip_sample, invalid_border, make_dataset
+from tdc_jax.data.pipeline import (
+    Augment,
+    flip_sample,
+    hue_rotation,
+    invalid_border,
+    make_dataset,
+    scale_depth,
+)
 from tdc_jax.data.schema import ARRAY_KEYS
 
 H, W = 6, 8
@@ -40,6 +47,14 @@ class ToySource:
             "T_src_ref": T[None],
             "sample_id": f"s{i}",
         }
+
+
+def _project(sample, u, v, z):
+    """The source pixel (u', v') of reference pixel (u, v) at depth z."""
+    X = z * np.linalg.inv(sample["K_ref"]) @ np.array([u, v, 1.0])
+    T = sample["T_src_ref"][0]
+    p = sample["K_src"][0] @ (T[:3, :3] @ X + T[:3, 3])
+    return p[:2] / p[2]
 
 
 def _take(it, n):
@@ -133,15 +148,9 @@ def test_flip_keeps_correspondences():
     s = ToySource()[3]
     f = flip_sample(s)
 
-    def project(sample, u, v, z):
-        X = z * np.linalg.inv(sample["K_ref"]) @ np.array([u, v, 1.0])
-        T = sample["T_src_ref"][0]
-        p = sample["K_src"][0] @ (T[:3, :3] @ X + T[:3, 3])
-        return p[:2] / p[2]
-
     u, v, z = 2.0, 1.0, 0.7
-    us, vs = project(s, u, v, z)
-    uf, vf = project(f, W - 1 - u, v, z)
+    us, vs = _project(s, u, v, z)
+    uf, vf = _project(f, W - 1 - u, v, z)
     np.testing.assert_allclose([uf, vf], [W - 1 - us, vs], atol=1e-5)
     np.testing.assert_array_equal(f["depth_gt"], s["depth_gt"][:, ::-1])
     np.testing.assert_array_equal(f["rgb_src"][0], s["rgb_src"][0][:, ::-1])
@@ -169,3 +178,94 @@ def test_process_shards_are_disjoint_and_equal(monkeypatch):
         shards.append({str(b["sample_id"][0]) for b in ds})
     assert [len(s) for s in shards] == [3, 3, 3]  # equal: every process runs the same number of steps
     assert set.union(*shards) == {f"s{i}" for i in range(9)} and sum(map(len, shards)) == 9
+
+
+# Every augmentation of the v2 recipe (configs/pretrained.py), for the determinism and pickling checks.
+V2_AUGMENT = dict(
+    augment=True,
+    flip_prob=0.5,
+    border_prob=0.5,
+    rgb_augment=True,
+    depth_dropout_prob=0.5,
+    depth_scale_range=(0.8, 1.25),
+    depth_range=(0.25, 2.0),
+)
+
+
+def test_v2_augmentations_resume_exactly_and_pickle():
+    """Drawn from the per-sample seed: a restored iterator and a pickled pipeline give the same batches."""
+    it = iter(make_dataset(ToySource(10), batch_size=3, seed=7, **V2_AUGMENT))
+    _take(it, 2)
+    state = it.get_state()
+    expected = _take(it, 4)
+    it2 = iter(make_dataset(ToySource(10), batch_size=3, seed=7, **V2_AUGMENT))
+    it2.set_state(state)
+    assert all(_same(a, b) for a, b in zip(expected, _take(it2, 4), strict=True))
+    ds = make_dataset(ToySource(), batch_size=2, seed=0, **V2_AUGMENT)
+    assert _same(next(iter(pickle.loads(pickle.dumps(ds)))), next(iter(ds)))
+
+
+def test_rgb_augment_recolours_every_view_alike_and_drops_cells_of_the_reference():
+    """Hue rotation and greying keep each pixel's mean over R, G, B and are the same in every view (a source
+    equal to the reference stays equal to it but in the reference's dropped cells); values stay in [0, 1];
+    the same seed gives the same sample; depth and geometry are untouched; off by default."""
+    s = ToySource()[0]
+    rgb = (0.5 + 0.15 * (s["rgb_ref"] - 0.5)).astype(np.float32)  # pale: no channel is clipped
+    s = {**s, "rgb_ref": rgb, "rgb_src": rgb[None].copy()}
+    aug = Augment(photometric=False, rgb_augment=True)
+    recoloured = dropped = 0
+    for seed in range(40):
+        out = aug.random_map(s, np.random.default_rng(seed))
+        assert _same(out, aug.random_map(s, np.random.default_rng(seed)))
+        for k in ("rgb_ref", "rgb_src"):
+            assert out[k].dtype == np.float32 and out[k].min() >= 0 and out[k].max() <= 1
+        for k in ("depth_raw", "depth_gt", "mask", "K_ref", "K_src", "T_src_ref"):
+            assert np.array_equal(out[k], s[k])
+        src = out["rgb_src"][0]
+        np.testing.assert_allclose(src.mean(-1), rgb.mean(-1), atol=1e-5)
+        kept = np.all(out["rgb_ref"] == src, axis=-1)
+        assert kept.mean() > 0.5
+        recoloured += not np.array_equal(src, rgb)
+        dropped += not kept.all()
+    assert 5 <= recoloured <= 30 and 2 <= dropped <= 20  # probabilities 1 - 0.7 x 0.8 and 0.2 x (cells)
+    rotation = hue_rotation(2.0)
+    np.testing.assert_allclose(rotation @ rotation.T, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(rotation @ np.ones(3), np.ones(3), atol=1e-12)
+    assert not Augment(photometric=False).changes_samples  # the defaults leave samples alone
+    from tdc_jax.train.config import DataConfig
+
+    c = DataConfig()
+    assert (c.rgb_augment, c.depth_dropout_prob, c.depth_scale_range) == (False, 0.0, None)
+
+
+def test_depth_dropout_zeroes_blocks_of_raw_depth_only():
+    s = ToySource()[1]
+    out = Augment(photometric=False, depth_dropout_prob=1.0).random_map(
+        {**s, "depth_raw": np.ones((48, 64), np.float32)}, np.random.default_rng(3)
+    )
+    holes = out["depth_raw"] == 0
+    assert 0 < holes.mean() < 0.3 and set(np.unique(out["depth_raw"])) == {0.0, 1.0}
+    # Blocks: a hole's right or left neighbour is a hole too (cells are at least 48 / 16 = 3 px wide).
+    assert np.all((np.roll(holes, 1, 1) | np.roll(holes, -1, 1))[holes])
+    for k in ("rgb_ref", "depth_gt", "mask", "T_src_ref"):
+        assert np.array_equal(out[k], s[k])
+
+
+def test_depth_scale_keeps_the_plane_sweep_geometry():
+    """Scaled about the camera, a reference pixel at the scaled depth projects to the same source pixel;
+    raw and ground-truth depth are scaled, raw depth that leaves the plane range is zeroed, the factor stays
+    in the range."""
+    s = ToySource()[3]
+    scaled = scale_depth(s, 1.2, (0.25, 0.6))
+
+    np.testing.assert_allclose(_project(scaled, 2.0, 1.0, 1.2 * 0.7), _project(s, 2.0, 1.0, 0.7), atol=1e-5)
+    assert not np.allclose(_project(s, 2.0, 1.0, 1.2 * 0.7), _project(s, 2.0, 1.0, 0.7), atol=1e-3)
+    np.testing.assert_allclose(scaled["depth_gt"], 1.2 * s["depth_gt"], rtol=1e-6)
+    assert scaled["depth_raw"].dtype == np.float32 and not scaled["depth_raw"].any()  # 1.2 x 0.53 > 0.6
+    np.testing.assert_allclose(scale_depth(s, 1.1, (0.25, 2.0))["depth_raw"], 1.1 * s["depth_raw"], rtol=1e-6)
+    aug = Augment(photometric=False, depth_scale_range=(0.8, 1.25), depth_range=(0.1, 5.0))
+    ratios = [aug.random_map(s, np.random.default_rng(i))["depth_gt"] / s["depth_gt"] for i in range(20)]
+    assert all(np.ptp(r) < 1e-5 and 0.8 <= r.mean() <= 1.25 for r in ratios)
+    assert np.ptp([r.mean() for r in ratios]) > 0.2
+    with pytest.raises(ValueError, match="needs depth_range"):
+        Augment(depth_scale_range=(0.8, 1.25))

@@ -20,6 +20,8 @@ import cv2
 import grain
 import numpy as np
 
+from tdc_jax.data import io
+
 
 def process_shard(shard_by_process: bool) -> tuple[int, int]:
     """(index, count) of this process's shard: grain's ShardByJaxProcess (JAX's process index and count;
@@ -31,8 +33,8 @@ def process_shard(shard_by_process: bool) -> tuple[int, int]:
 
 
 class Augment(grain.transforms.RandomMap):
-    """Random photometric jitter of every view's RGB (if `photometric`), a random crop (if `crop_size`) and
-    a consistent horizontal flip (with probability `flip_prob`).
+    """Random photometric jitter of every view's RGB (if `photometric`), a random crop (if `crop_size`), a
+    consistent horizontal flip (with probability `flip_prob`), and the options below (all off by default).
 
     Photometric (each view independently, as two cameras differ): brightness x U(0.75, 1.25), contrast
     x U(0.75, 1.25) about the image mean, saturation x U(0.7, 1.3); with probability 0.3 a Gaussian blur
@@ -54,6 +56,22 @@ class Augment(grain.transforms.RandomMap):
     stereo match on the left, as wide as the disparity at the scene's depth (fx B / z: 7% of the width at
     0.5 m), and Kinect frames have invalid margins. Our sensor model has none, and a network trained
     without them marks them as glass. Ground truth and mask stay: the band hides depth, not objects.
+
+    ClearGrasp's colour augmentation (`rgb_augment`, for the mask head, which called opaque dark and
+    glossy things glass: issue 34), after the jitter: with probability 0.3 a hue rotation U(-180, 180)
+    degrees about the grey axis, and with probability 0.2 a blend U(0, 1) of the way to grey, both the same
+    in every view (the stereo match still sees one scene); with probability 0.2 coarse dropout of the
+    reference: an n x n grid (n U{4..16}) whose cells each go, with probability 0.02, black or (half the
+    samples) one random colour each.
+
+    Depth dropout (probability `depth_dropout_prob`): the same grid, cells with probability 0.05, zeroed
+    in the reference's raw depth: holes on opaque things that are not glass. Ground truth and mask stay.
+
+    Depth scale (`depth_scale_range` (lo, hi)): the whole scene scaled about the reference camera by s,
+    log-uniform in [lo, hi]: raw and ground-truth depth and the translation of every T_src_ref times s,
+    intrinsics unchanged, so every plane-sweep correspondence stays where it was; raw depth that leaves
+    `depth_range` is zeroed, as the readers do. The renders' objects come in a few sizes at a few
+    distances; scaled scenes keep the network from reading depth off an object's size in the image.
     """
 
     def __init__(
@@ -62,22 +80,55 @@ class Augment(grain.transforms.RandomMap):
         flip_prob: float = 0.0,
         crop_size: tuple[int, int] | None = None,
         border_prob: float = 0.0,
+        *,
+        rgb_augment: bool = False,
+        depth_dropout_prob: float = 0.0,
+        depth_scale_range: tuple[float, float] | None = None,
+        depth_range: tuple[float, float] | None = None,
     ):
-        for name, p in (("flip_prob", flip_prob), ("border_prob", border_prob)):
+        probs = (
+            ("flip_prob", flip_prob),
+            ("border_prob", border_prob),
+            ("depth_dropout_prob", depth_dropout_prob),
+        )
+        for name, p in probs:
             if not 0.0 <= p <= 1.0:
                 raise ValueError(f"{name} must be in [0, 1], got {p}")
+        if depth_scale_range is not None:
+            if not 0.0 < depth_scale_range[0] <= depth_scale_range[1]:
+                raise ValueError(
+                    f"depth_scale_range must be (lo, hi) with 0 < lo <= hi, got {depth_scale_range}"
+                )
+            if depth_range is None:
+                raise ValueError("depth_scale_range needs depth_range: scaled raw depth outside it is zeroed")
         self.photometric = bool(photometric)
         self.flip_prob = float(flip_prob)
         self.border_prob = float(border_prob)
         self.crop_size = None if crop_size is None else (int(crop_size[0]), int(crop_size[1]))
+        self.rgb_augment = bool(rgb_augment)
+        self.depth_dropout_prob = float(depth_dropout_prob)
+        self.depth_scale_range = None if depth_scale_range is None else tuple(map(float, depth_scale_range))
+        self.depth_range = None if depth_range is None else tuple(map(float, depth_range))
+
+    @property
+    def changes_samples(self) -> bool:
+        """Whether any augmentation is on (else the pipeline leaves the map out)."""
+        return (
+            self.photometric
+            or self.flip_prob > 0
+            or self.crop_size is not None
+            or self.border_prob > 0
+            or self.rgb_augment
+            or self.depth_dropout_prob > 0
+            or self.depth_scale_range is not None
+        )
 
     @staticmethod
     def _jitter(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         img = img * rng.uniform(0.75, 1.25)
         mean = img.mean()
         img = (img - mean) * rng.uniform(0.75, 1.25) + mean
-        gray = img.mean(axis=-1, keepdims=True)
-        img = (img - gray) * rng.uniform(0.7, 1.3) + gray
+        img = saturate(img, rng.uniform(0.7, 1.3))
         if rng.random() < 0.3:
             img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), rng.uniform(0.3, 1.2))
         img = img + rng.normal(0.0, rng.uniform(0.0, 0.02), img.shape)
@@ -90,11 +141,81 @@ class Augment(grain.transforms.RandomMap):
         if self.photometric:
             out["rgb_ref"] = self._jitter(out["rgb_ref"], rng)
             out["rgb_src"] = np.stack([self._jitter(v, rng) for v in out["rgb_src"]])
+        if self.rgb_augment:
+            out = recolour(out, rng)
+            if rng.random() < DROPOUT_PROB:
+                out["rgb_ref"] = rgb_dropout(out["rgb_ref"], rng)
         if self.flip_prob > 0 and rng.random() < self.flip_prob:
             out = flip_sample(out)
         if self.border_prob > 0 and rng.random() < self.border_prob:
             out["depth_raw"] = invalid_border(out["depth_raw"], rng)
+        if self.depth_dropout_prob > 0 and rng.random() < self.depth_dropout_prob:
+            cell, drawn = coarse_cells(out["depth_raw"].shape, DEPTH_CELL_PROB, rng)
+            out["depth_raw"] = np.where(drawn[cell], 0.0, out["depth_raw"]).astype(np.float32)
+        if self.depth_scale_range is not None:
+            lo, hi = np.log(self.depth_scale_range)
+            out = scale_depth(out, float(np.exp(rng.uniform(lo, hi))), self.depth_range)
         return out
+
+
+HUE_PROB, GRAY_PROB, DROPOUT_PROB = 0.3, 0.2, 0.2  # ClearGrasp's augmentation, as `Augment` states it
+RGB_CELL_PROB, DEPTH_CELL_PROB = 0.02, 0.05
+
+
+def saturate(img: np.ndarray, factor: float) -> np.ndarray:
+    """(..., 3) colours scaled away from (factor > 1) or towards (< 1; 0 = grey) their per-pixel grey."""
+    gray = img.mean(axis=-1, keepdims=True)
+    return (img - gray) * factor + gray
+
+
+def hue_rotation(angle: float) -> np.ndarray:
+    """(3, 3) rotation of RGB by `angle` radians about the grey axis (1, 1, 1): grey stays grey, and so
+    does every pixel's mean over R, G, B (Rodrigues' formula)."""
+    a = np.full(3, 1 / np.sqrt(3))
+    cross = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.cos(angle) * np.eye(3) + np.sin(angle) * cross + (1 - np.cos(angle)) * np.outer(a, a)
+
+
+def recolour(sample: dict[str, Any], rng: np.random.Generator) -> dict[str, Any]:
+    """A hue rotation and a blend to grey, each drawn or not (`Augment`), the same for every view."""
+    rotation = hue_rotation(rng.uniform(-np.pi, np.pi)) if rng.random() < HUE_PROB else None
+    grey = rng.uniform(0.0, 1.0) if rng.random() < GRAY_PROB else 0.0
+    if rotation is None and grey == 0.0:
+        return sample
+    out = dict(sample)
+    for k in ("rgb_ref", "rgb_src"):
+        img = sample[k] if rotation is None else sample[k] @ rotation.T.astype(np.float32)
+        out[k] = np.clip(saturate(img, 1.0 - grey), 0.0, 1.0).astype(np.float32)
+    return out
+
+
+def coarse_cells(
+    shape: tuple[int, int], cell_prob: float, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """A random n x n grid (n U{4..16}) over (H, W): (each pixel's cell, (H, W) int in 0 .. n*n - 1,
+    and which cells are drawn, (n*n,) bool, each with probability `cell_prob`)."""
+    h, w = shape
+    n = int(rng.integers(4, 17))
+    cell = (np.arange(h) * n // h)[:, None] * n + (np.arange(w) * n // w)[None, :]
+    return cell, rng.random(n * n) < cell_prob
+
+
+def rgb_dropout(rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """(H, W, 3) with coarse cells (`Augment`) black or, half the time, one random colour each."""
+    cell, drawn = coarse_cells(rgb.shape[:2], RGB_CELL_PROB, rng)
+    colours = rng.random((drawn.size, 3)) * (rng.random() < 0.5)
+    return np.where(drawn[cell][..., None], colours[cell], rgb).astype(np.float32)
+
+
+def scale_depth(sample: dict[str, Any], scale: float, depth_range: tuple[float, float]) -> dict[str, Any]:
+    """The scene scaled about the reference camera by `scale` (`Augment`): depths and translations times
+    `scale`, intrinsics unchanged; raw depth outside `depth_range` zeroed."""
+    out = dict(sample)
+    out["depth_raw"] = io.clip_depth_range(sample["depth_raw"] * np.float32(scale), *depth_range)
+    out["depth_gt"] = (sample["depth_gt"] * np.float32(scale)).astype(np.float32)
+    out["T_src_ref"] = sample["T_src_ref"].copy()
+    out["T_src_ref"][:, :3, 3] *= scale
+    return out
 
 
 def invalid_border(depth_raw: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -166,6 +287,10 @@ def make_dataset(
     flip_prob: float = 0.0,
     crop_size: tuple[int, int] | None = None,
     border_prob: float = 0.0,
+    rgb_augment: bool = False,
+    depth_dropout_prob: float = 0.0,
+    depth_scale_range: tuple[float, float] | None = None,
+    depth_range: tuple[float, float] | None = None,
     read_threads: int | None = None,
 ) -> grain.IterDataset:
     """Batched grain IterDataset over a random-access `source` (len + getitem of sample dicts).
@@ -179,6 +304,10 @@ def make_dataset(
         flip_prob: probability of a left-right flip with intrinsics and poses transformed to match.
         crop_size: (W, H) of a random window of every sample (intrinsics moved to match; see Augment).
         border_prob: probability of a sensor's invalid image border in the raw depth (see Augment).
+        rgb_augment: ClearGrasp's colour augmentation (hue, grey, coarse dropout; see Augment).
+        depth_dropout_prob: probability of coarse dropout of the raw depth (see Augment).
+        depth_scale_range: (lo, hi) of a random scale of the whole scene about the camera (see Augment);
+          needs depth_range, the model's plane range (metres), outside which scaled raw depth is zeroed.
         num_epochs: passes over the data; None = repeat forever (training).
         drop_remainder: drop a last partial batch (keep it for evaluation).
         shard_by_process: each JAX process reads a disjoint equal-size slice (grain ShardByJaxProcess).
@@ -197,8 +326,18 @@ def make_dataset(
         ds = ds.shuffle(seed=seed)
     if num_epochs != 1:
         ds = ds.repeat(num_epochs)
-    if augment or flip_prob > 0 or crop_size is not None or border_prob > 0:
-        ds = ds.random_map(Augment(augment, flip_prob, crop_size, border_prob), seed=seed + 1)
+    augmentation = Augment(
+        augment,
+        flip_prob,
+        crop_size,
+        border_prob,
+        rgb_augment=rgb_augment,
+        depth_dropout_prob=depth_dropout_prob,
+        depth_scale_range=depth_scale_range,
+        depth_range=depth_range,
+    )
+    if augmentation.changes_samples:
+        ds = ds.random_map(augmentation, seed=seed + 1)
     threads = read_threads or min(4, os.cpu_count() or 1)
     # A small prefetch buffer: grain's default of 500 samples would hold gigabytes of 640x480 views.
     it = ds.to_iter_dataset(

@@ -37,7 +37,11 @@ class DataConfig:
       extrinsic_path: TransCG D435->L515 extrinsic when not at its standard place.
       augment: photometric augmentation of training samples (tdc_jax.data.pipeline); flip_prob: with
         augment, the probability of a geometry-consistent horizontal flip; border_prob: the probability
-        of a sensor's invalid image border in a training sample's raw depth.
+        of a sensor's invalid image border in a training sample's raw depth; rgb_augment: ClearGrasp's
+        colour augmentation on top (hue, grey, coarse dropout of the reference's RGB);
+        depth_dropout_prob: the probability of coarse dropout of the raw depth; depth_scale_range:
+        (lo, hi) of a log-uniform scale of each training scene about its camera (depths and
+        translations; None = off). All in `Augment`.
       crop_size: (W, H) of a random window of every training sample at the read size (intrinsics moved
         to match; None = whole views): the network is fully convolutional, so it trains on crops and runs
         on whole frames.
@@ -61,6 +65,9 @@ class DataConfig:
     augment: bool = False
     flip_prob: float = 0.0
     border_prob: float = 0.0
+    rgb_augment: bool = False
+    depth_dropout_prob: float = 0.0
+    depth_scale_range: tuple[float, float] | None = None
     crop_size: tuple[int, int] | None = None
     resize: str = "stretch"
     both_cameras: bool = False
@@ -79,7 +86,7 @@ class DataConfig:
             raise ValueError(f"data.dataset={self.dataset!r}: expected one of {DATASETS}")
         if self.dataset != "synthetic" and not self.root:
             raise ValueError(f"data.dataset={self.dataset!r} needs data.root (the dataset directory)")
-        for name in ("flip_prob", "border_prob"):
+        for name in ("flip_prob", "border_prob", "depth_dropout_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"data.{name}={getattr(self, name)}: must be in [0, 1]")
         if self.num_workers < 0:
@@ -91,6 +98,13 @@ class DataConfig:
             if len(crop) != 2 or any(isinstance(v, bool) or not isinstance(v, int) or v < 8 for v in crop):
                 raise ValueError(f"data.crop_size={self.crop_size!r}: expected (W, H), integers >= 8")
             object.__setattr__(self, "crop_size", crop)
+        if self.depth_scale_range is not None:
+            scale = tuple(float(v) for v in self.depth_scale_range)
+            if len(scale) != 2 or not 0 < scale[0] <= scale[1]:
+                raise ValueError(
+                    f"data.depth_scale_range={self.depth_scale_range!r}: expected (lo, hi), 0 < lo <= hi"
+                )
+            object.__setattr__(self, "depth_scale_range", scale)
         if self.synthetic_aspects is not None:
             object.__setattr__(self, "synthetic_aspects", tuple(self.synthetic_aspects))
         if self.synthetic_size is not None:
