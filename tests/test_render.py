@@ -163,13 +163,20 @@ def test_ctrl_c_keeps_only_complete_perspectives_and_resume_completes_the_set(re
         "scalar_rgb",
     ]
     settings = None
-    for delay in (0.5, 1.0, 1.5, 2.0, 4.0, 6.0, 9.0, 13.0):  # a fast machine renders the set in under 2 s
+    for delay in (0.0, 0.5, 1.0, 2.0, 4.0, 6.0, 9.0, 13.0):  # a fast machine renders the set in under 2 s
         out = tmp_path / f"cut{delay}"
         # SIGINT at its default in the child: a shell's background job would start it ignored.
         restore = lambda: signal.signal(signal.SIGINT, signal.SIG_DFL)  # noqa: E731
         proc = subprocess.Popen(
             [*cmd, "--out", str(out)], stderr=subprocess.PIPE, text=True, preexec_fn=restore
         )
+        # Counted from render_config.json, the render's first file: before it, a SIGINT can reach the
+        # interpreter's start-up, which it kills (return code -2: at 0.5 s on a loaded machine), or the
+        # imports, before the command's handler.
+        deadline = time.monotonic() + 120
+        while not (out / "render_config.json").is_file() and proc.poll() is None:
+            assert time.monotonic() < deadline, "the render wrote no render_config.json in 120 s"
+            time.sleep(0.01)
         time.sleep(delay)
         proc.send_signal(signal.SIGINT)
         err = proc.communicate(timeout=120)[1]
@@ -177,9 +184,6 @@ def test_ctrl_c_keeps_only_complete_perspectives_and_resume_completes_the_set(re
             continue
         assert proc.returncode == 130, err
         assert "Traceback" not in err and "tdc-jax render stopped" in err
-        if not (out / "render_config.json").is_file():  # stopped while starting: nothing written at all
-            assert not out.exists() or not any(out.glob("scene*")), sorted(out.rglob("*"))
-            continue
         config = json.loads((out / "render_config.json").read_text())
         settings = {k: config[k] for k in sorted(config)}
         for persp in out.glob("scene*/[0-9]"):
