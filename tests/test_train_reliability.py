@@ -336,33 +336,37 @@ def _can_mount_tmpfs() -> bool:
 
 
 @pytest.mark.skipif(not _can_mount_tmpfs(), reason="needs `unshare -rm` to mount a small tmpfs")
-def test_disk_full_during_training_is_one_clear_line_and_resumes_after_making_room(
-    finished_run, smoke_set, tmp_path
-):
-    # A real ENOSPC: a tmpfs in a private mount namespace, filled with ballast so that one checkpoint
-    # fits and the second does not (each file takes whole pages there). Then the ballast is deleted and
-    # the same command resumes from the checkpoint that was intact.
-    page = 4096
-    checkpoint = sum(-(-p.stat().st_size // page) * page for p in _checkpoint_files(finished_run, 2))
-    room = int(1.5 * checkpoint) + 64 * 1024  # one checkpoint + config.json, metrics.jsonl, run.lock
-    size = 64 * 2**20
+def test_disk_full_during_training_is_one_clear_line_and_resumes_after_making_room(smoke_set, tmp_path):
+    # A real ENOSPC: a tmpfs in a private mount namespace. A 2-step run writes checkpoint 2; ballast then
+    # fills the tmpfs but for 256 KiB, room for the run's small files (lock, config, metrics) and not for a
+    # checkpoint (its metadata files alone take 0.7 MiB), so that continuing to step 4 fails to save
+    # checkpoint 4. Then the ballast is deleted and the same command resumes from checkpoint 2.
+    # The ballast is sized from the space left once checkpoint 2 is written, not from another run's
+    # checkpoint: checkpoint 2 of five runs of one command took 1.1 to 1.9 MiB (the OCDBT files depend on
+    # how tensorstore batched the writes), so room sized beforehand let checkpoint 2 fail or 4 fit.
+    page, left = 4096, 256 * 1024
     workdir = "/mnt/run"
-    train = " ".join(
-        [sys.executable, "-m", "tdc_jax", *_train_args(Path(workdir), smoke_set, "--steps", "4")]
-    )
+    train = " ".join([sys.executable, "-m", "tdc_jax", *_train_args(Path(workdir), smoke_set)])
+    fill = f"import shutil; free = shutil.disk_usage('/mnt').free; print((free - {left}) // {page} * {page})"
     script = f"""
-        mount -t tmpfs -o size={size} tmpfs /mnt
-        head -c {size - room} /dev/zero > /mnt/ballast
-        {train} > {tmp_path}/out1 2> {tmp_path}/err1; echo $? > {tmp_path}/rc1
+        mount -t tmpfs -o size={64 * 2**20} tmpfs /mnt
+        {train} > {tmp_path}/out0 2> {tmp_path}/err0; echo $? > {tmp_path}/rc0
+        head -c $({sys.executable} -c "{fill}") /dev/zero > /mnt/ballast
+        {train} --steps 4 > {tmp_path}/out1 2> {tmp_path}/err1; echo $? > {tmp_path}/rc1
         ls /mnt/run/checkpoints > {tmp_path}/kept1
         rm /mnt/ballast
-        {train} > {tmp_path}/out2 2> {tmp_path}/err2; echo $? > {tmp_path}/rc2
+        {train} --steps 4 > {tmp_path}/out2 2> {tmp_path}/err2; echo $? > {tmp_path}/rc2
         ls /mnt/run/checkpoints > {tmp_path}/kept2
     """
     subprocess.run(["unshare", "-rm", "sh", "-c", script], cwd=ROOT, check=True, timeout=900)
-    read = {name: (tmp_path / name).read_text() for name in ("rc1", "err1", "kept1", "rc2", "out2", "kept2")}
+    names = ("rc0", "err0", "rc1", "out1", "err1", "kept1", "rc2", "out2", "kept2")
+    read = {name: (tmp_path / name).read_text() for name in names}
+    assert read["rc0"].strip() == "0", read["err0"][-3000:]
     assert read["rc1"].strip() == "2", read["err1"][-3000:]
-    _one_clear_line(read["err1"], 4, "out of disk space")
+    assert f"resuming {workdir} from step 2" in read["out1"]
+    continued = "warning: resuming with a config that differs from the checkpoint's: steps 2 -> 4\n"
+    assert continued in read["err1"]
+    _one_clear_line(read["err1"].replace(continued, "", 1), 4, "out of disk space")
     assert "checkpoints up to step 2 are intact" in read["err1"]
     assert read["kept1"].split() == ["2"], read["kept1"]  # step 2 kept, no partial step 4 left
     assert read["rc2"].strip() == "0", read["out2"][-3000:]
