@@ -1,10 +1,13 @@
-"""TrainConfig, load_config and overrides: fast, nothing is compiled."""
+"""TrainConfig, load_config and overrides: fast, nothing is compiled but the 2-step run of the v2 recipe
+(on the tiny network)."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import tdc_jax.configs
@@ -12,7 +15,7 @@ from tdc_jax.configs.clearpose import VARIANTS
 from tdc_jax.train.config import DataConfig, TrainConfig, apply_overrides, config_names, load_config
 
 CONFIGS = Path(tdc_jax.configs.__file__).parent
-NAMES = config_names() + [f"clearpose:{v}" for v in sorted(VARIANTS)]
+NAMES = config_names() + [f"clearpose:{v}" for v in sorted(VARIANTS)] + ["pretrained:stage2", "pretrained:v2"]
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -45,6 +48,28 @@ def test_paper_recipes_follow_the_paper():
     assert load_config("clearpose:no_refinement").model.refinement is False
     with pytest.raises(ValueError, match="has variants"):
         load_config("clearpose:no_such_variant")
+
+
+def test_the_v2_switches_are_on_in_pretrained_v2_only():
+    """The recipe of issue 34's fixes turns on the whole-map loss, input-hole filling, the augmentations
+    and resize upsampling on stage 1's network, crop and batch; every other config keeps today's."""
+    pretrained, v2 = load_config("pretrained"), load_config("pretrained:v2")
+    assert (v2.loss.everywhere, v2.model.fill_input_holes, v2.model.upsampling) == (1.0, True, "resize")
+    assert (v2.data.rgb_augment, v2.data.depth_dropout_prob, v2.data.depth_scale_range) == (
+        True,
+        0.3,
+        (0.8, 1.25),
+    )
+    assert v2.model.replace(upsampling="icnr", fill_input_holes=False) == pretrained.model
+    assert (v2.data.crop_size, v2.batch_size, v2.steps) == (pretrained.data.crop_size, 4, pretrained.steps)
+    for name in ("transcg", "clearpose", "demo", "smoke", "study", "pretrained", "pretrained:stage2"):
+        c = load_config(name)
+        assert (c.loss.everywhere, c.model.fill_input_holes) == (0.0, False), name
+        assert (c.data.rgb_augment, c.data.depth_dropout_prob, c.data.depth_scale_range) == (False, 0.0, None)
+    c = load_config("smoke", ["data.depth_scale_range=(0.9, 1.1)", "model.fill_input_holes=true"])
+    assert c.data.depth_scale_range == (0.9, 1.1) and c.model.fill_input_holes
+    with pytest.raises(ValueError, match="depth_scale_range"):
+        load_config("smoke", ["data.depth_scale_range=(1.1, 0.9)"])
 
 
 def test_overrides_are_typed_and_dotted():
@@ -162,3 +187,37 @@ def test_demo_and_study_configs_match_the_committed_study():
     assert load_config("demo").learning_rate == record["config"]["tuning"]["chosen"]
     rendered = json.loads(json.dumps(synthetic_render_params(study.data, study.model)))
     assert rendered == record["config"]["data"]["render"]
+
+
+class _Samples:
+    """An in-memory source of `example_batch` samples (a slanted plane, holes in the raw depth)."""
+
+    def __init__(self, n: int, seed: int):
+        from tdc_jax.model import example_batch
+
+        self.batch = example_batch(n, 1, (32, 24), seed=seed)
+
+    def __len__(self) -> int:
+        return len(self.batch["depth_raw"])
+
+    def __getitem__(self, i: int) -> dict:
+        return {**{k: v[i] for k, v in self.batch.items()}, "sample_id": f"s{i}"}
+
+
+def test_the_v2_recipe_trains_two_steps(tmp_path):
+    """Every v2 switch through the real loop (augmentations from the config into the pipeline, hole filling
+    in the network, whole-map terms logged), on the tiny network instead of `small` (compiles in seconds)."""
+    from tdc_jax.model import ModelConfig
+    from tdc_jax.train.loop import train
+
+    config = load_config(
+        "pretrained:v2",
+        ["steps=2", "warmup_steps=0", "log_every=1", "checkpoint_every=2", "eval_batches=0"],
+    )
+    model = ModelConfig.preset("tiny", fill_input_holes=True, depth_min=0.25, depth_max=2.0)
+    config = config.replace(model=model, data=dataclasses.replace(config.data, crop_size=(24, 16)))
+    summary = train(config, tmp_path, train_source=_Samples(8, 0), val_source=_Samples(1, 1), progress=False)
+    assert summary["step"] == 2
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    steps = [r for r in records if "loss" in r]
+    assert len(steps) == 2 and all(np.isfinite(r["loss"]) and r["restored_all"] > 0 for r in steps)

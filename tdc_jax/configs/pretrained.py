@@ -10,8 +10,9 @@
 command resumes from its latest checkpoint, exactly. Stage 2 starts from stage 1's run directory
 (`init_from`; run it from the same directory, or `--set init_from=...`).
 
-Data: 300 scenes x 5 perspectives of the generator's version 4 (pinned: the set this network was trained
-on; version 5's glass casts no stereo shadow), half at 4:3 (320x240) and half at 16:9 (320x180);
+Data: 300 scenes x 5 perspectives of the generator's version 4 (the set this network was trained on; this
+code renders only the newest version, so a rerun trains on other data), half at 4:3 (320x240) and half
+at 16:9 (320x180);
 each perspective gives two samples (each camera once the reference): 2,700 training and 300 test samples.
 Views are read at 320x180 (4:3 ones centre-cropped to 16:9, never stretched), and training takes random
 256x144 crops of them at the native scale (intrinsics moved to match), with colour jitter, blur, noise
@@ -33,6 +34,25 @@ frame.
 
 Expected: the model card, tdc_jax/pretrained/tabletop/MODEL_CARD.md (measured figures, with `raw` and
 `fill`).
+
+Variant `v2`: the fixes of issue 34 (good on renders, poor on real frames), trained from scratch:
+
+    tdc-jax render --out data/tabletop_v2 --scenes 300 --perspectives 5 --size 320x240 --aspects 4:3,16:9 \
+        --spp 8 --seed 0 --test-fraction 0.1              # the newest generator: true depth everywhere
+    tdc-jax train --config pretrained:v2 --workdir runs/pretrained_v2 --set data.root=data/tabletop_v2
+
+Stage 1's recipe (the `small` network at 320x180, 256x144 crops, batch 4, 1,700 steps, its schedule)
+with: the whole-map L1 terms (`loss.everywhere`: the network's depth off the glass was never trained);
+the raw depth's holes filled from the nearest valid pixel before the single-view branch
+(`model.fill_input_holes`: DFNet's fix of its near bias, TransCG issue 4); ClearGrasp's colour
+augmentation and coarse depth dropout (the mask head called opaque dark and glossy things glass); a random
+scale of each scene about its camera (0.8-1.25x); and stage 2's mask fixes from the start (mask weight
+1.0, invalid borders in half the samples). Resize + conv upsampling (every preset's), hence from scratch:
+the shipped network's ICNR upsampling convs have other shapes. It needs the renderer's version after 5,
+which stores the true depth everywhere in depth_gt (`data.synthetic_version` None: the newest; on version
+5 the whole-map terms teach the raw depth off the glass). Expected: still to be measured, on the test
+renders and on the real TransCG frame (experiments/real_frame.py), against the shipped network's model
+card.
 """
 
 import dataclasses
@@ -48,8 +68,8 @@ STAGE2_STEPS = 800  # 2.7 s a step alone on the same machine: 36 min (83 min wit
 
 
 def get_config(variant: str | None = None) -> TrainConfig:
-    if variant not in (None, "stage2"):
-        raise ValueError(f"config pretrained has one variant, 'stage2'; got {variant!r}")
+    if variant not in (None, "stage2", "v2"):
+        raise ValueError(f"config pretrained has variants 'stage2' and 'v2'; got {variant!r}")
     config = TrainConfig(
         name="pretrained",
         # ICNR, as the shipped network was trained (before the presets moved to resize + conv).
@@ -65,7 +85,7 @@ def get_config(variant: str | None = None) -> TrainConfig:
             synthetic_aspects=("4:3", "16:9"),
             synthetic_size=(320, 240),
             synthetic_test_fraction=0.1,
-            synthetic_version=4,
+            synthetic_version=None,  # was 4, which this code no longer renders
             resize="crop",
             both_cameras=True,
             crop_size=CROP_SIZE,
@@ -87,6 +107,20 @@ def get_config(variant: str | None = None) -> TrainConfig:
     )
     if variant is None:
         return config
+    if variant == "v2":
+        return config.replace(
+            name="pretrained_v2",
+            model=config.model.replace(upsampling="resize", fill_input_holes=True),
+            loss=LossWeights(mask=1.0, everywhere=1.0),
+            data=dataclasses.replace(
+                config.data,
+                synthetic_version=None,
+                border_prob=0.5,
+                rgb_augment=True,
+                depth_dropout_prob=0.3,
+                depth_scale_range=(0.8, 1.25),
+            ),
+        )
     return config.replace(
         init_from="runs/pretrained",
         loss=LossWeights(mask=1.0),
