@@ -12,11 +12,13 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from tdc_jax.data import render, stats
 from tdc_jax.data.check import check_dataset
+from tdc_jax.data.synth import mitsuba_scene as mis
 from tdc_jax.data.synth import objects
 from tdc_jax.data.synth.sensor import MEASURED
 from tdc_jax.data.transcg import DEPTH_SCALE, TransCG
@@ -71,8 +73,11 @@ def test_glass_fools_the_sensor(rendered):
         m = s["mask"]
         on_glass += m.sum()
         diff += (np.abs(s["depth_raw"] - s["depth_gt"]) > 0.005)[m].sum()
+        # Off the objects the ground truth is the rendered depth (from version 6), which the raw depth
+        # measures with the sensor's z^2 noise wherever it returns.
         off = ~m & (s["depth_raw"] > 0)
-        assert np.array_equal(s["depth_raw"][off], s["depth_gt"][off])  # TransCG: gt = raw off the objects
+        assert (s["depth_gt"][off] > 0).all()
+        assert np.median(np.abs(s["depth_raw"][off] - s["depth_gt"][off])) < 0.005
     assert on_glass > 0 and diff / on_glass > 0.5
 
 
@@ -111,15 +116,70 @@ def _all_verified(root: Path) -> bool:
     return bool(persps) and all(render.perspective_problem(p, settings) is None for p in persps)
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="renders are not bit-reproducible across processes yet: found 2026-12-17, a second render of "
-    "the same settings differed from the first in one view's raw depth (scalar_rgb) or in some views' RGB "
-    "(llvm_ad_rgb, with Dr.Jit's kernel cache warm); statistically the same, cause not found",
-)
 def test_renders_are_bit_reproducible(rendered, tmp_path):
+    # Once not (2026-12-17 to 12-22): Mitsuba's loader ordered the shapes, and so the emitters that light
+    # sampling picks from, differently from one load to the next.
     assert _digests(render.render_dataset(tmp_path / "again", 2, **KW)) == _digests(rendered)
     assert _digests(render.render_dataset(tmp_path / "workers", 2, **KW, workers=2)) == _digests(rendered)
+
+
+def test_scene_loads_keep_one_shape_order():
+    from tdc_jax.data.synth.scene import sample_perspective, sample_scene
+
+    mis.mitsuba("scalar_rgb", threads=1)
+    rng = np.random.default_rng([0, 7])
+    scene = sample_scene(rng)
+    sensors = [mis.sensor(sample_perspective(rng, scene), np.diag([50.0, 50.0, 1.0]), (32, 24), 2)]
+    orders = {tuple(sh.id() for sh in mis.build_scene(scene, sensors, True)[0].shapes()) for _ in range(8)}
+    assert len(orders) == 1, orders
+
+
+def test_seed_0_views_on_the_fresh_machine_variant_are_never_blank(tmp_path):
+    # A fresh machine renders with scalar_rgb, where rough glass on smooth-shaded lathes once returned NaN
+    # samples (zero-area faces gave NaN vertex normals) and 42 of 96 colour images came out black.
+    root = render.render_dataset(tmp_path / "s", 24, **{**KW, "seed": 0, "image_size": (48, 36)})
+    views = sorted(root.glob("scene*/*/rgb*.png"))
+    assert len(views) >= 48
+    blank = [str(v) for v in views if render.blank_image_problem(cv2.imread(str(v))) is not None]
+    assert not blank
+    assert check_dataset(root, "transcg", progress=False).ok
+
+
+def test_lathe_of_a_profile_with_repeated_points_has_no_degenerate_face():
+    profile = np.array([[0, 0], [0.03, 0], [0.03, 0.05], [0.03, 0.05], [0.02, 0.1], [0, 0.1]], float)
+    V, F = objects.lathe(profile, 12)
+    v0, v1, v2 = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    assert np.linalg.norm(np.cross(v1 - v0, v2 - v0), axis=1).min() > 1e-8
+    mis.mitsuba("scalar_rgb", threads=1)
+    mesh = mis._mesh("m", profile, 12, np.eye(4), {"type": "diffuse"}, smooth=True)
+    assert np.isfinite(np.array(mis._mi.traverse(mesh)["vertex_normals"])).all()
+
+
+def test_invalid_samples_never_blank_an_image_and_a_flat_image_is_named():
+    yy, xx = np.mgrid[0:24, 0:32]
+    scene = np.stack([xx / 32, yy / 24, ((xx // 8 + yy // 8) % 2) * 0.5], -1).astype(np.float32)
+    rng = np.random.default_rng(0)
+    half_a, half_b = (scene + rng.normal(0, 0.03, scene.shape).astype(np.float32) for _ in range(2))
+    half_a[3, 4] = np.nan
+    half_a[10, 10, 1] = np.inf
+    clean = render.clamp_fireflies(half_a)
+    assert np.isfinite(clean).all() and np.isfinite(render.exposure(half_a))
+    rgb8 = render.develop(clean, render.clamp_fireflies(half_b))
+    assert render.blank_image_problem(rgb8) is None and rgb8.std() > 10
+    flat = np.full((24, 32, 3), 7, np.uint8)
+    assert "one flat colour" in render.blank_image_problem(flat)
+
+
+def test_mitsuba_warnings_are_counted_and_summarised_in_one_line():
+    mi = mis.mitsuba("scalar_rgb", threads=1)
+    mis.take_warnings()
+    for v in (1.5, -2.0, float("nan")):
+        mi.Log(mi.LogLevel.Warn, f"Invalid sample value: [{v}, 0.0]")
+    counts = mis.take_warnings()
+    assert sum(counts.values()) == 3 and len(counts) == 1, counts
+    line = render.warning_summary(counts)
+    assert line.startswith("render: Mitsuba logged 3 warnings") and "\n" not in line
+    assert mis.take_warnings() == {} and render.warning_summary({}) is None
 
 
 def test_resumable_and_verified(rendered, tmp_path):
@@ -206,8 +266,8 @@ def test_default_sensor_statistics_fall_inside_the_measured_d435_ranges(tmp_path
     the mean over the views of every statistic inside its measured range, at the 320-pixel width the
     pretrained network's set is rendered at (the ring's width and the dropouts scale with the image)."""
     root = render.render_dataset(
-        tmp_path / "stats", 5, image_size=(320, 240), spp=1, seed=1, perspectives_per_scene=2, progress=False
-    )
+        tmp_path / "stats", 10, image_size=(320, 240), spp=2, seed=1, perspectives_per_scene=2, progress=False
+    )  # 40 views: with 20, one cluttered close-up moved the ring's mean by 2 points
     rows = []
     for persp in sorted(root.glob("scene*/[0-9]")):
         for c in (1, 2):
@@ -304,3 +364,15 @@ def test_cli_refuses_a_negative_seed_and_reports_ctrl_c_in_one_line(tmp_path, ca
     assert main(["render", "--out", str(tmp_path / "s"), "--scenes", "1", "--no-progress"]) == 130
     err = capsys.readouterr().err
     assert "Traceback" not in err and "tdc-jax render stopped; rerun the same command to resume" in err
+
+
+def test_check_data_names_a_blank_colour_image(rendered, tmp_path):
+    import shutil
+
+    from tdc_jax.files import write_png
+
+    copy = tmp_path / "copy"
+    shutil.copytree(rendered, copy)
+    write_png(copy / "scene1" / "0" / "rgb1.png", np.zeros((SIZE[1], SIZE[0], 3), np.uint8))
+    problems = check_dataset(copy, "transcg", progress=False).problems
+    assert any("scene1/0/rgb1.png: blank colour image: it is one flat colour" in p for p in problems), problems

@@ -50,7 +50,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "icnr_up": dict(upsampling="icnr"),
 }
 DEFAULT_LEARNING_RATE = 1e-3  # the demo's; the study tunes it
-STUDY_RENDER_VERSION = 5  # the render of experiments/results/study.json
+# experiments/results/study.json was measured on version 5, which this code no longer renders: a rerun
+# measures version 6.
+STUDY_RENDER_VERSION = 6
 
 
 @dataclasses.dataclass(frozen=True)

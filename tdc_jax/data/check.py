@@ -121,6 +121,11 @@ def _read_view(report: Report, files: dict[str, Path], readers: dict[str, Callab
             arrays[key], shapes[path] = arr, arr.shape
     if len(shapes) > 1 and _attempt(report, io.check_same_size, shapes) is None:
         return None
+    if "rgb" in arrays:
+        from tdc_jax.data.render import blank_image_problem
+
+        if (problem := blank_image_problem(arrays["rgb"])) is not None:
+            report.problems.append(f"{files['rgb']}: blank colour image: {problem}")
     return arrays if len(arrays) == len(files) else None
 
 

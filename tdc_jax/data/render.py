@@ -5,8 +5,9 @@ boxes, prisms; hollow with real walls, some holding water) and opaque distractor
 rig drawn per scene (D435-, L515- or generic-like intrinsics, 4:3 or 16:9) from tabletop-robot
 viewpoints (`tdc_jax.data.synth`). Rendered with Mitsuba 3:
 
-- RGB: path tracing (dielectrics refract and reflect), `spp` samples per pixel, fireflies clamped,
-  sRGB-encoded with an auto exposure.
+- RGB: path tracing (dielectrics refract and reflect), `spp` samples per pixel in two halves whose
+  difference sets the denoiser's strength, fireflies and invalid samples clamped, sRGB-encoded with an
+  auto exposure; a blank (one flat colour) image is an error naming the view.
 - Ground truth: one `aov` pass, one sample at each pixel centre: z-depth with the glass as a surface,
   the transparent mask, shading normals (depth{c}-gt-sn.png).
 - Raw depth: the same pass without the glass, through the simulated sensor of `synth.sensor` (holes,
@@ -31,6 +32,7 @@ makes the folder a dataset.
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import io as io_bytes
 import json
@@ -48,14 +50,17 @@ import numpy as np
 from tdc_jax.data import io
 from tdc_jax.data.synth import mitsuba_scene as mis
 from tdc_jax.data.synth.scene import image_shape, sample_perspective, sample_rig, sample_scene
-from tdc_jax.data.synth.sensor import SENSOR_PARAMS, simulate_sensor
+from tdc_jax.data.synth.sensor import simulate_sensor
 from tdc_jax.data.transcg import DEPTH_SCALE, EXTRINSIC_NAME, INTRINSICS_NAMES
 from tdc_jax.files import write_bytes
 
 PathLike = str | os.PathLike
 
-RENDER_VERSION = 5  # bump when the scene generator changes: a resumed render must not mix versions
-VERSIONS = tuple(SENSOR_PARAMS)  # the versions this code renders (4 and 5 differ in the sensor only)
+RENDER_VERSION = 6  # bump when the scene generator changes: a resumed render must not mix versions
+# The versions this code renders. Version 6 (2026-12-22) changed meshes, shape order, assets, objects,
+# cameras and the ground truth, so versions 4 and 5 (the shipped `tabletop` network's data, the study's)
+# can no longer be rendered again.
+VERSIONS = (RENDER_VERSION,)
 VIEW_FILES = ("rgb{c}.png", "depth{c}.png", "depth{c}-gt.png", "depth{c}-gt-mask.png", "depth{c}-gt-sn.png")
 RECORD_NAME = "render.json"
 MAX_PIXELS = (
@@ -70,18 +75,48 @@ def _srgb(linear: np.ndarray) -> np.ndarray:
     return np.round(s * 255.0).astype(np.uint8)
 
 
-def denoise(rgb8: np.ndarray) -> np.ndarray:
-    """Non-local-means denoising of the sRGB image: a few samples per pixel then look like a camera's
-    picture rather than a path tracer's grain (4x fewer samples for the same look, measured by eye)."""
-    return cv2.fastNlMeansDenoisingColored(rgb8, None, 4, 4, 5, 15)
-
-
 def clamp_fireflies(rgb: np.ndarray, factor: float = 4.0) -> np.ndarray:
     """Replace pixels brighter than `factor` x their 3x3 median (+ 0.05) by that median: the sparkle a
-    few samples per pixel leave on glass, which no camera shows."""
-    med = cv2.medianBlur(np.ascontiguousarray(rgb, np.float32), 3)
+    few samples per pixel leave on glass, which no camera shows. A non-finite pixel (a path tracer's
+    invalid sample) counts as a firefly: it is zeroed before the median, then replaced by it."""
+    bad = ~np.isfinite(rgb).all(-1)
+    rgb = np.where(bad[..., None], 0.0, rgb).astype(np.float32)
+    med = cv2.medianBlur(np.ascontiguousarray(rgb), 3)
     lum, lum_med = rgb.mean(-1), med.mean(-1)
-    return np.where((lum > factor * lum_med + 0.05)[..., None], med, rgb)
+    return np.where((bad | (lum > factor * lum_med + 0.05))[..., None], med, rgb)
+
+
+def exposure(linear: np.ndarray) -> float:
+    """Auto exposure: the factor that brings the 99th percentile of the finite values to 0.85."""
+    finite = linear[np.isfinite(linear)]
+    return 0.85 / max(float(np.percentile(finite, 99)) if finite.size else 0.0, 1e-3)
+
+
+def develop(half_a: np.ndarray, half_b: np.ndarray) -> np.ndarray:
+    """Two independent renders of a view at half the samples each (linear, firefly-clamped) -> the sRGB
+    image of their mean (uint8), denoised by non-local means as strongly as the render is noisy.
+
+    Their difference measures the noise at no extra cost: half its standard deviation is the mean
+    image's, in sRGB levels. At 8 samples it ranged from 11 to 37 levels over views (an HDR environment
+    beside area lights is the noisiest); a denoiser strength of 0.8x that came closest to a 128-sample
+    render of the same view (against a fixed strength of 4: 27.0 vs 27.5, 45.9 vs 55.5 levels RMS)."""
+    k = exposure((half_a + half_b) / 2)
+    a8, b8 = _srgb(half_a * k), _srgb(half_b * k)
+    sigma = float(np.std(a8.astype(np.float32) - b8.astype(np.float32))) / 2
+    h = float(np.clip(0.8 * sigma, 3.0, 20.0))
+    return cv2.fastNlMeansDenoisingColored(_srgb((half_a + half_b) / 2 * k), None, h, h, 5, 15)
+
+
+BLANK_SPREAD = 2  # uint8 levels: a colour image whose every channel spans fewer is blank (one flat colour)
+
+
+def blank_image_problem(rgb8: np.ndarray) -> str | None:
+    """Why a uint8 colour image is blank (None when it is not): one flat colour, black or not."""
+    pixels = rgb8.reshape(-1, rgb8.shape[-1]).astype(np.int64)
+    spread = int((pixels.max(0) - pixels.min(0)).max())
+    if spread < BLANK_SPREAD:
+        return f"it is one flat colour (every pixel within {spread} of {pixels[0].tolist()})"
+    return None
 
 
 def _to_units(depth_m: np.ndarray, cam: int) -> np.ndarray:
@@ -164,31 +199,36 @@ def scene_rig(config: dict[str, Any], scene_id: int) -> dict[str, Any]:
     return rig
 
 
-def _render_view(mi_scenes, owners, idx: int, C: np.ndarray, K: np.ndarray, scene, cfg, vrng):
-    """One camera view: (rgb uint8, raw m, z_gt m, mask, normals)."""
+def _render_view(mi_scenes, owners, idx: int, C: np.ndarray, K: np.ndarray, scene, cfg, vrng, view_name):
+    """One camera view: (rgb uint8, raw m, z_gt m, mask, normals); RuntimeError naming `view_name` when
+    its colour image comes out blank."""
     full, empty = mi_scenes
-    rgb = mis.render_rgb(full, idx, cfg["spp"], int(vrng.integers(2**31)), cfg["max_depth"])
-    rgb = clamp_fireflies(rgb)
+    seed, half = int(vrng.integers(2**31 - 1)), max(1, cfg["spp"] // 2)
+    halves = [clamp_fireflies(mis.render_rgb(full, idx, half, seed + k, cfg["max_depth"])) for k in (0, 1)]
     z_gt, obj, n_cam = mis.aov_pass(full, idx + 1, owners[0], C)
     z_bg, _, _ = mis.aov_pass(empty, idx + 1, owners[1], C)
-    exposure = 0.85 / max(float(np.percentile(rgb, 99)), 1e-3)
-    rgb8 = denoise(_srgb(rgb * exposure))
+    rgb8 = develop(*halves)
+    if (problem := blank_image_problem(rgb8)) is not None:
+        raise RuntimeError(f"{view_name}: the rendered colour image is blank: {problem}")
     objs = scene["objects"]
     glass_ids = np.array([i for i, o in enumerate(objs) if o["glass"]], int)
-    metal_ids = np.array([i for i, o in enumerate(objs) if not o["glass"] and o["look"] == "metal"], int)
+    lossy_ids = np.array([i for i, o in enumerate(objs) if not o["glass"] and o["sensor_dropout"]], int)
+    # A glass object's label is part of its mask (TransCG's masks cover the whole object, stickers too),
+    # though the sensor sees it as opaque.
+    parts = [i for i, o in enumerate(objs) if o.get("part_of") is not None and objs[o["part_of"]]["glass"]]
     raw = simulate_sensor(
         z_gt,
         z_bg,
         obj,
         glass_ids,
-        metal_ids,
+        lossy_ids,
         rgb8.mean(-1) / 255.0,
         n_cam,
         float(K[0, 0]),
         vrng,
         cfg["version"],
     )
-    mask = np.isin(obj, glass_ids) & (z_gt > 0)
+    mask = np.isin(obj, [*glass_ids, *parts]) & (z_gt > 0)
     return rgb8, raw, z_gt, mask, n_cam
 
 
@@ -243,13 +283,14 @@ def render_scene(
                 scene,
                 config,
                 vrng,
+                f"scene{scene_id}/{p}/rgb{c}.png",
             )
             raw_u = _to_units(raw, c)
             write_png(persp_dir / f"rgb{c}.png", rgb8)
             write_png(persp_dir / f"depth{c}.png", raw_u)
-            write_png(
-                persp_dir / f"depth{c}-gt.png", np.where(mask, _to_units(z_gt, c), raw_u).astype(np.uint16)
-            )
+            # The rendered depth everywhere (TransCG has it on the objects and the raw depth elsewhere):
+            # a render knows the true depth of every pixel, holes included, so a network can learn it all.
+            write_png(persp_dir / f"depth{c}-gt.png", _to_units(z_gt, c))
             write_png(persp_dir / f"depth{c}-gt-mask.png", mask.astype(np.uint8))
             write_png(persp_dir / f"depth{c}-gt-sn.png", _normal_png(n_cam))
         record = {"settings": settings, "files": {n: _sha256(persp_dir / n) for n in _view_names()}}
@@ -329,9 +370,19 @@ def _worker_init(variant: str) -> None:
     mis.mitsuba(variant, threads=1)
 
 
-def _render_task(args) -> tuple[int, int]:
+def _render_task(args) -> tuple[int, dict[str, int]]:
+    """In a worker: render one scene; (perspectives rendered, the Mitsuba warnings it logged)."""
     root, scene_id, config = args
-    return scene_id, render_scene(Path(root), scene_id, config)
+    return render_scene(Path(root), scene_id, config), mis.take_warnings()
+
+
+def warning_summary(counts: dict[str, int]) -> str | None:
+    """One line for the Mitsuba warnings of a render (None when there were none)."""
+    if not counts:
+        return None
+    top = sorted(counts.items(), key=lambda kv: -kv[1])
+    kinds = "; ".join(f"{n} x {msg!r}" for msg, n in top[:3]) + ("; ..." if len(top) > 3 else "")
+    return f"render: Mitsuba logged {sum(counts.values())} warnings ({kinds})"
 
 
 def default_workers() -> int:
@@ -416,6 +467,7 @@ def render_dataset(
         disable=not progress or not todo_scenes,  # a complete set shows no bar on every reuse
         dynamic_ncols=True,
     )
+    warnings: collections.Counter[str] = collections.Counter()
     n_workers = max(1, min(int(workers), len(todo_scenes) or 1))
     pool = None
     if todo_scenes and n_workers > 1:
@@ -424,13 +476,16 @@ def render_dataset(
     try:
         if pool is not None:
             tasks = [(str(root), s, config) for s in todo_scenes]
-            for _sid, n in pool.imap_unordered(_render_task, tasks):
+            for n, counts in pool.imap_unordered(_render_task, tasks):
                 bar.update(n)
+                warnings.update(counts)
             pool.close()
             pool.join()
         else:
+            mis.take_warnings()  # only this render's
             for s in todo_scenes:
                 render_scene(root, s, config, on_view=lambda: bar.update(1))
+            warnings.update(mis.take_warnings())
     except BaseException:
         if pool is not None:
             pool.terminate()
@@ -438,6 +493,8 @@ def render_dataset(
         raise
     finally:
         bar.close()
+        if (line := warning_summary(warnings)) is not None:
+            print(line, file=sys.stderr)
 
     def samples(ids):  # TransCG's own loader counts one sample per camera view
         return 2 * P * len(ids)

@@ -8,6 +8,8 @@ variant is deterministic from the seed; the two draw different samples, so a ren
 
 from __future__ import annotations
 
+import collections
+import functools
 import glob
 import math
 import os
@@ -16,10 +18,12 @@ from typing import Any
 
 import numpy as np
 
-from tdc_jax.data.synth import objects
+from tdc_jax.data.synth import assets, objects
 from tdc_jax.data.synth.scene import rot_z
 
 VARIANTS = ("auto", "scalar_rgb", "llvm_ad_rgb")
+# What "auto" resolves to when set: CI pins scalar_rgb, the variant every fresh machine gets.
+VARIANT_ENV = "TDC_JAX_MITSUBA_VARIANT"
 _CV_TO_MI = np.diag([-1.0, -1.0, 1.0, 1.0])  # OpenCV camera (x right, y down) -> Mitsuba (x left, y up)
 _LLVM_GLOBS = (
     "/usr/lib/*-linux-gnu/libLLVM-*.so*",
@@ -28,6 +32,32 @@ _LLVM_GLOBS = (
 )
 
 _mi: Any = None
+_warnings: collections.Counter[str] = collections.Counter()
+
+
+def _install_warning_counter(mi) -> None:
+    """Route Mitsuba's log through a counter: a render's warnings (e.g. one per invalid sample) are
+    summarised by `take_warnings`, not printed one line each. Errors still raise as exceptions."""
+
+    class Counting(mi.Appender):
+        def append(self, level, text):
+            if level >= mi.LogLevel.Warn:
+                # "2026-... WARN  [file:line] function: message" -> the message, numbers blanked
+                _warnings[re.sub(r"[-+]?\d[\d.e+-]*|nan|inf", "#", text.split("] ", 1)[-1])[:120]] += 1
+
+        def log_progress(self, *args):
+            pass
+
+    logger = mi.logger()
+    logger.clear_appenders()
+    logger.add_appender(Counting())
+
+
+def take_warnings() -> dict[str, int]:
+    """{message: count} of the Mitsuba warnings logged in this process since the last call."""
+    out = dict(_warnings)
+    _warnings.clear()
+    return out
 
 
 def find_libllvm() -> str | None:
@@ -49,6 +79,11 @@ def resolve_variant(variant: str) -> str:
         raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
     lib = find_libllvm()
     if variant == "auto":
+        forced = os.environ.get(VARIANT_ENV)
+        if forced:
+            if forced not in VARIANTS[1:]:
+                raise ValueError(f"{VARIANT_ENV} must be one of {VARIANTS[1:]}, got {forced!r}")
+            return resolve_variant(forced)
         return "llvm_ad_rgb" if lib else "scalar_rgb"
     if variant == "llvm_ad_rgb" and lib is None:
         raise ValueError(
@@ -69,6 +104,8 @@ def mitsuba(variant: str = "scalar_rgb", threads: int | None = None):
 
     if mi.variant() != variant:
         mi.set_variant(variant)
+    if _mi is None:
+        _install_warning_counter(mi)
     if threads:
         drjit.set_thread_count(int(threads))
     _mi = mi
@@ -124,17 +161,29 @@ def _mesh(name: str, profile, segments: int, to_world: np.ndarray, bsdf: dict[st
     return mesh
 
 
+# Half extents (x, y) of the cuboid kinds, as multiples of their `radius`; z is half their height.
+_CUBOIDS = {"box": (1.0, 0.8), "book": (1.0, 1.4), "phone": (1.0, 2.1)}
+# Flat faces and sharp rims keep face normals.
+_FLAT_SHADED = ("prism", "cup", "mug", "can", "cap", "cylinder")
+
+
 def object_shapes(o: dict[str, Any], name: str) -> dict[str, Any]:
-    """{shape id: Mitsuba shape} of one object (a lathe mesh, a cube or a sphere; plus its water)."""
+    """{shape id: Mitsuba shape} of one object (a lathe mesh, a cuboid, a sphere or a label's open tube;
+    plus its water)."""
     M, bsdf = object_to_world(o), _bsdf(o)
     if o["kind"] == "sphere":
         centre = [o["x"], o["y"], o["radius"]]
         return {name: {"type": "sphere", "center": centre, "radius": o["radius"], "bsdf": bsdf}}
-    if o["kind"] == "box":
-        half = np.diag([o["radius"], o["radius"] * 0.8, o["height"] / 2, 1.0])
+    if o["kind"] in _CUBOIDS:
+        fx, fy = _CUBOIDS[o["kind"]]
+        half = np.diag([o["radius"] * fx, o["radius"] * fy, o["height"] / 2, 1.0])
         half[2, 3] = o["height"] / 2
         return {name: {"type": "cube", "to_world": _mat(M @ half), "bsdf": bsdf}}
-    smooth = o["kind"] not in ("prism", "cup")  # flat faces and the cup's sharp rim keep face normals
+    if o["kind"] == "label":  # seen from inside through the glass too: paper on both sides
+        p0, p1 = (M @ [0.0, 0.0, z, 1.0] for z in (o["z0"], o["z0"] + o["height"]))
+        tube = {"type": "cylinder", "p0": p0[:3].tolist(), "p1": p1[:3].tolist(), "radius": o["radius"]}
+        return {name: tube | {"bsdf": {"type": "twosided", "bsdf": bsdf}}}
+    smooth = o["kind"] not in _FLAT_SHADED
     shapes = {name: _mesh(name, o["profile"], o["segments"], M, bsdf, smooth)}
     if o.get("water"):
         water = {"type": "dielectric", "int_ior": 1.33, "ext_ior": 1.0}
@@ -200,8 +249,21 @@ def _surroundings(scene: dict[str, Any]) -> dict[str, Any]:
             ),
             "bsdf": _textured(scene["floor_texture"], 8.0),
         },
-        "ambient": {"type": "constant", "radiance": {"type": "rgb", "value": scene["ambient"]}},
     }
+    if scene.get("hdri") is None:
+        d["ambient"] = {"type": "constant", "radiance": {"type": "rgb", "value": scene["ambient"]}}
+    else:  # a photographed environment, which the glass refracts and reflects
+        h = scene["hdri"]
+        y_up_to_z_up = np.array([[1, 0, 0, 0], [0, 0, -1, 0], [0, 1, 0, 0], [0, 0, 0, 1.0]])
+        yaw = np.eye(4)
+        yaw[:3, :3] = rot_z(h["yaw"])
+        bitmap, mean = _hdri(h["name"])
+        d["ambient"] = {
+            "type": "envmap",
+            "bitmap": bitmap,
+            "scale": h["mean_radiance"] / mean,
+            "to_world": _mat(yaw @ y_up_to_z_up),
+        }
     if scene["wall"] is not None:
         w = np.eye(4)
         w[:3, :3] = rot_z(scene["wall"]["yaw"]) @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], float)
@@ -231,6 +293,21 @@ def _surroundings(scene: dict[str, Any]) -> dict[str, Any]:
     return d
 
 
+@functools.cache
+def _hdri(name: str):
+    """An environment map's bitmap and mean radiance, read once per process. Mitsuba's EXR reader waits
+    on its thread pool and never returns with the one render thread we set, so it gets two meanwhile."""
+    import drjit
+
+    threads = drjit.thread_count()
+    drjit.set_thread_count(max(2, threads))
+    try:
+        bitmap = _mi.Bitmap(str(assets.hdri_path(name)))
+    finally:
+        drjit.set_thread_count(threads)
+    return bitmap, float(np.asarray(bitmap, np.float64).mean())
+
+
 def build_scene(scene: dict[str, Any], sensors: list[dict[str, Any]], with_glass: bool):
     """Mitsuba scene of a sampled description; returns (scene, {shape id: object index or -1})."""
     d = {"type": "scene", **_surroundings(scene)}
@@ -242,7 +319,11 @@ def build_scene(scene: dict[str, Any], sensors: list[dict[str, Any]], with_glass
             d[sid], owner[sid] = shape, i
     for k, s in enumerate(sensors):
         d[f"sensor{k:03d}"] = s
-    return _mi.load_dict(d), owner
+    # The loader's optimisation pass (merging identical objects) and its parallel load both reorder the
+    # shapes, and so the emitters that light sampling picks from, from one load to the next: the same seed
+    # then drew other samples (measured: 8 orders in 12 loads of one scene). Without them the order is
+    # the dict's, and a render is a function of its seed.
+    return _mi.load_dict(d, parallel=False, optimize=False), owner
 
 
 def render_rgb(mi_scene, sensor_index: int, spp: int, seed: int, max_depth: int) -> np.ndarray:

@@ -3,8 +3,14 @@
 Glass: bottles (shoulders and necks), cups, wine glasses with stems, jars, vases, bowls, flasks, all
 surfaces of revolution of a random profile, hollow with a real wall (two interfaces: the profile runs up
 the outside, over the lip and down the inside), some holding water; and solid boxes and prisms. Sizes 4-30
-cm. Materials: smooth or slightly rough dielectrics (IOR 1.45-1.6), some tinted. Opaque distractors:
-diffuse, plastic or metal boxes, cylinders and spheres.
+cm. Materials: smooth or slightly rough dielectrics (IOR 1.45-1.6), some tinted; bottles and jars may wear
+a printed label (a band around the body, part of the object's mask as in TransCG, whose objects carry
+marker stickers, but opaque to the sensor) and an opaque cap (not in the mask).
+
+Opaque objects, the negatives the mask head must learn (in real frames black, glossy and metal things lose
+depth too): boxes, cylinders, spheres, books, phone-like slabs, mugs, cans and opaque bottles; diffuse,
+plastic or metal, a third of them black or dark and glossy. `sensor_dropout` marks the surfaces a depth
+camera's pattern does not come back from (metal, and black glossy plastic).
 """
 
 from __future__ import annotations
@@ -16,7 +22,8 @@ import numpy as np
 
 GLASS_KINDS = ("bottle", "cup", "wine_glass", "jar", "vase", "bowl", "flask", "box", "prism")
 GLASS_WEIGHTS = (0.22, 0.13, 0.1, 0.12, 0.1, 0.07, 0.08, 0.1, 0.08)
-OPAQUE_KINDS = ("box", "cylinder", "sphere")
+OPAQUE_KINDS = ("box", "cylinder", "sphere", "book", "phone", "mug", "can", "bottle")
+OPAQUE_WEIGHTS = (0.16, 0.12, 0.08, 0.14, 0.1, 0.14, 0.12, 0.14)
 # Hollow kinds that can hold water, and those that can lie on their side.
 FILLABLE = ("bottle", "cup", "jar", "vase", "flask")
 CAN_LIE = ("bottle", "jar", "flask", "box", "prism", "vase")
@@ -29,6 +36,10 @@ def lathe(profile: np.ndarray, segments: int = 48) -> tuple[np.ndarray, np.ndarr
     """
     if profile[0, 0] != 0.0 or profile[-1, 0] != 0.0:
         raise ValueError(f"a lathe profile must start and end on the axis (r = 0), got {profile.tolist()}")
+    # A repeated point (where two rounded corners meet) makes a ring of zero-area faces, whose vertex
+    # normals come out NaN and make rough glass return NaN samples: keep one of each run.
+    keep = np.concatenate([[True], np.linalg.norm(np.diff(profile, axis=0), axis=1) > 1e-9])
+    profile = profile[keep]
     ang = np.linspace(0.0, 2.0 * math.pi, segments, endpoint=False)
     ring = np.stack([np.cos(ang), np.sin(ang)], axis=1)
     inner = profile[1:-1]
@@ -166,20 +177,87 @@ def sample_glass(kind: str, rng: np.random.Generator) -> dict[str, Any]:
     return o
 
 
+_OPAQUE_SIZES = {  # kind: (radius or half width, height or thickness) ranges in metres
+    "box": ((0.02, 0.08), (0.03, 0.2)),
+    "cylinder": ((0.02, 0.06), (0.03, 0.15)),
+    "sphere": ((0.02, 0.06), (0.0, 0.0)),
+    "book": ((0.06, 0.12), (0.01, 0.05)),
+    "phone": ((0.033, 0.04), (0.007, 0.01)),
+    "mug": ((0.035, 0.05), (0.08, 0.11)),
+    "can": ((0.03, 0.034), (0.1, 0.125)),
+    "bottle": ((0.025, 0.045), (0.15, 0.28)),
+}
+_LYING = {"cylinder": 0.2, "can": 0.15, "bottle": 0.25}
+
+
 def sample_opaque(rng: np.random.Generator) -> dict[str, Any]:
-    """One opaque distractor: a diffuse, plastic or metal box, cylinder or sphere."""
-    kind = str(rng.choice(OPAQUE_KINDS))
-    radius, height = float(rng.uniform(0.02, 0.06)), float(rng.uniform(0.03, 0.15))
+    """One opaque object: a box, cylinder, sphere, book, phone, mug, can or bottle; diffuse, plastic or
+    metal; a third black or dark and glossy (what a depth camera loses and a mask head mistakes for glass)."""
+    kind = str(rng.choice(OPAQUE_KINDS, p=OPAQUE_WEIGHTS))
+    (r0, r1), (h0, h1) = _OPAQUE_SIZES[kind]
+    radius, height = float(rng.uniform(r0, r1)), float(rng.uniform(h0, h1))
     look = str(rng.choice(("diffuse", "plastic", "metal"), p=(0.4, 0.4, 0.2)))
+    if kind in ("phone", "can"):
+        look = "plastic" if kind == "phone" else "metal"
+    dark = kind == "phone" or rng.random() < 0.33
     o: dict[str, Any] = {"kind": kind, "radius": radius, "height": height, "glass": False, "look": look}
-    o["color"] = rng.uniform(0.03, 0.95, 3).tolist()
-    o["roughness"] = float(rng.uniform(0.05, 0.4))
-    o["profile"] = [[0, 0], [radius, 0], [radius, height], [0, height]] if kind == "cylinder" else None
-    o["segments"], o["water"], o["lying"] = 48, None, bool(kind == "cylinder" and rng.random() < 0.2)
+    o["color"] = rng.uniform(0.005, 0.05) * rng.uniform(0.8, 1.0, 3) if dark else rng.uniform(0.03, 0.95, 3)
+    o["color"] = o["color"].tolist()
+    o["roughness"] = float(rng.uniform(0.02, 0.12) if dark else rng.uniform(0.05, 0.4))
+    o["sensor_dropout"] = bool(look == "metal" or (dark and look == "plastic"))
+    o["segments"], o["water"], o["profile"] = 48, None, None
+    if kind in ("cylinder", "can"):
+        o["profile"] = [[0, 0], [radius, 0], [radius, height], [0, height]]
+    elif kind in ("mug", "bottle"):
+        wall = float(rng.uniform(0.003, 0.006))
+        outer, cavity_z = (
+            ([(radius, 0.0), (radius, height)], None)
+            if kind == "mug"
+            else outer_profile(kind, radius, height, rng)
+        )
+        o["profile"] = hollow_profile(outer, wall, cavity_z).tolist()
+    o["lying"] = bool(rng.random() < _LYING.get(kind, 0.0))
     return o
+
+
+def sample_attachments(glass: dict[str, Any], index: int, rng: np.random.Generator) -> list[dict[str, Any]]:
+    """A glass bottle's or jar's printed label (a band around its body; `part_of` its index, so in its
+    mask) and opaque cap (not in the mask), as objects placed with it."""
+    out: list[dict[str, Any]] = []
+    if glass["kind"] not in ("bottle", "jar") or glass["lying"]:
+        return out
+    r, h = glass["radius"], glass["height"]
+    if rng.random() < 0.35:  # an open tube (Mitsuba's cylinder) just outside the straight body
+        z0 = float(rng.uniform(0.1, 0.2)) * h
+        label = _attached("label", r * 1.01, float(rng.uniform(0.12, 0.22)) * h, rng, index, None)
+        out.append(label | {"z0": z0})
+    if rng.random() < 0.4:
+        lip = max(p[0] for p in glass["profile"] if p[1] >= h - 1e-6)
+        rc, hc = lip * 1.15, float(rng.uniform(0.012, 0.03))
+        out.append(_attached("cap", rc, hc, rng, None, [[0, h], [rc, h], [rc, h + hc], [0, h + hc]]))
+    return out
+
+
+def _attached(kind: str, radius: float, height: float, rng, part_of: int | None, profile) -> dict[str, Any]:
+    look = str(rng.choice(("diffuse", "plastic", "metal"), p=(0.5, 0.35, 0.15)))
+    return {
+        "kind": kind,
+        "radius": radius,
+        "height": height,
+        "glass": False,
+        "look": look,
+        "color": rng.uniform(0.02, 0.95, 3).tolist(),
+        "roughness": float(rng.uniform(0.05, 0.4)),
+        "sensor_dropout": look == "metal",
+        "segments": 48,
+        "water": None,
+        "profile": profile,
+        "lying": False,
+        "part_of": part_of,
+    }
 
 
 def footprint(o: dict[str, Any]) -> float:
     """Radius of the object's footprint on the table (lying objects are as long as they are tall)."""
-    r = o["radius"] * (1.45 if o["kind"] == "box" else 1.0)
+    r = o["radius"] * {"box": 1.45, "book": 1.6, "phone": 2.3}.get(o["kind"], 1.0)
     return max(r, o["height"] / 2) if o["lying"] else r

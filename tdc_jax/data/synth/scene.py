@@ -1,12 +1,15 @@
 """Random tabletop scenes, camera rigs and viewpoints, as plain data.
 
-A scene: 1-8 glass objects (standing, lying, touching, occluding each other) and 0-3 opaque distractors
-on a textured table; in some scenes a wall behind or a second surface (a shelf-like block); a constant
-environment term plus 1-3 rectangular area lights of random size, colour temperature and intensity.
+A scene: 1-8 glass objects (standing, lying, touching, occluding each other; bottles and jars with labels
+and caps) and 0-7 opaque objects (books, phones, mugs, cans, bottles, boxes; many black, glossy or metal)
+on a table textured with a photograph or a procedural pattern; in some scenes a wall behind or a second
+surface (a shelf-like block); light from a photographed HDR environment (70%) or a constant term, plus
+1-3 rectangular area lights of random size, colour temperature and intensity.
 
 A rig (drawn per scene): camera 1 and camera 2 with intrinsics drawn around a RealSense D435's, an
-L515's or a generic 640x480 camera's, at 4:3 or 16:9; camera 2 5-25 cm beside camera 1, converging.
-A viewpoint: 0.3-1.3 m from the objects, looking down 20-80 degrees, rolled up to 10 degrees.
+L515's or (at 4:3) a Kinect v1's, or (at 16:9) a generic camera's; camera 2 5-25 cm beside camera 1,
+converging. A viewpoint as people hold a camera: half of them close (0.28-0.6 m, one object filling up to
+half of the view), the rest 0.6-1.35 m; looking down 20-90 degrees, rolled up to 10 degrees.
 """
 
 from __future__ import annotations
@@ -17,15 +20,15 @@ from typing import Any
 import cv2
 import numpy as np
 
-from tdc_jax.data.synth import objects
+from tdc_jax.data.synth import assets, objects
 
 # Focal length / image width of each camera model at each aspect, from their published calibrations:
 # D435 colour 927 px at 1280x720 (its 640x480 mode: 615 px), L515 colour 902 px at 1280x720 (4:3: 600 px
-# at 640), a generic 640x480 camera (Kinect v1: 525 px) 0.8-0.95 of its width.
+# at 640); "generic" is a Kinect v1 at 4:3 (525 px at 640x480) and a wider camera at 16:9, drawn +-8%.
 CAMERA_MODELS = {
     "D435": {"16:9": 927.17 / 1280, "4:3": 615.0 / 640},
     "L515": {"16:9": 902.40 / 1280, "4:3": 600.0 / 640},
-    "generic": {"16:9": 0.7, "4:3": 0.87},
+    "generic": {"16:9": 0.7, "4:3": 525.0 / 640},
 }
 ASPECTS = {"4:3": 3 / 4, "16:9": 9 / 16}
 
@@ -96,9 +99,27 @@ def _noise(rng: np.random.Generator, size: int, cells: int) -> np.ndarray:
     )
 
 
-def texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
-    """A random surface texture (size, size, 3) float32 in [0, 1] in random colours: multi-scale noise,
-    stripes, checks, a cloth-like weave, wood-like grain, or a plain surface with faint noise."""
+def photo_texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
+    """A random crop of a shipped photograph (`assets.PHOTOS`), at a random scale, mirrored or turned,
+    tinted, sometimes grey: (size, size, 3) float32 linear reflectance in [0, 0.95]."""
+    img = assets.photo(str(rng.choice(assets.PHOTOS)))
+    h, w = img.shape[:2]
+    side = int(rng.uniform(0.35, 1.0) * min(h, w))
+    y, x = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))
+    crop = cv2.resize(img[y : y + side, x : x + side], (size, size), interpolation=cv2.INTER_AREA)
+    crop = np.rot90(crop, int(rng.integers(4)))[:, :: 1 if rng.random() < 0.5 else -1]
+    if rng.random() < 0.2:
+        crop = np.repeat(crop.mean(-1, keepdims=True), 3, axis=-1)
+    tint = rng.uniform(0.7, 1.0, 3) * rng.uniform(0.75, 1.2)
+    return np.clip(crop * tint, 0.0, 0.95).astype(np.float32)
+
+
+def texture(rng: np.random.Generator, size: int = 256, photo: float = 0.0) -> np.ndarray:
+    """A random surface texture (size, size, 3) float32 in [0, 1]: with probability `photo` a photograph
+    (`photo_texture`); else, in random colours, multi-scale noise, stripes, checks, a cloth-like weave,
+    wood-like grain, or a plain surface with faint noise."""
+    if rng.random() < photo:
+        return photo_texture(rng, size)
     c0, c1 = rng.uniform(0.03, 0.9, 3), rng.uniform(0.03, 0.9, 3)
     yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) / size
     style = str(rng.choice(("noise", "stripes", "checks", "weave", "wood", "plain")))
@@ -123,7 +144,7 @@ def texture(rng: np.random.Generator, size: int = 256) -> np.ndarray:
         t = t**2
     else:
         c1, t = c0, np.zeros((size, size), np.float32)
-    t = np.clip(t + rng.normal(0, rng.uniform(0.02, 0.12), t.shape), 0, 1)[..., None]
+    t = np.clip(t + rng.normal(0, rng.uniform(0.01, 0.06), t.shape), 0, 1)[..., None]
     return (c0 * (1 - t) + c1 * t).astype(np.float32)
 
 
@@ -162,16 +183,18 @@ def sample_scene(rng: np.random.Generator) -> dict[str, Any]:
         objects.sample_glass(str(rng.choice(objects.GLASS_KINDS, p=objects.GLASS_WEIGHTS)), rng)
         for _ in range(n_glass)
     ]
-    opaque = [objects.sample_opaque(rng) for _ in range(int(rng.integers(0, 4)))]
+    opaque = [objects.sample_opaque(rng) for _ in range(int(rng.integers(0, 8)))]
     objs = glass + opaque
     _place(objs, rng)
+    for i, g in enumerate(glass):  # labels and caps go where their bottle stands
+        objs += [a | {k: g[k] for k in ("x", "y", "yaw")} for a in objects.sample_attachments(g, i, rng)]
     lights = []
     for _ in range(int(rng.integers(1, 4))):
         az, r = rng.uniform(0, 2 * math.pi), rng.uniform(0.0, 1.2)
         lights.append(
             {
-                # Above the highest camera (1.4 m): a light between the camera and the table would hide it.
-                "position": [r * math.cos(az), r * math.sin(az), float(rng.uniform(1.5, 2.5))],
+                # Above the highest camera (1.6 m): a light between the camera and the table would hide it.
+                "position": [r * math.cos(az), r * math.sin(az), float(rng.uniform(1.8, 2.8))],
                 "size": [float(rng.uniform(0.1, 1.0)), float(rng.uniform(0.1, 1.0))],
                 "yaw": float(rng.uniform(0, math.pi)),
                 "color": blackbody_rgb(float(rng.uniform(2700, 6500))),
@@ -193,12 +216,20 @@ def sample_scene(rng: np.random.Generator) -> dict[str, Any]:
             ],
             "yaw": float(rng.uniform(0, math.pi)),
         }
+    hdri = None
+    if rng.random() < 0.7:
+        hdri = {
+            "name": str(rng.choice(assets.HDRIS)),
+            "yaw": float(rng.uniform(0, 2 * math.pi)),
+            "mean_radiance": float(rng.uniform(0.1, 0.8)),
+        }
     return {
         "objects": objs,
-        "table_texture": texture(rng),
-        "wall_texture": texture(rng),
-        "floor_texture": texture(rng),
-        "shelf_texture": texture(rng),
+        "table_texture": texture(rng, photo=0.5),
+        "wall_texture": texture(rng, photo=0.6),
+        "floor_texture": texture(rng, photo=0.5),
+        "shelf_texture": texture(rng, photo=0.5),
+        "hdri": hdri,
         "table_uv_scale": float(rng.uniform(1.0, 6.0)),
         "table_half_size": [float(rng.uniform(0.5, 1.0)), float(rng.uniform(0.4, 0.8))],
         "table_height": float(rng.uniform(0.6, 0.9)),
@@ -210,16 +241,22 @@ def sample_scene(rng: np.random.Generator) -> dict[str, Any]:
 
 
 def sample_perspective(rng: np.random.Generator, scene: dict[str, Any]) -> np.ndarray:
-    """Camera-1-to-world (4, 4): 0.3-1.3 m from a point of the object cluster (at least 3x the tallest glass
-    object's height), looking down 20-80 degrees, rolled by up to 10 degrees."""
+    """Camera-1-to-world (4, 4), looking down 20-90 degrees, rolled by up to 10 degrees. Half the views
+    are close-ups, 0.28-0.6 m from one glass object (at least twice its height away, so it fills up to
+    about half of the view); the others 0.6-1.35 m from a point of the object cluster."""
     glass = [o for o in scene["objects"] if o["glass"]] or scene["objects"]
     pick = glass[int(rng.integers(len(glass)))]
     centre = np.mean([[o["x"], o["y"]] for o in glass], axis=0)
-    xy = centre + rng.uniform(0.0, 1.0) * (np.array([pick["x"], pick["y"]]) - centre)
+    close = rng.random() < 0.5
+    xy = centre + (1.0 if close else rng.uniform(0.0, 1.0)) * (np.array([pick["x"], pick["y"]]) - centre)
     target = np.array([*(xy + rng.uniform(-0.03, 0.03, 2)), rng.uniform(0.02, 0.1)])
-    # Tall objects are photographed from further away (they fill 3-13% of real frames, not the whole).
-    near = min(max(0.3, 3.0 * max(o["height"] for o in glass)), 0.9)
-    az, el, dist = rng.uniform(0, 2 * math.pi), math.radians(rng.uniform(20, 80)), rng.uniform(near, 1.3)
+    # Nearer than 0.28 m a D435 measures nothing; beyond 1.35 m the far objects leave the planes' 1.5 m.
+    if close:
+        near = min(max(0.28, 2.0 * pick["height"]), 0.55)
+        dist = rng.uniform(near, 0.6)
+    else:
+        dist = rng.uniform(0.6, 1.35)
+    az, el = rng.uniform(0, 2 * math.pi), math.radians(rng.uniform(20, 90))
     eye = target + dist * np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
     C = look_at(eye, target)
     C[:3, :3] = C[:3, :3] @ rot_z(math.radians(rng.uniform(-10, 10)))

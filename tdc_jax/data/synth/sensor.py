@@ -36,14 +36,13 @@ MEASURED = {
 }
 STEREO_BASELINE_M = 0.05  # D435's depth imagers (50 mm); the shadow band scales with it
 # What differs by render version (`render.RENDER_VERSION`); dropout ranges are (low, high) of a per-view
-# uniform draw. Version 4 (the pretrained network's training set) let glass cast the stereo shadow like an
-# opaque object: the ring around the objects lost 19.8% of its pixels on average over that set's 3,000
-# views, at the top of the measured 4-20%, and 24.6% on the sensor test's small render (the shadow alone
-# covered 12-23% of the ring). The projector's pattern and the second imager see through glass, so from
-# version 5 only opaque surfaces cast it (14.0% on the same test render).
+# uniform draw. Version 4 (the first pretrained network's training set) let glass cast the stereo shadow
+# like an opaque object: the ring around the objects lost 19.8% of its pixels on average over that set's
+# 3,000 views, at the top of the measured 4-20% (the shadow alone covered 12-23% of the ring). The
+# projector's pattern and the second imager see through glass, so from version 5 only opaque surfaces
+# cast it. Only the version this code renders is kept.
 SENSOR_PARAMS = {
-    4: {"edge_dropout": (0.05, 0.35), "near_glass_dropout": (0.0, 0.05), "glass_casts_shadow": True},
-    5: {"edge_dropout": (0.05, 0.35), "near_glass_dropout": (0.0, 0.05), "glass_casts_shadow": False},
+    6: {"edge_dropout": (0.05, 0.35), "near_glass_dropout": (0.0, 0.05), "glass_casts_shadow": False},
 }
 
 
@@ -90,7 +89,7 @@ def simulate_sensor(
     z_bg: np.ndarray,
     obj: np.ndarray,
     glass_ids: np.ndarray,
-    metal_ids: np.ndarray,
+    lossy_ids: np.ndarray,
     luminance: np.ndarray,
     normals: np.ndarray,
     fx: float,
@@ -100,8 +99,9 @@ def simulate_sensor(
     """Raw depth (H, W) metres, 0 where the sensor returns nothing.
 
     z_gt: rendered z-depth with the glass; z_bg: with the glass removed (what the pattern meets through
-    it); obj: object index hit per pixel (-1 for the surroundings); glass_ids / metal_ids: indices of
-    glass and metal objects; luminance: the rendered RGB's luminance (H, W) in [0, 1] (a stand-in for IR
+    it); obj: object index hit per pixel (-1 for the surroundings); glass_ids / lossy_ids: indices of
+    glass objects and of opaque ones whose surface loses depth (metal, black glossy plastic); luminance:
+    the rendered RGB's luminance (H, W) in [0, 1] (a stand-in for IR
     albedo); normals: camera-frame unit normals (H, W, 3); fx: focal length in pixels; version: the
     render version whose SENSOR_PARAMS apply.
     """
@@ -132,9 +132,9 @@ def simulate_sensor(
     facing = np.abs(normals[..., 2])
     lost |= (facing < 0.15) & (rng.random((h, w)) < 0.6)
     dark = luminance < rng.uniform(0.02, 0.1)
-    lost |= dark & (smooth_field((h, w), 30, rng) < 0.7)
-    metal = np.isin(obj, metal_ids)
-    lost |= metal & (smooth_field((h, w), 25, rng) < rng.uniform(0.3, 0.8))
+    lost |= dark & (smooth_field((h, w), 30, rng) < 0.5)
+    lossy = np.isin(obj, lossy_ids)
+    lost |= lossy & (smooth_field((h, w), 25, rng) < rng.uniform(0.2, 0.6))
     lost |= smooth_field((h, w), rng.uniform(4, 16), rng) < rng.uniform(0.0, 0.12)
     near = cv2.dilate(glass.astype(np.uint8), np.ones((k + 2, k + 2), np.uint8)) > 0
     lost |= near & ~glass & (rng.random((h, w)) < rng.uniform(*params["near_glass_dropout"]))
