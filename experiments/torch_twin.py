@@ -407,6 +407,10 @@ class TorchTDCNet(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
+        if cfg.fill_input_holes:
+            raise ValueError(
+                "TorchTDCNet: fill_input_holes is not ported (the twin would compare another input)"
+            )
         self.cfg = cfg
         self.single_view = SingleViewUNet(cfg)
         self.features = SPPFeatures(cfg)

@@ -79,3 +79,8 @@ def test_from_flax_refuses_a_twin_of_another_shape():
     with pytest.raises(ValueError, match="Flax shape"):
         model.config = other  # the twin is built from the config, the values from the state
         torch_twin.from_flax(model)
+
+
+def test_twin_refuses_what_it_does_not_port():
+    with pytest.raises(ValueError, match="fill_input_holes is not ported"):
+        torch_twin.TorchTDCNet(ModelConfig.preset("tiny", fill_input_holes=True))
