@@ -317,7 +317,8 @@ def _add_network_arguments(p: argparse.ArgumentParser) -> None:
         nargs="?",
         const="",
         metavar="NAME",
-        help="a pretrained network shipped with tdc-jax instead of --workdir (default NAME: the default one)",
+        help="a pretrained network instead of --workdir: the name of one shipped with tdc-jax (default: the "
+        "default one), or a folder holding one (a path with a '/', e.g. ./mynet)",
     )
     p.add_argument("--step", type=int, help="with --workdir: checkpoint step (default: the latest)")
 
@@ -425,6 +426,8 @@ def _evaluate(args: argparse.Namespace) -> int:
                 raise ValueError(
                     "--pretrained needs --out (a network shipped in the package has no run directory)"
                 )
+            if not args.data:  # its config's data.root is relative: it would render a training set here
+                raise ValueError("--pretrained needs the data to score: give --data DIR (or --frames DIR)")
             out = Path(args.out)
             _refuse_existing_out(out, args.overwrite)
             network = _load_network(args)

@@ -22,7 +22,9 @@ import json
 import pickle
 import platform
 import threading
-from collections.abc import Mapping
+import zipfile
+import zlib
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import flax
@@ -82,41 +84,70 @@ def forward_maps(
 # Weights by path, and networks whose forward programs are cached on disk
 
 
-def weights_of(model: nnx.Module) -> dict[str, np.ndarray]:
-    """{dotted path: float32 array} of every parameter and BatchNorm statistic of `model`."""
+def _weight_vars(state: nnx.State) -> dict[str, nnx.Variable]:
+    """{dotted path: variable} of every parameter and BatchNorm statistic in `state`."""
     return {
-        ".".join(map(str, path)): np.asarray(var.get_value(), np.float32)
-        for path, var in nnx.to_flat_state(nnx.state(model))
-        if isinstance(var, nnx.Param | nnx.BatchStat)
-    }
-
-
-def set_weights(model: nnx.Module, weights: Mapping[str, np.ndarray]) -> None:
-    """Set every parameter and BatchNorm statistic of `model` from `weights` (`weights_of`'s layout);
-    ValueError when a path is missing or unknown, or a shape differs, before anything is changed."""
-    state = nnx.state(model)
-    have = {
         ".".join(map(str, path)): var
         for path, var in nnx.to_flat_state(state)
         if isinstance(var, nnx.Param | nnx.BatchStat)
     }
+
+
+def weights_of(model: nnx.Module) -> dict[str, np.ndarray]:
+    """{dotted path: float32 array} of every parameter and BatchNorm statistic of `model`."""
+    return {
+        key: np.asarray(var.get_value(), np.float32) for key, var in _weight_vars(nnx.state(model)).items()
+    }
+
+
+def _listed(keys: list[str]) -> str:
+    return ", ".join(keys[:3]) + (", ..." if len(keys) > 3 else "")
+
+
+def weights_problem(model: nnx.Module, weights: Mapping[str, np.ndarray]) -> str | None:
+    """Why `weights` do not fit `model` (arrays missing or unknown, or the first of the shapes that
+    differ), None when they fit. `model` may be abstract (`nnx.eval_shape`): only its shapes are read."""
+    have = {key: np.shape(var.get_value()) for key, var in _weight_vars(nnx.state(model)).items()}
     missing, unknown = sorted(set(have) - set(weights)), sorted(set(weights) - set(have))
     if missing or unknown:
-        raise ValueError(f"the weights do not fit the network: missing {missing[:3]}, unknown {unknown[:3]}")
-    for key, var in have.items():
-        if np.shape(weights[key]) != np.shape(var.get_value()):
-            raise ValueError(
-                f"{key} has shape {np.shape(weights[key])}, the network {np.shape(var.get_value())}"
-            )
-    for key, var in have.items():
+        parts = [
+            f"{len(keys)} {what} ({_listed(keys)})"
+            for what, keys in (("of its arrays missing", missing), ("arrays it does not have", unknown))
+            if keys
+        ]
+        return " and ".join(parts)
+    differ = [key for key, shape in have.items() if np.shape(weights[key]) != shape]
+    if differ:
+        key = differ[0]
+        return (
+            f"{len(differ)} of its {len(have)} arrays of other shapes, e.g. {key} has shape "
+            f"{np.shape(weights[key])}, the network {have[key]}"
+        )
+    return None
+
+
+def set_weights(model: nnx.Module, weights: Mapping[str, np.ndarray]) -> None:
+    """Set every parameter and BatchNorm statistic of `model` from `weights` (`weights_of`'s layout);
+    ValueError (`weights_problem`) when they do not fit, before anything is changed."""
+    if (problem := weights_problem(model, weights)) is not None:
+        raise ValueError(f"the weights do not fit the network: {problem}")
+    state = nnx.state(model)
+    for key, var in _weight_vars(state).items():
         var.set_value(np.asarray(weights[key], np.float32))
     nnx.update(model, state)
 
 
 def read_weights(path: str | Path) -> dict[str, np.ndarray]:
-    """The weights in an .npz file of `weights_of`'s layout (a shipped network's weights.npz)."""
-    with np.load(path, allow_pickle=False) as weights:
-        return {k: weights[k] for k in weights.files}
+    """The weights in an .npz file of `weights_of`'s layout (a shipped network's weights.npz); ValueError
+    naming the file when it is damaged or not such a file (a missing one is a FileNotFoundError)."""
+    try:
+        with np.load(path, allow_pickle=False) as weights:
+            return {k: weights[k] for k in weights.files}
+    except (ValueError, EOFError, zipfile.BadZipFile, zlib.error) as e:
+        first = str(e).split(". ")[0] or "no message"
+        raise ValueError(
+            f"{path} is not a readable weights file, damaged or not an .npz ({type(e).__name__}: {first})"
+        ) from e
 
 
 @functools.cache
@@ -210,6 +241,10 @@ class Network:
     config: object  # ModelConfig
     weights: Mapping[str, np.ndarray]
     model: nnx.Module | None = None
+    # The error for weights that do not fit `config`, from `weights_problem`'s text: the one who read them
+    # names the file and what to do (`pretrained.load_network`); None: `set_weights`' ValueError. Found
+    # when a program is traced (a cached program was traced from weights of the same shapes).
+    misfit: Callable[[str], Exception] | None = None
 
     @classmethod
     def of(cls, model: nnx.Module) -> Network:
@@ -307,8 +342,12 @@ class Network:
         if self.model is None:
             from tdc_jax.model import TDCNet
 
-            self.model = TDCNet(self.config, rngs=nnx.Rngs(0))
-            set_weights(self.model, {k: np.asarray(v) for k, v in self.weights.items()})
+            model = TDCNet(self.config, rngs=nnx.Rngs(0))
+            weights = {k: np.asarray(v) for k, v in self.weights.items()}
+            if self.misfit is not None and (problem := weights_problem(model, weights)) is not None:
+                raise self.misfit(problem)
+            set_weights(model, weights)
+            self.model = model
         graphdef, state = eval_split(self.model)
         flat = list(nnx.to_flat_state(state))
 
@@ -334,4 +373,5 @@ __all__ = [
     "read_weights",
     "set_weights",
     "weights_of",
+    "weights_problem",
 ]

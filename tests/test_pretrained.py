@@ -121,3 +121,111 @@ def test_train_init_from_pretrained_name_means_its_verified_weights_file(
     assert set(weights) == set(want) and all(np.array_equal(weights[k], want[k]) for k in want)
     assert main([*args, "--set", "init_from=pretrained:nope"]) == 2
     assert "no pretrained network 'nope'" in capsys.readouterr().err
+
+
+def _copied(folder, to, change=None):
+    """`folder` copied to `to`, `change(copy)` applied, and its manifest made to match again (a network
+    copied elsewhere, or rewritten by hand: the SHA-256 then checks nothing)."""
+    import shutil
+
+    copy = shutil.copytree(folder, to)
+    if change is not None:
+        change(copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["sha256"] = {f: pretrained.sha256(copy / f) for f in pretrained.FILES}
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    return copy
+
+
+def test_a_network_is_named_or_given_as_a_folder_and_anything_else_is_a_type_error(
+    shipped, tmp_path, monkeypatch
+):
+    folder, _ = shipped
+    copy = _copied(folder, tmp_path / "elsewhere" / "mine")
+    monkeypatch.chdir(copy.parent)
+    for name in ("./mine", str(copy), copy):  # relative to the current directory, absolute, a Path
+        assert pretrained.load_network(name)[1].name == "smoke"
+    with pytest.raises(pretrained.PretrainedError, match=r"no pretrained network 'mine'.*shipped: tiny-test"):
+        pretrained.load("mine")  # a bare name is a shipped network's
+    with pytest.raises(TypeError, match="by name or folder.*not 123"):
+        pretrained.load(123)
+
+
+def test_a_damaged_weights_file_whose_manifest_matches_is_one_error_naming_it(shipped, tmp_path, capsys):
+    from tdc_jax.cli import main
+
+    folder, _ = shipped
+
+    def truncate(copy):
+        weights = copy / "weights.npz"
+        weights.write_bytes(weights.read_bytes()[: weights.stat().st_size // 2])
+
+    copy = _copied(folder, tmp_path / "elsewhere" / "cut", truncate)
+    with pytest.raises(
+        pretrained.PretrainedError, match=rf"{copy}/weights.npz is not a readable weights file"
+    ):
+        pretrained.load(copy)
+    out = tmp_path / "eval"
+    args = ["evaluate", "--pretrained", str(copy), "--data", str(tmp_path / "none"), "--out", str(out)]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {copy}/weights.npz is not a readable weights file") and "export" in err
+    assert "Traceback" not in err and not out.exists()
+
+
+def _edit_config(copy):
+    config = json.loads((copy / "config.json").read_text())
+    config["model"]["num_planes"] += 3
+    (copy / "config.json").write_text(json.dumps(config))
+
+
+def _drop_one_weight(copy):
+    with np.load(copy / "weights.npz") as weights:
+        kept = {k: weights[k] for k in weights.files[1:]}
+    np.savez(copy / "weights.npz", **kept)
+
+
+@pytest.mark.parametrize(
+    "change, problem",
+    [
+        (_edit_config, r"\d+ of its \d+ arrays of other shapes, e.g. \S+ has shape"),
+        (_drop_one_weight, "1 of its arrays missing"),
+    ],
+    ids=["config-edited", "weight-missing"],
+)
+def test_weights_that_do_not_fit_their_config_name_the_file_and_the_fix_on_every_path(
+    shipped, tmp_path, change, problem
+):
+    folder, _ = shipped
+    copy = _copied(folder, tmp_path / "elsewhere" / "changed", change)
+    said = (
+        rf"{copy}/weights.npz does not fit the network of {copy}/config.json \({problem}.*export the network"
+    )
+    with pytest.raises(pretrained.PretrainedError, match=said):
+        pretrained.load(copy)  # evaluate's path
+    network, config = pretrained.load_network(copy)  # predict's: found when its program is traced
+    with pytest.raises(pretrained.PretrainedError, match=said):
+        network(example_batch(1, 1, config.model.image_size))
+
+
+def test_a_manifest_without_its_checksums_is_named_not_the_weights(shipped):
+    folder, _ = shipped
+    manifest = json.loads((folder / "manifest.json").read_text())
+    del manifest["sha256"]
+    (folder / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(
+        pretrained.PretrainedError, match=r"manifest.json has no 'sha256' entry.*reinstall"
+    ) as e:
+        pretrained.load("tiny-test")
+    assert "does not match" not in str(e.value)
+
+
+def test_evaluate_with_a_pretrained_network_needs_the_data(shipped, tmp_path, monkeypatch, capsys):
+    """Its config's data.root is relative: without --data it would render a training set into the current
+    directory."""
+    from tdc_jax.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["evaluate", "--pretrained", "tiny-test", "--out", "eval", "--no-progress"]) == 2
+    assert "give --data DIR" in capsys.readouterr().err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["tiny-test"]  # no data/, no eval/

@@ -393,3 +393,139 @@ def test_out_of_memory_is_one_line_naming_what_to_lower(tmp_path, capsys, monkey
         "error: out of memory (RESOURCE_EXHAUSTED: Out of memory allocating 26324959088 bytes.)"
     )
     assert "lower --batch-size or model.image_size" in err
+
+
+def _shipped_weights() -> Path:
+    from tdc_jax import pretrained
+
+    if not pretrained.names():
+        pytest.skip("no network shipped")
+    return pretrained.weights_file()
+
+
+def _truncated_copy(tmp_path: Path) -> str:
+    weights = tmp_path / "broken" / "weights.npz"
+    weights.parent.mkdir()
+    weights.write_bytes(_shipped_weights().read_bytes()[:9000])
+    return str(weights)
+
+
+@pytest.mark.parametrize(
+    "init_from, error",
+    [
+        pytest.param(
+            lambda tmp_path: "pretrained:tabletop",
+            r"init_from='\S+/tabletop/weights.npz': the weights do not fit the network of config smoke "
+            r"\(\d+ arrays it does not have .*\)\. Train with the config they were trained with: "
+            r"--config pretrained",
+            id="other-widths",
+        ),
+        pytest.param(
+            _truncated_copy,
+            r"init_from='(\S+)': \1 is not a readable weights file, damaged or not an .npz \(BadZipFile",
+            id="truncated",
+        ),
+    ],
+)
+def test_unusable_init_from_weights_are_refused_before_the_data_leaving_nothing(
+    tmp_path, capsys, init_from, error
+):
+    _shipped_weights()
+    workdir, data = tmp_path / "run", tmp_path / "data"
+    args = ["train", "--config", "smoke", "--workdir", str(workdir), "--no-progress"]
+    assert main([*args, "--set", f"data.root={data}", "--set", f"init_from={init_from(tmp_path)}"]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.splitlines()
+    assert len(lines) == 1 and re.fullmatch(f"error: {error}.*", lines[0]), captured.err
+    assert "starting from the weights" not in captured.out
+    assert not workdir.exists() and not data.exists()  # nothing rendered, no run directory made
+
+
+def test_resume_with_another_config_is_refused_before_its_data_is_rendered(finished_run, tmp_path, capsys):
+    workdir = Path(shutil.copytree(finished_run, tmp_path / "run"))
+    before = _snapshot(workdir)
+    demo_data = tmp_path / "demo"
+    args = ["train", "--config", "demo", "--workdir", str(workdir), "--no-progress"]
+    assert main([*args, "--set", f"data.root={demo_data}"]) == 2
+    assert "were trained with a different model config" in capsys.readouterr().err
+    assert not demo_data.exists() and _snapshot(workdir) == before
+
+
+@pytest.mark.parametrize("existed", [False, True], ids=["new", "empty"])
+def test_a_run_that_fails_after_taking_its_directory_leaves_nothing(
+    smoke_set, tmp_path, monkeypatch, capsys, existed
+):
+    from tdc_jax.train import loop
+
+    def fails(*args, **kwargs):
+        raise ValueError("no optimizer today")
+
+    monkeypatch.setattr(loop, "make_optimizer", fails)  # once the directory is locked, before a step
+    workdir = tmp_path / "run"
+    if existed:
+        workdir.mkdir()
+    assert main(_train_args(workdir, smoke_set)) == 2
+    assert "no optimizer today" in capsys.readouterr().err
+    assert (list(workdir.iterdir()) == []) if existed else not workdir.exists()
+
+
+def test_sigterm_while_train_renders_its_data_stops_at_once_keeping_complete_perspectives(tmp_path):
+    """A render of about a minute here; SIGTERM 3 s into it. It used to render on to its end."""
+    from tdc_jax.data import render
+
+    data, workdir = tmp_path / "data", tmp_path / "run"
+    recipe = ["data.synthetic_scenes=6", "data.synthetic_perspectives=6", "data.synthetic_spp=32"]
+    recipe += ["data.synthetic_size=(64, 48)", f"data.root={data}"]
+    cmd = [sys.executable, "-m", "tdc_jax", "train", "--config", "smoke", "--workdir", str(workdir)]
+    cmd += ["--no-progress", *(a for item in recipe for a in ("--set", item))]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        deadline = time.monotonic() + 300
+        while not (data / "render_config.json").is_file() and proc.poll() is None:
+            assert time.monotonic() < deadline, "the render wrote no render_config.json in 300 s"
+            time.sleep(0.05)
+        time.sleep(3)
+        proc.send_signal(signal.SIGTERM)
+        sent = time.monotonic()
+        output, _ = proc.communicate(timeout=120)
+        took = time.monotonic() - sent
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, output[-3000:]
+    assert "stopped by SIGTERM before the first step" in output and "Traceback" not in output, output[-3000:]
+    assert took < 20, f"the run took {took:.1f} s to stop"
+    assert not (data / "metadata.json").exists()  # the render did not run to its end
+    config = json.loads((data / "render_config.json").read_text())
+    settings = {k: config[k] for k in sorted(config)}
+    for persp in data.glob("scene*/[0-9]"):
+        if (persp / "render.json").is_file():
+            assert render.perspective_problem(persp, settings) is None
+    assert not workdir.exists()
+
+
+def test_a_deleted_checkpoint_file_is_named_without_asyncio_tracebacks(finished_run, tmp_path, caplog):
+    """When one read of a restore fails, Orbax's other reads of the checkpoint fail too, into a loop it
+    closed; asyncio logged each with its traceback when it was collected (at any later time: seen twice
+    while a run recovered from a deleted chunk file). Such a record of a read of that checkpoint is
+    dropped; any other is kept. The collection is simulated: when it happens is up to the collector."""
+    import asyncio
+    import gc
+
+    from tdc_jax.train.checkpoint import CorruptCheckpointError, load_run
+
+    workdir = Path(shutil.copytree(finished_run, tmp_path / "run"))
+    for chunk in (workdir / "checkpoints" / "2" / "state" / "d").iterdir():
+        chunk.unlink()
+    with pytest.raises(CorruptCheckpointError, match="checkpoints/2: cannot read item"):
+        load_run(workdir)
+    loop = asyncio.new_event_loop()
+    for path in (workdir / "checkpoints" / "2" / "state" / "d" / "x", tmp_path / "other" / "x"):
+        future = loop.create_future()
+        future.set_exception(ValueError(f'NOT_FOUND: Error reading local file "{path}"'))
+        del future
+        gc.collect()
+    loop.close()
+    logged = [r.getMessage() for r in caplog.records if "never retrieved" in r.getMessage()]
+    assert len(logged) == 1 and str(tmp_path / "other") in logged[0], logged

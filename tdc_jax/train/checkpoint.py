@@ -174,14 +174,32 @@ def _quiet_orbax() -> Iterator[None]:
             logger.setLevel(level)
 
 
+# Step directories whose read failed (and was reported): what their orphaned reads log later is dropped.
+_FAILED_READS: set[str] = set()
+_NEVER_RETRIEVED = ("Future exception was never retrieved", "Task exception was never retrieved")
+
+
+class _OrphanedReadLogFilter(logging.Filter):
+    """Drops asyncio's record of a read's failure that nobody retrieved (logged with its traceback when
+    the future is collected, at any later time) when the read was of a checkpoint whose read failed."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        text = record.getMessage()
+        return not (text.startswith(_NEVER_RETRIEVED) and any(d in text for d in _FAILED_READS))
+
+
 def _install_orphaned_read_filter() -> None:
     """Keep quiet about the reads that Orbax leaves behind when one array of a restore fails.
 
     Orbax gathers the reads of all arrays on an event loop that it closes as soon as one fails; the
     other reads then complete into the closed loop (tensorstore reports each "Event loop is closed" as
-    an unraisable exception) and their coroutines are destroyed unfinished (unraisable too). Both arrive
-    at any time after the failure, so the filter stays for the process's life; it drops only these two
-    signatures and hands every other unraisable exception to the hook it replaced."""
+    an unraisable exception), their coroutines are destroyed unfinished (unraisable too), and the failed
+    ones are logged by asyncio as never retrieved. All arrive at any time after the failure, so the
+    filters stay for the process's life; they drop only these signatures and hand every other unraisable
+    exception to the hook it replaced."""
+    asyncio_logger = logging.getLogger("asyncio")
+    if not any(isinstance(f, _OrphanedReadLogFilter) for f in asyncio_logger.filters):
+        asyncio_logger.addFilter(_OrphanedReadLogFilter())
     if getattr(sys.unraisablehook, "_tdc_orphaned_read_filter", False):
         return
     previous = sys.unraisablehook
@@ -526,6 +544,7 @@ class Checkpointer:
                         f"version?): {_summary(error)}"
                     ) from None
                 where = _file_in(error, step_dir) or step_dir
+                _FAILED_READS.add(str(step_dir))
                 raise CorruptCheckpointError(
                     where, f"cannot read item(s) {', '.join(items)}: {_summary(error)}"
                 ) from None
@@ -592,9 +611,4 @@ def start_weights(init_from: str) -> dict[str, np.ndarray]:
     from tdc_jax.inference import read_weights, weights_of
 
     path = init_source(init_from)
-    if path.is_dir():
-        return weights_of(load_run(path)[0])
-    try:
-        return read_weights(path)
-    except (OSError, ValueError) as e:
-        raise ValueError(f"not a readable weights file ({e})") from e
+    return weights_of(load_run(path)[0]) if path.is_dir() else read_weights(path)

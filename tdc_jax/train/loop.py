@@ -41,7 +41,6 @@ from tdc_jax.train.checkpoint import (
     Checkpointer,
     CorruptCheckpointError,
     check_same_model,
-    init_source,
     start_weights,
 )
 from tdc_jax.train.config import TrainConfig
@@ -132,7 +131,9 @@ def _check_sources(config: TrainConfig, train_source: Any, val_source: Any) -> N
         )
 
 
-def _check_resume(saved: TrainConfig, config: TrainConfig, workdir: Path, intended: Collection[str]) -> None:
+def _refuse_another_run(
+    saved: TrainConfig, config: TrainConfig, workdir: Path, intended: Collection[str]
+) -> None:
     """A resumed run must be the same run: same network; a changed data root only when asked for."""
     check_same_model(saved, config, workdir)
     if saved.data.root != config.data.root and "data.root" not in intended:
@@ -140,6 +141,25 @@ def _check_resume(saved: TrainConfig, config: TrainConfig, workdir: Path, intend
             f"the run in {workdir} trained on data.root={saved.data.root!r}, not {config.data.root!r}; "
             "pass --set data.root=... to change it on purpose, or use another --workdir"
         )
+
+
+def _refuse_another_run_early(config: TrainConfig, workdir: Path, intended: Collection[str]) -> None:
+    """`_refuse_another_run` against the latest checkpoint, read without taking the run: the data (maybe
+    minutes of rendering) is prepared only for a run that can resume. An unreadable config is left to the
+    start, which falls back to an older checkpoint."""
+    reader = Checkpointer.of_run(workdir)
+    try:
+        if reader.latest_step() is not None:
+            _refuse_another_run(reader.read_config(), config, workdir, intended)
+    except CorruptCheckpointError:
+        pass
+    finally:
+        reader.close()
+
+
+def _check_resume(saved: TrainConfig, config: TrainConfig, workdir: Path, intended: Collection[str]) -> None:
+    """`_refuse_another_run`, then a warning naming every other change."""
+    _refuse_another_run(saved, config, workdir, intended)
     a, b = _flat(saved.to_dict()), _flat(config.to_dict())
     changed = {k: (a.get(k), b.get(k)) for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)}
     if changed:
@@ -157,6 +177,37 @@ def _flat(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
         else:
             out[f"{prefix}{k}"] = v
     return out
+
+
+def _trained_with(init_from: Path) -> str:
+    """The --config that the weights `init_from` names were trained with, from the config.json that a run
+    directory holds and that a network folder holds beside its weights."""
+    saved = (init_from if init_from.is_dir() else init_from.parent) / "config.json"
+    try:
+        return f"--config {json.loads(saved.read_text())['name']} (the config in {saved})"
+    except (OSError, ValueError, KeyError, TypeError):
+        return "the config they were trained with"
+
+
+def _check_init_from(config: TrainConfig) -> None:
+    """Refuse an init_from that names nothing usable or weights that do not fit config's network, before
+    any data is read or anything is cleared (the weights are read again when the state is made)."""
+    from flax import nnx
+
+    from tdc_jax.inference import weights_problem
+    from tdc_jax.model import TDCNet
+
+    try:
+        weights = start_weights(config.init_from)
+    except (ValueError, OSError) as e:
+        raise ValueError(f"init_from={config.init_from!r}: {e}") from e
+    network = nnx.eval_shape(lambda: TDCNet(config.model, rngs=nnx.Rngs(0)))  # shapes only: no init
+    if (problem := weights_problem(network, weights)) is not None:
+        raise ValueError(
+            f"init_from={config.init_from!r}: the weights do not fit the network of config {config.name} "
+            f"({problem}). Train with the config they were trained with: "
+            f"{_trained_with(Path(config.init_from))}"
+        )
 
 
 @dataclasses.dataclass
@@ -257,22 +308,26 @@ def open_run(
     main = distributed.is_main_process()
     if main:
         rundir.check_workdir(workdir, overwrite)
+    if (workdir / CHECKPOINT_DIR).is_dir() and not overwrite:
+        _refuse_another_run_early(config, workdir, intended)
     if config.init_from is not None:  # before --overwrite clears anything
-        try:
-            init_source(config.init_from)
-        except ValueError as e:
-            raise ValueError(f"init_from={config.init_from!r}: {e}") from e
-    if train_source is None:
-        train_source = sources.build(config.data, config.model, config.data.train_split)
-    if val_source is None:
-        val_source = sources.build(config.data, config.model, config.data.val_split)
+        _check_init_from(config)
+    with signals.raising():  # nothing to save yet: a signal stops a render at once
+        if train_source is None:
+            train_source = sources.build(config.data, config.model, config.data.train_split)
+        if val_source is None:
+            val_source = sources.build(config.data, config.model, config.data.val_split)
     _check_sources(config, train_source, val_source)
     mesh = distributed.make_mesh()
     local_bs = distributed.local_batch_size(config.batch_size, mesh)
+    existed = workdir.exists()
+    new = main and not (existed and any(workdir.iterdir()))
     with contextlib.ExitStack() as opened:  # closes what was opened unless the Run takes it over
         lock = rundir.lock(workdir) if main else None
         if lock is not None:
             opened.callback(lock.close)
+        if new:  # a run that cannot start leaves nothing behind (removed before the lock is let go)
+            opened.push(lambda failed, *_: rundir.remove_unstarted(workdir, existed) if failed else None)
         if main and overwrite:
             rundir.clear_artefacts(workdir)
         _sync("tdc-jax workdir ready")
@@ -486,6 +541,10 @@ def train(
             val_source=val_source,
             intended=intended,
         )
+    except signals.Interrupted as e:
+        signals.forget()
+        _say(f"stopped by {e.signal} before the first step; nothing to save. Rerun the command to resume.")
+        return {"step": 0, "interrupted": True}
     except BaseException:
         signals.forget()  # a signal recorded during a refused start must not stop the next run
         raise

@@ -15,6 +15,7 @@ Rules:
 - a directory with checkpoints resumes from the latest one (the model config must match);
 - `overwrite` deletes the tdc-jax artefacts above (nothing else), and only once the new run is known to
   be able to start (`check_workdir` first, `clear_artefacts` last);
+- a run that cannot start leaves nothing in a directory that held nothing before (`remove_unstarted`);
 - a non-empty directory holding anything else and no checkpoints is refused (it is not a run directory);
 - one trainer at a time: a second one exits at once (an advisory lock; the kernel drops it when the
   holder dies, so a stale lock never blocks).
@@ -85,6 +86,16 @@ def clear_artefacts(workdir: Path) -> None:
             shutil.rmtree(p)
         elif p.exists():
             p.unlink()
+
+
+def remove_unstarted(workdir: Path, existed: bool) -> None:
+    """Remove what a run that could not start made in `workdir`, which held nothing before: its files,
+    the lock last (still held), and the directory when the run made it."""
+    clear_artefacts(workdir)
+    (workdir / LOCK_FILE).unlink(missing_ok=True)
+    if not existed:
+        with contextlib.suppress(OSError):  # not empty: someone else put a file there meanwhile
+            workdir.rmdir()
 
 
 def lock(workdir: Path) -> IO[str]:

@@ -1,9 +1,10 @@
 """Stopping a run on Ctrl-C or SIGTERM: finish the step, save a checkpoint, exit; rerun to resume.
 
 `install()` records SIGINT / SIGTERM from the moment it is called; `tdc-jax train` calls it first thing,
-before JAX is imported, so a Ctrl-C during start-up (imports, rendering, compiling) is not lost inside a
-callback of JAX's and stops the run at its first step boundary. A second Ctrl-C raises
-KeyboardInterrupt at once.
+before JAX is imported, so a Ctrl-C during start-up (imports, compiling) is not lost inside a callback of
+JAX's and stops the run at its first step boundary. While the data is prepared (`raising`: rendering the
+built-in set can take minutes) a signal stops the run at once. A second Ctrl-C raises KeyboardInterrupt
+at once.
 """
 
 from __future__ import annotations
@@ -30,6 +31,43 @@ def install() -> None:
             signal.signal(s, _record)
     except ValueError:
         pass
+
+
+class Interrupted(KeyboardInterrupt):
+    """SIGINT or SIGTERM (`signal`, its name) during work before the first step (`raising`)."""
+
+    def __init__(self, name: str):
+        super().__init__(name)
+        self.signal = name
+
+
+@contextmanager
+def raising() -> Iterator[None]:
+    """While active, SIGINT / SIGTERM raise `Interrupted` at once instead of waiting for a step boundary:
+    for work before the first step, which has nothing to save and may take minutes (rendering the built-in
+    set, which then stops its render processes and keeps only complete perspectives). A signal recorded
+    before raises on entry. With several processes nothing changes: the others would wait for this one in
+    a collective, while at the first step boundary every process stops together."""
+    import jax
+
+    def handler(signum: int, frame: Any) -> None:
+        raise Interrupted(signal.Signals(signum).name)
+
+    if jax.process_count() > 1:
+        yield
+        return
+    try:
+        previous = {s: signal.signal(s, handler) for s in _WATCHED}
+    except ValueError:  # not the main thread: signals stay as they are
+        yield
+        return
+    try:
+        if _received["signal"] is not None:
+            raise Interrupted(_received["signal"])
+        yield
+    finally:
+        for s, h in previous.items():
+            signal.signal(s, h)
 
 
 def forget() -> None:
