@@ -959,7 +959,9 @@ def score_frame(
     and whether the valid raw depth off each row's mask was delivered unchanged; the depth of each row
     (for images); the masks: given, and predicted)."""
     network = network if isinstance(network, Network) else Network.of(network)
-    runs = _frame_runs(network, kw, {**options, "warn": False})
+    # A source whose pose cannot be estimated (e.g. with the network's own mask left out of the matches)
+    # leaves that row single-view, as `runs` records, rather than failing the frame.
+    runs = _frame_runs(network, kw, {**options, "warn": False, "single_view_fallback": True})
     given = runs["depth_single"]
     mask, raw = given.mask, given.raw_depth
     depths = {row: r.depth for row, r in runs.items() if not row.endswith(" network")}

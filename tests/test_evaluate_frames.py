@@ -134,3 +134,19 @@ def test_frames_refusals(pretrained, scene, tmp_path, capsys):
     # A folder that is itself a frame is scored as one.
     assert main([*base[:3], str(frames / "a"), "--out", str(tmp_path / "one"), "--no-progress"]) == 0
     assert json.loads((tmp_path / "one" / "metrics.json").read_text())["num_frames"] == 1
+
+
+def test_a_source_whose_pose_cannot_be_estimated_leaves_its_rows_single_view(
+    pretrained, model, scene, tmp_path
+):
+    s = scene
+    frames = write_frames(tmp_path / "frames", s)
+    d = frames / "b"
+    (d / "T_src_ref.npy").unlink()  # the pose to be estimated, from a source that shares nothing
+    noise = np.random.default_rng(0).integers(0, 255, s["rgb_src"].shape, dtype=np.uint8)
+    cv2.imwrite(str(d / "source_rgb.jpg"), noise)
+    _png16(d / "source_depth.png", s["depth_ref_raw"])
+    kw, gt = pred.read_frame_folder(d)
+    record, depths, _ = pred.score_frame(model, kw, gt)
+    assert record["runs"]["depth"]["views"] == record["runs"]["depth@pred_mask"]["views"] == "single"
+    np.testing.assert_array_equal(depths["depth"], depths["depth_single"])
