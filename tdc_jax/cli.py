@@ -370,6 +370,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
         "camera frames with ground truth at the camera's resolution, completed as predict completes them, "
         "fed the mask given and the network's own, single view and with a source view.",
     )
+    _allow_negative_sizes(p)
     _add_network_arguments(p)
     p.add_argument("--data", help="dataset root directory (default: the run's own data)")
     p.add_argument(

@@ -375,4 +375,5 @@ def test_check_data_names_a_blank_colour_image(rendered, tmp_path):
     shutil.copytree(rendered, copy)
     write_png(copy / "scene1" / "0" / "rgb1.png", np.zeros((SIZE[1], SIZE[0], 3), np.uint8))
     problems = check_dataset(copy, "transcg", progress=False).problems
-    assert any("scene1/0/rgb1.png: blank colour image: it is one flat colour" in p for p in problems), problems
+    named = "scene1/0/rgb1.png: blank colour image: it is one flat colour"
+    assert any(named in p for p in problems), problems

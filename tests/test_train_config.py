@@ -186,7 +186,11 @@ def test_demo_and_study_configs_match_the_committed_study():
     study = load_config("study:full")
     assert load_config("demo").learning_rate == record["config"]["tuning"]["chosen"]
     rendered = json.loads(json.dumps(synthetic_render_params(study.data, study.model)))
-    assert rendered == record["config"]["data"]["render"]
+    measured = dict(record["config"]["data"]["render"])
+    # study.json was measured on render version 5, which this code no longer renders: the study is to be
+    # rerun on version 6 (issue 33); every other render setting must still match.
+    assert measured.pop("version") == 5 and rendered.pop("version") == 6
+    assert rendered == measured
 
 
 class _Samples:
