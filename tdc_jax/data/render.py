@@ -389,6 +389,39 @@ def default_workers() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
 
+def _render_scenes(root: Path, todo_scenes: list[int], config: dict[str, Any], workers: int, bar) -> None:
+    """Render `todo_scenes` in `workers` processes (1: in this one), advancing `bar` (closed at the end);
+    Mitsuba's warnings are summarised in one line on stderr. Ctrl-C stops the workers and re-raises."""
+    warnings: collections.Counter[str] = collections.Counter()
+    n_workers = max(1, min(int(workers), len(todo_scenes) or 1))
+    pool = None
+    if todo_scenes and n_workers > 1:
+        ctx = multiprocessing.get_context("spawn")  # fork would copy the caller's threads (JAX's) half-alive
+        pool = ctx.Pool(n_workers, initializer=_worker_init, initargs=(config["variant"],))
+    try:
+        if pool is not None:
+            tasks = [(str(root), s, config) for s in todo_scenes]
+            for n, counts in pool.imap_unordered(_render_task, tasks):
+                bar.update(n)
+                warnings.update(counts)
+            pool.close()
+            pool.join()
+        else:
+            mis.take_warnings()  # only this render's
+            for s in todo_scenes:
+                render_scene(root, s, config, on_view=lambda: bar.update(1))
+            warnings.update(mis.take_warnings())
+    except BaseException:
+        if pool is not None:
+            pool.terminate()
+            pool.join()
+        raise
+    finally:
+        bar.close()
+        if (line := warning_summary(warnings)) is not None:
+            print(line, file=sys.stderr)
+
+
 def render_dataset(
     out_dir: PathLike,
     num_scenes: int,
@@ -467,34 +500,7 @@ def render_dataset(
         disable=not progress or not todo_scenes,  # a complete set shows no bar on every reuse
         dynamic_ncols=True,
     )
-    warnings: collections.Counter[str] = collections.Counter()
-    n_workers = max(1, min(int(workers), len(todo_scenes) or 1))
-    pool = None
-    if todo_scenes and n_workers > 1:
-        ctx = multiprocessing.get_context("spawn")  # fork would copy the caller's threads (JAX's) half-alive
-        pool = ctx.Pool(n_workers, initializer=_worker_init, initargs=(config["variant"],))
-    try:
-        if pool is not None:
-            tasks = [(str(root), s, config) for s in todo_scenes]
-            for n, counts in pool.imap_unordered(_render_task, tasks):
-                bar.update(n)
-                warnings.update(counts)
-            pool.close()
-            pool.join()
-        else:
-            mis.take_warnings()  # only this render's
-            for s in todo_scenes:
-                render_scene(root, s, config, on_view=lambda: bar.update(1))
-            warnings.update(mis.take_warnings())
-    except BaseException:
-        if pool is not None:
-            pool.terminate()
-            pool.join()
-        raise
-    finally:
-        bar.close()
-        if (line := warning_summary(warnings)) is not None:
-            print(line, file=sys.stderr)
+    _render_scenes(root, todo_scenes, config, workers, bar)
 
     def samples(ids):  # TransCG's own loader counts one sample per camera view
         return 2 * P * len(ids)
