@@ -96,6 +96,10 @@ def test_every_benchmark_runs_quick_through_the_entry_point(name, tmp_path):
         # The switch changes the order of float sums only.
         assert result["train_loss_abs_diff"] < 1e-5 and result["grad_norm_rel_diff"] < 1e-4
         assert result["inference_depth_max_abs_diff_m"] < 1e-5
+    if name == "train":  # a network preset and a config's own step, each cold and warm
+        assert [(r["preset"], r["cache"]) for r in result["runs"]] == [
+            (p, c) for p in ("tiny", "smoke") for c in ("cold", "warm")
+        ]
     if name == "scaling":
         assert [r["what"] for r in result["runs"]] == ["infer", "train"] and not result["failed"]
         assert out.with_suffix(".png").exists()

@@ -3,6 +3,10 @@ cold and a warm persistent compilation cache.
 
     python -m experiments.bench train --json experiments/results/train_amd.json    # small and paper, batch 4
     python -m experiments.bench train --presets small --steps 20
+    python -m experiments.bench train --presets pretrained:v2 --steps 20   # a config's own step
+
+A `--presets` entry with a colon, or naming a config (`tdc_jax/configs/`), times that config's step: its
+network, loss and batch size, at its training crop size (`data.crop_size`, else the network's size).
 
 Each measurement runs in a fresh subprocess (the cache is configured at JAX start-up): "cold" starts with
 an empty cache directory and fills it, "warm" is the same command again reading that directory. Inputs are
@@ -24,18 +28,23 @@ import tempfile
 import time
 
 NEEDS = ()
-QUICK = {"presets": ["tiny"], "steps": 2}
+QUICK = {"presets": ["tiny", "smoke"], "steps": 2}  # a preset and a config
 
 _CHILD = r"""
 import json, sys, time
 t_start = time.perf_counter()
 import jax, numpy as np
-from tdc_jax.model import ModelConfig, example_batch
+from tdc_jax.model import PRESETS, ModelConfig, example_batch
 from tdc_jax.train import distributed, state as S, step as St
-from tdc_jax.train.config import TrainConfig
+from tdc_jax.train.config import TrainConfig, load_config
 preset, batch_size, steps = sys.argv[1], int(sys.argv[2]), int(sys.argv[3])
-cfg = TrainConfig(model=ModelConfig.preset(preset), batch_size=batch_size)
-batch = example_batch(batch_size, cfg.model.num_source_views, cfg.model.image_size)
+if preset in PRESETS:
+    cfg = TrainConfig(model=ModelConfig.preset(preset), batch_size=batch_size)
+    size = cfg.model.image_size
+else:
+    cfg = load_config(preset)
+    batch_size, size = cfg.batch_size, cfg.data.crop_size or cfg.model.image_size
+batch = example_batch(batch_size, cfg.model.num_source_views, size)
 mesh = distributed.make_mesh()
 repl = distributed.replicated(mesh)
 tx, schedule = S.make_optimizer(cfg, cfg.steps)
@@ -57,7 +66,7 @@ jax.block_until_ready(metrics)
 dt = time.perf_counter() - t0
 n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(state.params))
 print("RESULT " + json.dumps({
-    "preset": preset, "batch_size": batch_size, "image_size": list(cfg.model.image_size),
+    "preset": preset, "batch_size": batch_size, "image_size": list(size),
     "num_planes": cfg.model.num_planes,
     "params": n_params, "device": str(jax.devices()[0].device_kind), "init_s": t_init,
     "first_step_s": t_first, "steps_per_s": steps / dt, "samples_per_s": steps * batch_size / dt,
@@ -88,7 +97,12 @@ def run_child(preset: str, batch_size: int, steps: int, cache_dir: str, timeout:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--presets", nargs="+", default=["small", "paper"])
+    parser.add_argument(
+        "--presets",
+        nargs="+",
+        default=["small", "paper"],
+        help="network presets or config names (e.g. pretrained:v2)",
+    )
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--steps", type=int, default=10, help="timed steps (paper: at most 3)")
     parser.add_argument("--timeout", type=float, default=1800.0, help="seconds per subprocess")
@@ -98,7 +112,8 @@ def run(args: argparse.Namespace) -> dict:
     results = []
     for preset in args.presets:
         steps = min(args.steps, 3) if preset == "paper" else args.steps
-        with tempfile.TemporaryDirectory(prefix=f"bench-train-{preset}-") as cache:
+        preset_name = preset.replace(":", "-")
+        with tempfile.TemporaryDirectory(prefix=f"bench-train-{preset_name}-") as cache:
             for mode in ("cold", "warm"):
                 r = {**run_child(preset, args.batch_size, steps, cache, args.timeout), "cache": mode}
                 results.append(r)
