@@ -5,6 +5,8 @@ Per image, over m = mask & (gt > 0):
     mae  = Σ m |pred - gt| / Σ m                   metres
     rel  = Σ m |pred - gt| / gt / Σ m              fraction
     delta_t = 100 · Σ m [max(pred/gt, gt/pred) < t] / Σ m   percent, strict <, t in {1.05, 1.10, 1.25}
+and ours beside TransCG's six (METRIC_KEYS), since a network can be biased toward or away from the camera:
+    bias = Σ m (pred - gt) / Σ m                   metres, signed: negative = too near
 then averaged over images. Images whose m is empty are left out of the average and counted.
 
 `per_image_metrics` is pure jnp (jit it with the forward pass); `depth_metrics` and `MetricAccumulator`
@@ -21,6 +23,7 @@ import numpy as np
 
 DELTA_THRESHOLDS: tuple[float, ...] = (1.05, 1.10, 1.25)
 METRIC_KEYS: tuple[str, ...] = ("rmse", "rel", "mae") + tuple(f"delta_{t:.2f}" for t in DELTA_THRESHOLDS)
+REPORTED_KEYS: tuple[str, ...] = (*METRIC_KEYS, "bias")  # TransCG's six and the signed mean error
 
 
 def _batched(x: jnp.ndarray, name: str) -> jnp.ndarray:
@@ -36,7 +39,7 @@ def per_image_metrics(pred: jnp.ndarray, gt: jnp.ndarray, mask: jnp.ndarray) -> 
     """Metrics of each image.
 
     pred, gt: (B, H, W) or (H, W) depth in metres (gt 0 = invalid); mask: same shape, bool (the
-    transparent-object mask). Returns {key: (B,) float32 for key in METRIC_KEYS, "valid": (B,) bool}
+    transparent-object mask). Returns {key: (B,) float32 for key in REPORTED_KEYS, "valid": (B,) bool}
     where valid = the image has at least one scored pixel; metrics of invalid images are NaN (undefined,
     and loud if someone averages them by mistake). Pure and jittable.
     """
@@ -59,6 +62,7 @@ def per_image_metrics(pred: jnp.ndarray, gt: jnp.ndarray, mask: jnp.ndarray) -> 
         "rmse": jnp.sqrt((err**2).sum(axis=(1, 2)) / denom),
         "mae": abs_err.sum(axis=(1, 2)) / denom,
         "rel": (abs_err / safe_gt).sum(axis=(1, 2)) / denom,
+        "bias": err.sum(axis=(1, 2)) / denom,
     }
     # A non-positive prediction has no meaningful ratio: count it as outside every threshold (otherwise a
     # negative pred/gt would pass "< t").
@@ -69,7 +73,7 @@ def per_image_metrics(pred: jnp.ndarray, gt: jnp.ndarray, mask: jnp.ndarray) -> 
         out[f"delta_{t:.2f}"] = 100.0 * hit.sum(axis=(1, 2)) / denom
 
     nan = jnp.float32(jnp.nan)
-    result = {k: jnp.where(valid, out[k], nan) for k in METRIC_KEYS}
+    result = {k: jnp.where(valid, out[k], nan) for k in REPORTED_KEYS}
     result["valid"] = valid
     return result
 
@@ -82,14 +86,14 @@ class MetricAccumulator:
     """
 
     def __init__(self) -> None:
-        self._sums = {k: 0.0 for k in METRIC_KEYS}
+        self._sums = {k: 0.0 for k in REPORTED_KEYS}
         self.num_images = 0
         self.num_empty = 0
 
     def update(self, per_image: Mapping[str, np.ndarray]) -> None:
         """Add one batch of `per_image_metrics` output (jax or numpy arrays of shape (B,))."""
         valid = np.asarray(per_image["valid"], dtype=bool).reshape(-1)
-        for k in METRIC_KEYS:
+        for k in REPORTED_KEYS:
             v = np.asarray(per_image[k], dtype=np.float64).reshape(-1)
             if v.shape != valid.shape:
                 raise ValueError(f"metric {k!r} has shape {v.shape}, expected {valid.shape} like 'valid'")
@@ -100,7 +104,7 @@ class MetricAccumulator:
     def result(self) -> dict[str, float | int]:
         """Means over the non-empty images seen so far (NaN when there were none) and the two counts."""
         n = self.num_images
-        out: dict[str, float | int] = {k: (self._sums[k] / n if n else math.nan) for k in METRIC_KEYS}
+        out: dict[str, float | int] = {k: (self._sums[k] / n if n else math.nan) for k in REPORTED_KEYS}
         out["num_images"] = self.num_images
         out["num_empty"] = self.num_empty
         return out
@@ -109,7 +113,7 @@ class MetricAccumulator:
 def depth_metrics(pred: jnp.ndarray, gt: jnp.ndarray, mask: jnp.ndarray) -> dict[str, float | int]:
     """TransCG's metrics of one batch: per image, then averaged over the images with a non-empty mask.
 
-    pred, gt, mask: (B, H, W) or (H, W). Returns {rmse, rel, mae, delta_1.05, delta_1.10, delta_1.25}
+    pred, gt, mask: (B, H, W) or (H, W). Returns {rmse, rel, mae, delta_1.05, delta_1.10, delta_1.25, bias}
     as Python floats (NaN when every image is empty), plus "num_images" (images averaged) and
     "num_empty" (images left out because mask & (gt > 0) was empty).
     """
@@ -118,4 +122,11 @@ def depth_metrics(pred: jnp.ndarray, gt: jnp.ndarray, mask: jnp.ndarray) -> dict
     return acc.result()
 
 
-__all__ = ["DELTA_THRESHOLDS", "METRIC_KEYS", "MetricAccumulator", "depth_metrics", "per_image_metrics"]
+__all__ = [
+    "DELTA_THRESHOLDS",
+    "METRIC_KEYS",
+    "REPORTED_KEYS",
+    "MetricAccumulator",
+    "depth_metrics",
+    "per_image_metrics",
+]

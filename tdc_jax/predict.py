@@ -60,7 +60,7 @@ from tdc_jax.baselines import nearest_fill
 from tdc_jax.data import io
 from tdc_jax.data.render import MAX_PIXELS
 from tdc_jax.inference import Network
-from tdc_jax.metrics import METRIC_KEYS, MetricAccumulator, depth_metrics
+from tdc_jax.metrics import REPORTED_KEYS, MetricAccumulator, depth_metrics
 from tdc_jax.model.network import FEATURE_SCALE
 
 DEFAULT_DEPTH_SCALE = 1000.0  # depth units per metre (millimetres)
@@ -1060,7 +1060,7 @@ def _frames_summary(records: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
         acc = MetricAccumulator()
         for r in (r["rows"][row] for r in records if row in r["rows"]):
             acc.update(
-                {**{k: np.asarray([r[k]]) for k in METRIC_KEYS}, "valid": np.asarray([r["num_images"] > 0])}
+                {**{k: np.asarray([r[k]]) for k in REPORTED_KEYS}, "valid": np.asarray([r["num_images"] > 0])}
             )
         if acc.num_images or acc.num_empty:
             rows[row] = acc.result()

@@ -35,7 +35,7 @@ from tdc_jax.baselines import nearest_fill
 from tdc_jax.composite import composite_depth
 from tdc_jax.data.io import masked_gt_out_of_range
 from tdc_jax.data.schema import SCORING_KEYS
-from tdc_jax.metrics import METRIC_KEYS, MetricAccumulator, per_image_metrics
+from tdc_jax.metrics import REPORTED_KEYS, MetricAccumulator, per_image_metrics
 
 BASELINE_KEYS: tuple[str, ...] = ("raw", "fill")
 PRED_MASK = "@pred_mask"  # suffix of the rows whose network input was its own predicted mask
@@ -233,11 +233,27 @@ def check_scored(result: Mapping[str, Any], what: str) -> None:
 
 def format_metrics_table(rows: Mapping[str, Mapping[str, Any]]) -> str:
     """A plain-text table: one row per prediction (or category), TransCG's column order."""
-    header = ["", "RMSE (m)", "REL", "MAE (m)", "d<1.05 %", "d<1.10 %", "d<1.25 %", "images", "empty"]
+    header = [
+        "",
+        "RMSE (m)",
+        "REL",
+        "MAE (m)",
+        "d<1.05 %",
+        "d<1.10 %",
+        "d<1.25 %",
+        "bias (m)",
+        "images",
+        "empty",
+    ]
     table = [header]
     for name, m in rows.items():
         cells = [name] + [
-            f"{float(m[k]):.4f}" if k in ("rmse", "rel", "mae") else f"{float(m[k]):.2f}" for k in METRIC_KEYS
+            f"{float(m[k]):.2f}"
+            if k.startswith("delta")
+            else f"{float(m[k]):+.4f}"
+            if k == "bias"
+            else f"{float(m[k]):.4f}"
+            for k in REPORTED_KEYS
         ]
         table.append(cells + [str(m.get("num_images", "")), str(m.get("num_empty", ""))])
     widths = [max(len(r[c]) for r in table) for c in range(len(header))]
@@ -271,7 +287,8 @@ def mean_over(results: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, float
     """Per row, the unweighted mean of each metric over several results (the paper's six-category mean)."""
     rows = results[0]["rows"]
     return {
-        name: {k: float(np.mean([r["rows"][name][k] for r in results])) for k in METRIC_KEYS} for name in rows
+        name: {k: float(np.mean([r["rows"][name][k] for r in results])) for k in REPORTED_KEYS}
+        for name in rows
     }
 
 
