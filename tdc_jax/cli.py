@@ -44,8 +44,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
         "--config",
         default="demo",
         help="NAME[:VARIANT] of an installed config (demo, smoke, transcg, clearpose[:no_injection"
-        "|:no_injection_unet|:no_refinement]) or a path to a .py file, which is executed "
-        "(default: demo)",
+        "|:no_injection_unet|:no_refinement], pretrained[:stage2|:v2], study[:VARIANT]; listed in "
+        "tdc_jax/configs/__init__.py) or a path to a .py file, which is executed (default: demo)",
     )
     p.add_argument("--data", help="dataset root directory (default: the built-in synthetic set)")
     p.add_argument(

@@ -225,3 +225,12 @@ def test_the_v2_recipe_trains_two_steps(tmp_path):
     records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     steps = [r for r in records if "loss" in r]
     assert len(steps) == 2 and all(np.isfinite(r["loss"]) and r["restored_all"] > 0 for r in steps)
+
+
+def test_train_help_names_every_installed_config(capsys):
+    from tdc_jax.cli import main
+
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert all(name in help_text for name in config_names()), (config_names(), help_text)
