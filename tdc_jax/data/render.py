@@ -44,7 +44,7 @@ import multiprocessing
 import os
 import signal
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -433,6 +433,18 @@ def _render_scenes(root: Path, todo_scenes: list[int], config: dict[str, Any], w
             print(line, file=sys.stderr)
 
 
+def _scenes_to_render(root: Path, config: Mapping[str, Any]) -> tuple[list[int], int]:
+    """(the scenes with a perspective or their metadata missing, the perspectives already complete)."""
+    settings = {k: config[k] for k in sorted(config)}
+    P, todo, done = config["perspectives_per_scene"], [], 0
+    for s in range(1, config["num_scenes"] + 1):
+        n_ok = sum(perspective_problem(root / f"scene{s}" / str(p), settings) is None for p in range(P))
+        done += n_ok
+        if n_ok < P or not (root / f"scene{s}" / "metadata.json").is_file():
+            todo.append(s)
+    return todo, done
+
+
 def render_dataset(
     out_dir: PathLike,
     num_scenes: int,
@@ -501,13 +513,7 @@ def render_dataset(
     root = _open_render_dir(Path(out_dir), config)
     num_scenes, P = config["num_scenes"], config["perspectives_per_scene"]
 
-    settings = {k: config[k] for k in sorted(config)}
-    todo_scenes, done = [], 0
-    for s in range(1, num_scenes + 1):
-        n_ok = sum(perspective_problem(root / f"scene{s}" / str(p), settings) is None for p in range(P))
-        done += n_ok
-        if n_ok < P or not (root / f"scene{s}" / "metadata.json").is_file():
-            todo_scenes.append(s)
+    todo_scenes, done = _scenes_to_render(root, config)
     bar = tqdm(
         total=num_scenes * P,
         initial=done,
