@@ -282,6 +282,11 @@ def test_default_sensor_statistics_fall_inside_the_measured_d435_ranges(tmp_path
 def test_resume_with_other_settings_refused(rendered):
     with pytest.raises(ValueError, match="other settings.*spp"):
         render.render_dataset(rendered, 2, **{**KW, "spp": 8})
+    # More scenes move the split: the message names how many scenes differ, not every scene's split.
+    with pytest.raises(
+        ValueError, match=r"'num_scenes': \(2, 40\).*'splits': '39 scenes differ \(2, 3, 4, 5, 6, ...\)'"
+    ):
+        render.render_dataset(rendered, 40, **KW)
 
 
 def test_lathe_is_closed_and_outward():

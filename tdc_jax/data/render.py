@@ -361,6 +361,14 @@ def _open_render_dir(root: Path, config: dict[str, Any]) -> Path:
         old = io.read_json(cfg_path, "render config")
         if old != config:
             diff = {k: (old.get(k), v) for k, v in config.items() if old.get(k) != v}
+            if "splits" in diff:  # one entry per scene: name only which scenes moved
+                old_splits, new_splits = old.get("splits") or {}, config["splits"]
+                moved = sorted(
+                    (s for s in old_splits | new_splits if old_splits.get(s) != new_splits.get(s)), key=int
+                )
+                diff["splits"] = (
+                    f"{len(moved)} scenes differ ({', '.join(moved[:5])}{', ...' if len(moved) > 5 else ''})"
+                )
             raise ValueError(
                 f"{root} holds a render with other settings {diff} (old, new): use another "
                 "out_dir or delete this one"
