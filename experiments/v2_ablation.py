@@ -4,14 +4,14 @@ the held-out renders and on real frames, each beside `fill`.
     tdc-jax render --out data/tabletop_v2 --scenes 300 --perspectives 5 --size 320x240 --aspects 4:3,16:9 \\
         --spp 8 --seed 0 --test-fraction 0.1
     python experiments/frames_layout.py /path/to/transcg_sample /tmp/frames
-    python experiments/v2_ablation.py --data data/tabletop_v2 --frames /tmp/frames --steps 600 \\
+    python experiments/v2_ablation.py --data data/tabletop_v2 --frames /tmp/frames --steps 500 \\
         --json experiments/results/v2_ablation.json
 
 Each variant x seed is `tdc-jax train --config pretrained:v2 --set seed=S --set steps=N ...` in its own
 run directory under --workdir (a rerun resumes it or reports it finished), then `tdc-jax evaluate
 --workdir RUN --frames DIR`. Writes OUT (every run's figures and, per variant, their mean and sample
-standard deviation over seeds) and OUT.md (the table). Takes here: 600 steps are about 19 min a run on
-the 2-core AVX2 machine (1.75 s a step and a minute of compile and validation).
+standard deviation over seeds) and OUT.md (the table). Takes here: about 24 min a run of 500 steps on
+the 2-core AVX2 machine (2.1-2.3 s a step, a minute of compile, two of validation and the frame).
 """
 
 from __future__ import annotations
@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     )
     p.add_argument("--variants", nargs="+", default=["v2", "no_fill"], choices=list(VARIANTS))
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1])
-    p.add_argument("--steps", type=int, default=600)
+    p.add_argument("--steps", type=int, default=500)
     p.add_argument("--workdir", type=Path, default=Path("runs/v2_ablation"), help="one run directory per run")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="an override of every run")
     p.add_argument("--json", type=Path, required=True, help="where the figures go (and OUT.md beside it)")
