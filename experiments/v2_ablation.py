@@ -17,7 +17,6 @@ the 2-core AVX2 machine (2.1-2.3 s a step, a minute of compile, two of validatio
 from __future__ import annotations
 
 import argparse
-import json
 import shlex
 import subprocess
 import sys
@@ -27,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from tdc_jax import files
+from tdc_jax.data.io import read_json
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # experiments/ is not installed
 from experiments.bench.common import commit, machine  # noqa: E402
@@ -73,8 +73,8 @@ def train_and_score(run_dir: Path, overrides: list[str], seed: int, args: argpar
     if not (frames_out / "metrics.json").is_file():
         _run(["tdc-jax", "evaluate", "--workdir", str(run_dir), "--frames", str(args.frames), "--out",
               str(frames_out), "--no-progress"])  # fmt: skip
-    val = json.loads((run_dir / "summary.json").read_text())["val"]
-    return {"val": val, "frames": json.loads((frames_out / "metrics.json").read_text())}
+    val = read_json(run_dir / "summary.json", "run summary")["val"]
+    return {"val": val, "frames": read_json(frames_out / "metrics.json", "frames metrics")}
 
 
 def figures(run: dict[str, Any]) -> dict[str, float]:
