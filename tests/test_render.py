@@ -266,8 +266,9 @@ def test_default_sensor_statistics_fall_inside_the_measured_d435_ranges(tmp_path
     the mean over the views of every statistic inside its measured range, at the 320-pixel width the
     pretrained network's set is rendered at (the ring's width and the dropouts scale with the image)."""
     root = render.render_dataset(
-        tmp_path / "stats", 10, image_size=(320, 240), spp=2, seed=1, perspectives_per_scene=2, progress=False
-    )  # 40 views: with 20, one cluttered close-up moved the ring's mean by 2 points
+        tmp_path / "stats", 20, image_size=(320, 240), spp=2, seed=1, perspectives_per_scene=2, progress=False
+    )  # 80 views: with 20, one cluttered close-up moved the ring's mean by 2 points; with 40, version 7's
+    # four redrawn views (scene 2's) moved it to 20.03%, just past the measured 20%
     rows = []
     for persp in sorted(root.glob("scene*/[0-9]")):
         for c in (1, 2):
@@ -382,3 +383,40 @@ def test_check_data_names_a_blank_colour_image(rendered, tmp_path):
     problems = check_dataset(copy, "transcg", progress=False).problems
     named = "scene1/0/rgb1.png: blank colour image: it is one flat colour"
     assert any(named in p for p in problems), problems
+
+
+def test_cameras_stand_in_front_of_the_wall_and_the_wall_behind_every_object():
+    # Version 6 put 77 of seed 0's 3,000 views behind the wall (they saw only its back; 6 from so near
+    # that the sensor measured nothing) and let 7 of its 137 walls cut a crowded object.
+    from tdc_jax.data.synth.scene import rot_z, sample_perspective, sample_scene
+
+    def defects(sid: int, fixed: bool) -> tuple[int, int, int, list]:
+        rng = np.random.default_rng([0, sid])
+        scene = sample_scene(rng, wall_behind_objects=fixed)
+        poses = [sample_perspective(rng, scene, None if not fixed else 0.3) for _ in range(5)]
+        if (w := scene["wall"]) is None:
+            return 0, 0, 0, poses
+        normal = rot_z(w["yaw"])[:, 1]
+        rig = render.scene_rig({"seed": 0, "image_size": (320, 240), "aspects": ["4:3"]}, sid)
+        T12 = np.linalg.inv(rig["T21"])
+        eyes = [C @ T for C in poses for T in (np.eye(4), T12)]  # both cameras
+        behind = sum(float(C[:3, 3] @ normal) > w["distance"] - 0.05 for C in eyes)
+        near = sum(float(C[:3, 3] @ normal) > w["distance"] - 0.3 for C in poses)  # camera 1: redrawn
+        placed = [o for o in scene["objects"] if o.get("part_of") is None]
+        reach = max(o["x"] * normal[0] + o["y"] * normal[1] + objects.footprint(o) for o in placed)
+        return behind, int(reach > w["distance"]), near, poses
+
+    v6 = [defects(s, False) for s in range(1, 101)]
+    v7 = [defects(s, True) for s in range(1, 101)]
+    assert sum(d[0] for d in v6) >= 20 and sum(d[1] for d in v6) >= 2  # what version 6 drew, for contrast
+    assert sum(d[0] for d in v7) == 0 and sum(d[1] for d in v7) == 0
+    clean = [i for i, d in enumerate(v6) if d[1:3] == (0, 0)]  # a scene with nothing to fix keeps its poses
+    assert len(clean) >= 80
+    assert all(np.array_equal(a, b) for i in clean for a, b in zip(v6[i][3], v7[i][3], strict=True))
+
+
+def test_version_7_renders_a_scene_without_those_defects_as_version_6_did(tmp_path):
+    kw = {**KW, "seed": 0, "image_size": (32, 24), "spp": 2}  # seed 0's scenes 1-2: nothing to fix
+    v6, v7 = (_digests(render.render_dataset(tmp_path / str(v), 2, **kw, version=v)) for v in (6, 7))
+    images = [k for k in v6 if k.endswith((".png", ".npy"))]
+    assert len(images) == 2 * (2 * 10 + 3) + 1 and all(v6[k] == v7[k] for k in images)  # + contact sheet

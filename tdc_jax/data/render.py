@@ -54,18 +54,25 @@ import numpy as np
 from tdc_jax.data import io
 from tdc_jax.data.synth import active_stereo
 from tdc_jax.data.synth import mitsuba_scene as mis
-from tdc_jax.data.synth.scene import image_shape, sample_perspective, sample_rig, sample_scene
+from tdc_jax.data.synth.scene import (
+    WALL_CLEARANCE_M,
+    image_shape,
+    sample_perspective,
+    sample_rig,
+    sample_scene,
+)
 from tdc_jax.data.synth.sensor import simulate_sensor
 from tdc_jax.data.transcg import DEPTH_SCALE, EXTRINSIC_NAME, INTRINSICS_NAMES
 from tdc_jax.files import write_bytes
 
 PathLike = str | os.PathLike
 
-RENDER_VERSION = 6  # bump when the scene generator changes: a resumed render must not mix versions
+RENDER_VERSION = 7  # bump when the scene generator changes: a resumed render must not mix versions
 # The versions this code renders. Version 6 (2026-12-22) changed meshes, shape order, assets, objects,
 # cameras and the ground truth, so versions 4 and 5 (the shipped `tabletop` network's data, the study's)
-# can no longer be rendered again.
-VERSIONS = (RENDER_VERSION,)
+# can no longer be rendered again. Version 7 (2026-12-24) keeps the wall behind every object and the
+# cameras in front of it and out of the shelf; its scenes without such a defect are version 6's, bit for bit.
+VERSIONS = (6, RENDER_VERSION)
 VIEW_FILES = ("rgb{c}.png", "depth{c}.png", "depth{c}-gt.png", "depth{c}-gt-mask.png", "depth{c}-gt-sn.png")
 RECORD_NAME = "render.json"
 MAX_PIXELS = (
@@ -254,8 +261,10 @@ def render_scene(
     P = config["perspectives_per_scene"]
     rig = scene_rig(config, scene_id)
     rng = np.random.default_rng([config["seed"], scene_id])
-    scene = sample_scene(rng)
-    poses = [sample_perspective(rng, scene) for _ in range(P)]  # camera-1-to-world
+    fixed = config["version"] >= 7  # version 6 let walls cut objects and cameras stand behind walls
+    scene = sample_scene(rng, wall_behind_objects=fixed)
+    clearance = WALL_CLEARANCE_M if fixed else None
+    poses = [sample_perspective(rng, scene, clearance) for _ in range(P)]  # camera-1-to-world
     cams = [(C1, C1 @ np.linalg.inv(rig["T21"])) for C1 in poses]
     settings = {k: config[k] for k in sorted(config)}
     todo = [p for p in range(P) if perspective_problem(scene_dir / str(p), settings) is not None]

@@ -176,8 +176,9 @@ def _place(objs: list[dict[str, Any]], rng: np.random.Generator) -> None:
         o["x"], o["y"], o["yaw"] = float(x), float(y), float(rng.uniform(0, 2 * math.pi))
 
 
-def sample_scene(rng: np.random.Generator) -> dict[str, Any]:
-    """A random scene description (plain data: JSON-able apart from the texture arrays)."""
+def sample_scene(rng: np.random.Generator, wall_behind_objects: bool = True) -> dict[str, Any]:
+    """A random scene description (plain data: JSON-able apart from the texture arrays). A wall stands
+    behind every object (`wall_behind_objects`; render version 6 let it cut through crowded ones)."""
     n_glass = int(rng.choice(np.arange(1, 9), p=[0.08, 0.14, 0.18, 0.18, 0.15, 0.11, 0.09, 0.07]))
     glass = [
         objects.sample_glass(str(rng.choice(objects.GLASS_KINDS, p=objects.GLASS_WEIGHTS)), rng)
@@ -204,6 +205,11 @@ def sample_scene(rng: np.random.Generator) -> dict[str, Any]:
     wall = None
     if rng.random() < 0.45:
         wall = {"distance": float(rng.uniform(0.3, 1.0)), "yaw": float(rng.uniform(0, 2 * math.pi))}
+        if wall_behind_objects:  # _place's crowded fallback reaches 0.5 m: 7 of seed 0's 137 walls cut one
+            normal = rot_z(wall["yaw"])[:2, 1]
+            placed = glass + opaque  # not the labels and caps, which sit on their bottles
+            reach = max(float(np.dot([o["x"], o["y"]], normal)) + objects.footprint(o) for o in placed)
+            wall["distance"] = max(wall["distance"], reach + 0.01)
     shelf = None
     if rng.random() < 0.2:
         shelf = {
@@ -240,10 +246,39 @@ def sample_scene(rng: np.random.Generator) -> dict[str, Any]:
     }
 
 
-def sample_perspective(rng: np.random.Generator, scene: dict[str, Any]) -> np.ndarray:
+# Camera 2 sits up to 25 cm beside camera 1, so 30 cm keeps both in front of the wall. Render version 6 had
+# no clearance: 77 of seed 0's 3,000 views looked at the wall's back from behind it (6 from 1-15 cm, where
+# the simulated sensor measures nothing).
+WALL_CLEARANCE_M = 0.3
+
+
+def _eye_is_clear(eye: np.ndarray, scene: dict[str, Any], clearance: float) -> bool:
+    """Whether the eye is `clearance` in front of the wall (if any) and outside the shelf block (if any)."""
+    if (w := scene["wall"]) is not None and float(eye @ rot_z(w["yaw"])[:, 1]) > w["distance"] - clearance:
+        return False
+    if (s := scene["shelf"]) is None:
+        return True
+    local = rot_z(s["yaw"]).T @ (eye - np.array([s["x"], s["y"], s["size"][2] / 2]))
+    return bool(np.any(np.abs(local) > np.array(s["size"]) / 2 + 0.05))
+
+
+def sample_perspective(
+    rng: np.random.Generator, scene: dict[str, Any], wall_clearance: float | None = WALL_CLEARANCE_M
+) -> np.ndarray:
     """Camera-1-to-world (4, 4), looking down 20-90 degrees, rolled by up to 10 degrees. Half the views
     are close-ups, 0.28-0.6 m from one glass object (at least twice its height away, so it fills up to
-    about half of the view); the others 0.6-1.35 m from a point of the object cluster."""
+    about half of the view); the others 0.6-1.35 m from a point of the object cluster. A pose whose eye is
+    not `wall_clearance` in front of the wall, or is inside the shelf, is drawn again (None: kept, as
+    render version 6 did), so a pose that is clear on its first draw is the one version 6 drew."""
+    for _ in range(1000):
+        C = _draw_perspective(rng, scene)
+        if wall_clearance is None or _eye_is_clear(C[:3, 3], scene, wall_clearance):
+            return C
+    raise RuntimeError("no viewpoint clear of the wall and shelf in 1000 draws")  # none found in seed 0
+
+
+def _draw_perspective(rng: np.random.Generator, scene: dict[str, Any]) -> np.ndarray:
+    """One draw of sample_perspective's pose, blocked or not."""
     glass = [o for o in scene["objects"] if o["glass"]] or scene["objects"]
     pick = glass[int(rng.integers(len(glass)))]
     centre = np.mean([[o["x"], o["y"]] for o in glass], axis=0)
