@@ -79,11 +79,12 @@ def train_and_score(run_dir: Path, overrides: list[str], seed: int, args: argpar
     return {"val": val, "frames": read_json(frames_out / "metrics.json", "frames metrics")}
 
 
-def figures(run: dict[str, Any]) -> dict[str, float]:
+def figures(run: dict[str, Any], labels: list[str] | None = None) -> dict[str, float]:
+    """The FIGURES named by `labels` (default: all) of one run."""
     out = {}
-    for label, path in FIGURES.items():
+    for label in labels or FIGURES:
         value: Any = run
-        for key in path:
+        for key in FIGURES[label]:
             value = value[key]
         out[label] = float(value)
     return out

@@ -236,12 +236,17 @@ def image_grid(
 
 
 def plot_loss_curve(
-    steps: Sequence[int], series: Mapping[str, Sequence[float]], path: str | os.PathLike, title: str = ""
+    steps: Sequence[int],
+    series: Mapping[str, Sequence[float]],
+    path: str | os.PathLike,
+    title: str = "",
+    marker: str | None = None,
 ) -> Path:
     """Plot each named series against `steps` into a PNG at `path` (atomically); returns the path.
 
     A log y-axis is used when every finite value is positive (losses span decades). Non-finite values are
-    left as gaps. Uses matplotlib's Agg canvas directly (no pyplot global state, no display needed).
+    left as gaps (`marker`, a matplotlib marker such as "o", shows the points between gaps). Uses
+    matplotlib's Agg canvas directly (no pyplot global state, no display needed).
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -262,7 +267,7 @@ def plot_loss_curve(
             raise ValueError(f"series {name!r} has {v.size} values but there are {steps_arr.size} steps")
         finite = v[np.isfinite(v)]
         all_positive &= bool(finite.size == 0 or finite.min() > 0)
-        ax.plot(steps_arr, v, label=name, linewidth=1.2)
+        ax.plot(steps_arr, v, label=name, linewidth=1.2, marker=marker, markersize=4)
     if all_positive:
         ax.set_yscale("log")
     ax.set_xlabel("step")
