@@ -390,29 +390,32 @@ def test_cameras_stand_in_front_of_the_wall_and_the_wall_behind_every_object():
     # that the sensor measured nothing) and let 7 of its 137 walls cut a crowded object.
     from tdc_jax.data.synth.scene import rot_z, sample_perspective, sample_scene
 
-    def defects(sid: int, fixed: bool) -> tuple[int, int, int, list]:
+    def defects(sid: int, version: int) -> tuple[int, int, list]:
         rng = np.random.default_rng([0, sid])
-        scene = sample_scene(rng, wall_behind_objects=fixed)
-        poses = [sample_perspective(rng, scene, None if not fixed else 0.3) for _ in range(5)]
-        if (w := scene["wall"]) is None:
-            return 0, 0, 0, poses
-        normal = rot_z(w["yaw"])[:, 1]
+        scene = sample_scene(rng, wall_behind_objects=version >= 7)
         rig = render.scene_rig({"seed": 0, "image_size": (320, 240), "aspects": ["4:3"]}, sid)
         T12 = np.linalg.inv(rig["T21"])
-        eyes = [C @ T for C in poses for T in (np.eye(4), T12)]  # both cameras
-        behind = sum(float(C[:3, 3] @ normal) > w["distance"] - 0.05 for C in eyes)
-        near = sum(float(C[:3, 3] @ normal) > w["distance"] - 0.3 for C in poses)  # camera 1: redrawn
+        poses = [sample_perspective(rng, scene, T12, 0.05 if version >= 7 else None) for _ in range(5)]
+        eyes = [(C @ T)[:3, 3] for C in poses for T in (np.eye(4), T12)]  # both cameras
+        blocked = 0
+        if (s := scene["shelf"]) is not None:  # an eye in the shelf block, or within 5 cm of it
+            local = [rot_z(s["yaw"]).T @ (e - [s["x"], s["y"], s["size"][2] / 2]) for e in eyes]
+            blocked += sum(bool(np.all(np.abs(v) <= np.array(s["size"]) / 2 + 0.05)) for v in local)
+        if (w := scene["wall"]) is None:
+            return blocked, 0, poses
+        normal = rot_z(w["yaw"])[:, 1]
+        blocked += sum(float(e @ normal) > w["distance"] - 0.05 for e in eyes)
         placed = [o for o in scene["objects"] if o.get("part_of") is None]
         reach = max(o["x"] * normal[0] + o["y"] * normal[1] + objects.footprint(o) for o in placed)
-        return behind, int(reach > w["distance"]), near, poses
+        return blocked, int(reach > w["distance"]), poses
 
-    v6 = [defects(s, False) for s in range(1, 101)]
-    v7 = [defects(s, True) for s in range(1, 101)]
+    v6 = [defects(s, 6) for s in range(1, 101)]
+    v7 = [defects(s, 7) for s in range(1, 101)]
     assert sum(d[0] for d in v6) >= 20 and sum(d[1] for d in v6) >= 2  # what version 6 drew, for contrast
     assert sum(d[0] for d in v7) == 0 and sum(d[1] for d in v7) == 0
-    clean = [i for i, d in enumerate(v6) if d[1:3] == (0, 0)]  # a scene with nothing to fix keeps its poses
+    clean = [i for i, d in enumerate(v6) if d[:2] == (0, 0)]  # a scene with nothing to fix keeps its poses
     assert len(clean) >= 80
-    assert all(np.array_equal(a, b) for i in clean for a, b in zip(v6[i][3], v7[i][3], strict=True))
+    assert all(np.array_equal(a, b) for i in clean for a, b in zip(v6[i][2], v7[i][2], strict=True))
 
 
 def test_version_7_renders_a_scene_without_those_defects_as_version_6_did(tmp_path):

@@ -55,7 +55,7 @@ from tdc_jax.data import io
 from tdc_jax.data.synth import active_stereo
 from tdc_jax.data.synth import mitsuba_scene as mis
 from tdc_jax.data.synth.scene import (
-    WALL_CLEARANCE_M,
+    EYE_CLEARANCE_M,
     image_shape,
     sample_perspective,
     sample_rig,
@@ -263,9 +263,10 @@ def render_scene(
     rng = np.random.default_rng([config["seed"], scene_id])
     fixed = config["version"] >= 7  # version 6 let walls cut objects and cameras stand behind walls
     scene = sample_scene(rng, wall_behind_objects=fixed)
-    clearance = WALL_CLEARANCE_M if fixed else None
-    poses = [sample_perspective(rng, scene, clearance) for _ in range(P)]  # camera-1-to-world
-    cams = [(C1, C1 @ np.linalg.inv(rig["T21"])) for C1 in poses]
+    T12 = np.linalg.inv(rig["T21"])  # camera 2 to camera 1
+    clearance = EYE_CLEARANCE_M if fixed else None
+    poses = [sample_perspective(rng, scene, T12, clearance) for _ in range(P)]  # camera-1-to-world
+    cams = [(C1, C1 @ T12) for C1 in poses]
     settings = {k: config[k] for k in sorted(config)}
     todo = [p for p in range(P) if perspective_problem(scene_dir / str(p), settings) is not None]
     for stale in [*scene_dir.glob(".*.tmp"), *scene_dir.glob("camera_intrinsics/.*.tmp")]:

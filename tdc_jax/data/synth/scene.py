@@ -246,35 +246,41 @@ def sample_scene(rng: np.random.Generator, wall_behind_objects: bool = True) -> 
     }
 
 
-# Camera 2 sits up to 25 cm beside camera 1, so 30 cm keeps both in front of the wall. Render version 6 had
-# no clearance: 77 of seed 0's 3,000 views looked at the wall's back from behind it (6 from 1-15 cm, where
-# the simulated sensor measures nothing).
-WALL_CLEARANCE_M = 0.3
+# Render version 6 drew poses without this: 77 of seed 0's 3,000 views had an eye behind the wall and saw
+# only its back (6 from 1-15 cm, where the simulated sensor measures nothing).
+EYE_CLEARANCE_M = 0.05  # from the wall's plane and the shelf block
 
 
 def _eye_is_clear(eye: np.ndarray, scene: dict[str, Any], clearance: float) -> bool:
-    """Whether the eye is `clearance` in front of the wall (if any) and outside the shelf block (if any)."""
+    """Whether the eye is `clearance` in front of the wall (if any) and outside the shelf block (if any)
+    grown by `clearance`."""
     if (w := scene["wall"]) is not None and float(eye @ rot_z(w["yaw"])[:, 1]) > w["distance"] - clearance:
         return False
     if (s := scene["shelf"]) is None:
         return True
     local = rot_z(s["yaw"]).T @ (eye - np.array([s["x"], s["y"], s["size"][2] / 2]))
-    return bool(np.any(np.abs(local) > np.array(s["size"]) / 2 + 0.05))
+    return bool(np.any(np.abs(local) > np.array(s["size"]) / 2 + clearance))
 
 
 def sample_perspective(
-    rng: np.random.Generator, scene: dict[str, Any], wall_clearance: float | None = WALL_CLEARANCE_M
+    rng: np.random.Generator,
+    scene: dict[str, Any],
+    camera2_in_camera1: np.ndarray | None = None,
+    clearance: float | None = None,
 ) -> np.ndarray:
     """Camera-1-to-world (4, 4), looking down 20-90 degrees, rolled by up to 10 degrees. Half the views
     are close-ups, 0.28-0.6 m from one glass object (at least twice its height away, so it fills up to
-    about half of the view); the others 0.6-1.35 m from a point of the object cluster. A pose whose eye is
-    not `wall_clearance` in front of the wall, or is inside the shelf, is drawn again (None: kept, as
-    render version 6 did), so a pose that is clear on its first draw is the one version 6 drew."""
+    about half of the view); the others 0.6-1.35 m from a point of the object cluster.
+
+    With `clearance` (metres; render version 7), a pose is drawn again until camera 1's eye, and camera
+    2's at `camera2_in_camera1` (4, 4) if given, are `clearance` in front of the wall and outside the shelf
+    block grown by it; a pose clear on its first draw is the one version 6 (no clearance) drew."""
+    rig = [np.eye(4)] + ([camera2_in_camera1] if camera2_in_camera1 is not None else [])
     for _ in range(1000):
         C = _draw_perspective(rng, scene)
-        if wall_clearance is None or _eye_is_clear(C[:3, 3], scene, wall_clearance):
+        if clearance is None or all(_eye_is_clear((C @ T)[:3, 3], scene, clearance) for T in rig):
             return C
-    raise RuntimeError("no viewpoint clear of the wall and shelf in 1000 draws")  # none found in seed 0
+    raise RuntimeError("no viewpoint clear of the wall and shelf in 1000 draws")  # seed 0 needed at most 6
 
 
 def _draw_perspective(rng: np.random.Generator, scene: dict[str, Any]) -> np.ndarray:
