@@ -199,6 +199,13 @@ def _add_render(sub: argparse._SubParsersAction) -> None:
         "stereo, a simulated active-stereo camera (projected dots, two IR renders, StereoSGBM) off the "
         "glass and the statistical model on it (3.3x the render time, measured at 160x120)",
     )
+    p.add_argument(
+        "--generator-version",
+        type=int,
+        default=None,
+        help="the scene generator's version (default: the newest; an older one this code still renders, "
+        "such as 6, re-renders its set exactly)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(handler=_render)
 
@@ -206,7 +213,7 @@ def _add_render(sub: argparse._SubParsersAction) -> None:
 def _render(args: argparse.Namespace) -> int:
     import time
 
-    from tdc_jax.data.render import default_workers, render_dataset
+    from tdc_jax.data.render import RENDER_VERSION, default_workers, render_dataset
 
     t0 = time.perf_counter()
     try:
@@ -222,6 +229,7 @@ def _render(args: argparse.Namespace) -> int:
             variant=args.variant,
             workers=args.workers or default_workers(),
             sensor=args.sensor,
+            version=RENDER_VERSION if args.generator_version is None else args.generator_version,
             progress=not args.no_progress,
         )
     except (ValueError, OSError) as e:

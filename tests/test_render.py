@@ -267,8 +267,8 @@ def test_default_sensor_statistics_fall_inside_the_measured_d435_ranges(tmp_path
     pretrained network's set is rendered at (the ring's width and the dropouts scale with the image)."""
     root = render.render_dataset(
         tmp_path / "stats", 20, image_size=(320, 240), spp=2, seed=1, perspectives_per_scene=2, progress=False
-    )  # 80 views: with 20, one cluttered close-up moved the ring's mean by 2 points; with 40, version 7's
-    # four redrawn views (scene 2's) moved it to 20.03%, just past the measured 20%
+    )  # 80 views: with 20, one cluttered close-up moved the ring's mean by 2 points; with 40 it sat at
+    # 19.8% (20.0% with a first draft of version 7), at the edge of the measured 20%
     rows = []
     for persp in sorted(root.glob("scene*/[0-9]")):
         for c in (1, 2):
@@ -325,6 +325,9 @@ def test_cli_render_then_check(tmp_path, capsys):
     assert "2 perspectives" in (report := capsys.readouterr().out) and "files: OK" in report
     with pytest.raises(SystemExit):
         main(["render", "--out", str(out), "--size", "32by24"])
+    assert main(["render", "--out", str(tmp_path / "v5"), "--generator-version", "5", "--no-progress"]) == 2
+    assert "render version 5: this code renders versions (6, 7)" in capsys.readouterr().err
+    assert not (tmp_path / "v5").exists()
 
 
 def test_check_data_verifies_the_extrinsic(rendered, tmp_path):
