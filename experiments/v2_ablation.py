@@ -12,8 +12,8 @@ run directory under --workdir (a rerun resumes it or reports it finished), then 
 --workdir RUN --frames DIR`. Writes OUT (every run's figures and, per variant, their mean and sample
 standard deviation over seeds) and OUT.md (the table). Takes here: about 24 min a run of 500 steps on
 the 2-core AVX2 machine (2.1-2.3 s a step, a minute of compile, two of validation and the frame).
-experiments/results/v2_ablation.* were measured on render version 6 (`--set data.synthetic_version=6`
-trains on such a set).
+experiments/results/v2_ablation.* were measured on render version 6 (the render above with
+`--generator-version 6`).
 """
 
 from __future__ import annotations

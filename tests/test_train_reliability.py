@@ -529,3 +529,23 @@ def test_a_deleted_checkpoint_file_is_named_without_asyncio_tracebacks(finished_
     loop.close()
     logged = [r.getMessage() for r in caplog.records if "never retrieved" in r.getMessage()]
     assert len(logged) == 1 and str(tmp_path / "other") in logged[0], logged
+
+
+def test_a_data_root_of_an_older_render_version_is_read_as_that_version(tmp_path, capsys):
+    # A run trained on a version 6 set (synthetic_version None, the newest then) keeps training and
+    # evaluating on it after the generator moved to version 7, and says so.
+    from tdc_jax.data import sources
+    from tdc_jax.data.io import read_json
+    from tdc_jax.data.render import RENDER_VERSION
+    from tdc_jax.train.config import load_config
+
+    root = tmp_path / "v6"
+    old = load_config("smoke", [f"data.root={root}", "data.synthetic_version=6"])
+    sources.synthetic_root(old.data, old.model)
+    later = load_config("smoke", [f"data.root={root}"])
+    assert sources.synthetic_root(later.data, later.model) == root and RENDER_VERSION > 6
+    assert (
+        f"{root}: a render of the generator's version 6 (the newest is {RENDER_VERSION})"
+        in capsys.readouterr().out
+    )
+    assert read_json(root / "render_config.json", "render config")["version"] == 6

@@ -51,7 +51,7 @@ scale of each scene about its camera (0.8-1.25x); and stage 2's mask fixes from 
 the shipped network's ICNR upsampling convs have other shapes. It needs the renderer's version after 5,
 which stores the true depth everywhere in depth_gt (`data.synthetic_version` None: the newest; on version
 5 the whole-map terms teach the raw depth off the glass). Expected (measured 2026-12-22 on version 6,
-whose set `--set data.synthetic_version=6` trains on; 66 min on the 2-core AVX2 machine;
+whose set `tdc-jax render ... --generator-version 6` renders again; 66 min on the 2-core AVX2 machine;
 experiments/results/README.md): on 100 test renders fused 0.35x `fill`, single view 0.37x, mask IoU 0.46;
 on the real TransCG frame (`tdc-jax evaluate --frames`) single view 3.66x `fill`, two views 1.25x, IoU 0.04,
 its depth off the mask 1.01-1.05x the raw depth: worse than the shipped network there, so it is not shipped.

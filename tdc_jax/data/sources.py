@@ -41,15 +41,25 @@ def synthetic_root(data: Any, model: Any) -> Path:
     """Render the synthetic set once (JAX process 0; the others wait) and return its root directory.
 
     An explicit `data.root` is used as the render's directory; otherwise a cache directory named by the
-    render parameters and the renderer's version (a changed renderer renders a new set).
+    render parameters and the renderer's version (a changed renderer renders a new set). With
+    `data.synthetic_version` None, a `data.root` that already holds a render of an older version this
+    code still renders is read as that version (said in one line), so a run trained on it keeps working.
     """
     import jax
 
-    from tdc_jax.data.render import default_workers, render_dataset
+    from tdc_jax.data.io import read_json
+    from tdc_jax.data.render import VERSIONS, default_workers, render_dataset
 
     params = synthetic_render_params(data, model)
     if data.root:
         root = Path(data.root)
+        if data.synthetic_version is None and (root / "render_config.json").is_file():
+            held = read_json(root / "render_config.json", "render config").get("version")
+            if held != params["version"] and held in VERSIONS:
+                print(
+                    f"{root}: a render of the generator's version {held} (the newest is {params['version']})"
+                )
+                params["version"] = held
     else:
         key = json.dumps(params, sort_keys=True)  # holds the render version
         root = user_cache_dir() / "synthetic" / hashlib.sha1(key.encode()).hexdigest()[:12]
