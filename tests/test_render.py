@@ -267,8 +267,8 @@ def test_default_sensor_statistics_fall_inside_the_measured_d435_ranges(tmp_path
     pretrained network's set is rendered at (the ring's width and the dropouts scale with the image)."""
     root = render.render_dataset(
         tmp_path / "stats", 20, image_size=(320, 240), spp=2, seed=1, perspectives_per_scene=2, progress=False
-    )  # 80 views: with 20, one cluttered close-up moved the ring's mean by 2 points; with 40 it sat at
-    # 19.8% (20.0% with a first draft of version 7), at the edge of the measured 20%
+    )  # 80 views (ring 16.0%; 15.4% over seed 0's 3,000): with 20, one cluttered close-up moved the ring's
+    # mean by 2 points; with 40 it sat at 19.8% (20.0% with a first draft of version 7), at the range's edge
     rows = []
     for persp in sorted(root.glob("scene*/[0-9]")):
         for c in (1, 2):
