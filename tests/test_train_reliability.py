@@ -541,7 +541,8 @@ def test_a_data_root_of_an_older_render_version_is_read_as_that_version(tmp_path
 
     root = tmp_path / "v6"
     old = load_config("smoke", [f"data.root={root}", "data.synthetic_version=6"])
-    sources.synthetic_root(old.data, old.model)
+    sources.build(old.data, old.model, "train", progress=False)  # train --no-progress: no render bar
+    assert "render:" not in capsys.readouterr().err
     later = load_config("smoke", [f"data.root={root}"])
     assert sources.synthetic_root(later.data, later.model) == root and RENDER_VERSION > 6
     assert (

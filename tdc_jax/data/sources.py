@@ -37,7 +37,7 @@ def synthetic_render_params(data: Any, model: Any) -> dict[str, Any]:
     }
 
 
-def synthetic_root(data: Any, model: Any) -> Path:
+def synthetic_root(data: Any, model: Any, *, progress: bool = True) -> Path:
     """Render the synthetic set once (JAX process 0; the others wait) and return its root directory.
 
     An explicit `data.root` is used as the render's directory; otherwise a cache directory named by the
@@ -65,7 +65,7 @@ def synthetic_root(data: Any, model: Any) -> Path:
         root = user_cache_dir() / "synthetic" / hashlib.sha1(key.encode()).hexdigest()[:12]
     if jax.process_index() == 0:
         # Resumable: a finished set is only checked, an interrupted one is completed; one process per core.
-        render_dataset(root, **params, workers=default_workers())
+        render_dataset(root, **params, workers=default_workers(), progress=progress)
     if jax.process_count() > 1:
         from jax.experimental import multihost_utils
 
@@ -82,13 +82,14 @@ def build(
     root: str | Path | None = None,
     category: str | None = None,
     extrinsic_path: str | Path | None = None,
+    progress: bool = True,
 ) -> Any:
     """The grain source of `split`, read at `model`'s image size, depth range and source-view count.
 
     data: a DataConfig (tdc_jax.train.config); model: a ModelConfig.
     dataset, root, extrinsic_path: read another dataset than `data`'s (None = `data`'s own; an explicit
         root of the same dataset replaces its root, and then its extrinsic is not assumed either).
-    category: a ClearPose test category (ClearPose only).
+    category: a ClearPose test category (ClearPose only). progress: the built-in set's render bar.
     """
     dataset = dataset or data.dataset
     if dataset not in DATASETS:
@@ -98,7 +99,7 @@ def build(
     own = dataset == data.dataset and root is None
     if root is None:
         if dataset == "synthetic":
-            root = synthetic_root(data, model)
+            root = synthetic_root(data, model, progress=progress)
         elif own and data.root:
             root = data.root
         else:

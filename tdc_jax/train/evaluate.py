@@ -410,7 +410,7 @@ def evaluate_run(
     step, config = _run_step_and_config(workdir, network, step)
     # The data is checked before the (slower) model load, so a wrong --data fails at once.
     built, missing = _test_sources(
-        config, split, category, dataset=dataset, root=root, extrinsic_path=extrinsic_path
+        config, split, category, dataset=dataset, root=root, extrinsic_path=extrinsic_path, progress=progress
     )
     model = network[0] if network is not None else load_run(workdir, step)[0]
     batch_size = batch_size or config.eval_batch_size

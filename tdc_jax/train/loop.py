@@ -305,6 +305,7 @@ def open_run(
     train_source: Any | None,
     val_source: Any | None,
     intended: Collection[str],
+    progress: bool = True,
 ) -> Run | dict[str, Any]:
     """Check the run directory, the data and a resumed run's config; only then lock the directory, clear
     it (overwrite) and build the state. Returns the Run, or the summary of a run that is already finished."""
@@ -317,9 +318,11 @@ def open_run(
         _check_init_from(config)
     with signals.raising():  # nothing to save yet: a signal stops a render at once
         if train_source is None:
-            train_source = sources.build(config.data, config.model, config.data.train_split)
+            train_source = sources.build(
+                config.data, config.model, config.data.train_split, progress=progress
+            )
         if val_source is None:
-            val_source = sources.build(config.data, config.model, config.data.val_split)
+            val_source = sources.build(config.data, config.model, config.data.val_split, progress=progress)
     _check_sources(config, train_source, val_source)
     mesh = distributed.make_mesh()
     local_bs = distributed.local_batch_size(config.batch_size, mesh)
@@ -543,6 +546,7 @@ def train(
             train_source=train_source,
             val_source=val_source,
             intended=intended,
+            progress=progress,
         )
     except signals.Interrupted as e:
         signals.forget()
