@@ -544,9 +544,8 @@ def test_a_data_root_of_an_older_render_version_is_read_as_that_version(tmp_path
     sources.build(old.data, old.model, "train", progress=False)  # train --no-progress: no render bar
     assert "render:" not in capsys.readouterr().err
     later = load_config("smoke", [f"data.root={root}"])
-    assert sources.synthetic_root(later.data, later.model) == root and RENDER_VERSION > 6
-    assert (
-        f"{root}: a render of the generator's version 6 (the newest is {RENDER_VERSION})"
-        in capsys.readouterr().out
-    )
+    with pytest.warns(
+        UserWarning, match=f"a render of the generator's version 6 .the newest is {RENDER_VERSION}"
+    ):
+        assert sources.synthetic_root(later.data, later.model) == root and RENDER_VERSION > 6
     assert read_json(root / "render_config.json", "render config")["version"] == 6

@@ -43,8 +43,10 @@ def synthetic_root(data: Any, model: Any, *, progress: bool = True) -> Path:
     An explicit `data.root` is used as the render's directory; otherwise a cache directory named by the
     render parameters and the renderer's version (a changed renderer renders a new set). With
     `data.synthetic_version` None, a `data.root` that already holds a render of an older version this
-    code still renders is read as that version (said in one line), so a run trained on it keeps working.
+    code still renders is read as that version (with a warning), so a run trained on it keeps working.
     """
+    import warnings
+
     import jax
 
     from tdc_jax.data.io import read_json
@@ -56,9 +58,10 @@ def synthetic_root(data: Any, model: Any, *, progress: bool = True) -> Path:
         if data.synthetic_version is None and (root / "render_config.json").is_file():
             held = read_json(root / "render_config.json", "render config").get("version")
             if held != params["version"] and held in VERSIONS:
-                print(
+                message = (
                     f"{root}: a render of the generator's version {held} (the newest is {params['version']})"
                 )
+                warnings.warn(message, stacklevel=2)  # once: the train and val sources both come here
                 params["version"] = held
     else:
         key = json.dumps(params, sort_keys=True)  # holds the render version
