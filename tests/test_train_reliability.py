@@ -544,8 +544,8 @@ def test_a_data_root_of_an_older_render_version_is_read_as_that_version(tmp_path
     sources.build(old.data, old.model, "train", progress=False)  # train --no-progress: no render bar
     assert "render:" not in capsys.readouterr().err
     later = load_config("smoke", [f"data.root={root}"])
-    with pytest.warns(
-        UserWarning, match=f"a render of the generator's version 6 .the newest is {RENDER_VERSION}"
-    ):
+    for _ in range(2):  # as train reads the train and the val source
         assert sources.synthetic_root(later.data, later.model) == root and RENDER_VERSION > 6
+    note = f"{root}: a render of the generator's version 6 (the newest is {RENDER_VERSION})"
+    assert capsys.readouterr().out.count(note) == 1
     assert read_json(root / "render_config.json", "render config")["version"] == 6

@@ -11,6 +11,7 @@ $XDG_CACHE_HOME/tdc-jax, else ~/.cache/tdc-jax.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 from pathlib import Path
@@ -37,16 +38,20 @@ def synthetic_render_params(data: Any, model: Any) -> dict[str, Any]:
     }
 
 
+@functools.cache
+def _say_once(line: str) -> None:
+    """Print `line` the first time only (the train and the val source both read the set)."""
+    print(line)
+
+
 def synthetic_root(data: Any, model: Any, *, progress: bool = True) -> Path:
     """Render the synthetic set once (JAX process 0; the others wait) and return its root directory.
 
     An explicit `data.root` is used as the render's directory; otherwise a cache directory named by the
     render parameters and the renderer's version (a changed renderer renders a new set). With
     `data.synthetic_version` None, a `data.root` that already holds a render of an older version this
-    code still renders is read as that version (with a warning), so a run trained on it keeps working.
+    code still renders is read as that version (said once), so a run trained on it keeps working.
     """
-    import warnings
-
     import jax
 
     from tdc_jax.data.io import read_json
@@ -58,10 +63,8 @@ def synthetic_root(data: Any, model: Any, *, progress: bool = True) -> Path:
         if data.synthetic_version is None and (root / "render_config.json").is_file():
             held = read_json(root / "render_config.json", "render config").get("version")
             if held != params["version"] and held in VERSIONS:
-                message = (
-                    f"{root}: a render of the generator's version {held} (the newest is {params['version']})"
-                )
-                warnings.warn(message, stacklevel=2)  # once: the train and val sources both come here
+                newest = params["version"]
+                _say_once(f"{root}: a render of the generator's version {held} (the newest is {newest})")
                 params["version"] = held
     else:
         key = json.dumps(params, sort_keys=True)  # holds the render version
