@@ -17,18 +17,16 @@ from __future__ import annotations
 import argparse
 import json
 import shlex
-import subprocess
 import sys
 from pathlib import Path
 from typing import Any
 
 from tdc_jax import files
-from tdc_jax.data.io import read_json
 from tdc_jax.visualize import plot_loss_curve
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # experiments/ is not installed
 from experiments.bench.common import commit, machine  # noqa: E402
-from experiments.v2_ablation import FIGURES, figures  # noqa: E402
+from experiments.v2_ablation import FIGURES, figures, score_frames  # noqa: E402
 
 FRAME_FIGURES = [label for label, path in FIGURES.items() if path[0] == "frames"]
 PLOTTED = ("frames single / fill", "frames two views / fill", "renders single / fill", "renders fused / fill")
@@ -60,22 +58,8 @@ def render_ratios(workdir: Path) -> dict[int, dict[str, float]]:
 
 
 def score(workdir: Path, step: int, frames: Path) -> dict[str, float]:
-    out = workdir / "frames_curve" / f"step{step}"
-    if not (out / "metrics.json").is_file():
-        argv = [
-            "tdc-jax",
-            "evaluate",
-            "--workdir",
-            str(workdir),
-            "--step",
-            str(step),
-            "--frames",
-            str(frames),
-        ]
-        argv += ["--out", str(out), "--no-progress"]
-        print("+ " + shlex.join(argv), flush=True)
-        subprocess.run(argv, check=True)
-    return figures({"frames": read_json(out / "metrics.json", "frames metrics")}, FRAME_FIGURES)
+    metrics = score_frames(workdir, frames, workdir / "frames_curve" / f"step{step}", step)
+    return figures({"frames": metrics}, FRAME_FIGURES)
 
 
 def markdown(result: dict[str, Any]) -> str:

@@ -71,12 +71,17 @@ def train_and_score(run_dir: Path, overrides: list[str], seed: int, args: argpar
     ]
     train = ["tdc-jax", "train", "--config", "pretrained:v2", "--workdir", str(run_dir), "--no-progress"]
     _run(train + [a for s in sets + overrides for a in ("--set", s)])
-    frames_out = run_dir / "frames_eval"
-    if not (frames_out / "metrics.json").is_file():
-        _run(["tdc-jax", "evaluate", "--workdir", str(run_dir), "--frames", str(args.frames), "--out",
-              str(frames_out), "--no-progress"])  # fmt: skip
     val = read_json(run_dir / "summary.json", "run summary")["val"]
-    return {"val": val, "frames": read_json(frames_out / "metrics.json", "frames metrics")}
+    return {"val": val, "frames": score_frames(run_dir, args.frames, run_dir / "frames_eval")}
+
+
+def score_frames(run_dir: Path, frames: Path, out: Path, step: int | None = None) -> dict:
+    """`tdc-jax evaluate --frames` of the run (checkpoint `step`, default the latest) into `out`, unless
+    out/metrics.json is there already; returns that metrics.json."""
+    if not (out / "metrics.json").is_file():
+        argv = ["tdc-jax", "evaluate", "--workdir", str(run_dir), "--frames", str(frames), "--out", str(out)]
+        _run(argv + (["--step", str(step)] if step is not None else []) + ["--no-progress"])
+    return read_json(out / "metrics.json", "frames metrics")
 
 
 def figures(run: dict[str, Any], labels: list[str] | None = None) -> dict[str, float]:
