@@ -100,6 +100,8 @@ def test_every_benchmark_runs_quick_through_the_entry_point(name, tmp_path):
         assert [(r["preset"], r["cache"]) for r in result["runs"]] == [
             (p, c) for p in ("tiny", "smoke") for c in ("cold", "warm")
         ]
+    if name == "conv_grad":  # a config name: its network at its training crop size
+        assert result["preset"] == "smoke" and len(result["convs"]) == 3
     if name == "scaling":
         assert [r["what"] for r in result["runs"]] == ["infer", "train"] and not result["failed"]
         assert out.with_suffix(".png").exists()

@@ -4,8 +4,10 @@
 
     python -m experiments.bench conv_grad --json experiments/results/conv_grad_paper_amd.json
     python -m experiments.bench conv_grad --preset small --batch 1 --repeats 1
+    python -m experiments.bench conv_grad --preset pretrained:v2   # a config's network at its crop size
 
-The train step (batch --batch, the preset's image size) is traced with XLA's own weight gradients and
+The train step (batch --batch, the preset's image size; for a config name, `tdc_jax/configs/`, its network
+at its training crop size) is traced with XLA's own weight gradients and
 every forward convolution in it is collected, with how often it occurs (folded 3D convs included). Each
 distinct one is then timed alone, jitted, median of --repeats after a warm-up: its forward, XLA's input
 gradient, and the weight gradient three ways: XLA's, the tap form's and the C++ kernel's (where the CPU
@@ -15,7 +17,8 @@ programs inside it, so they are a breakdown, not the step's wall time. `--top` r
 largest XLA weight gradients first; `--limit N` times only the first N distinct convolutions.
 
 Takes here: about 2-3 min for `paper` at batch 4 on the 2-core AMD machine (2026-12-17, 09:09-09:11
-UTC); --quick: `tiny`, batch 1, 1 repeat, 3 convolutions.
+UTC), about 3 min for `pretrained:v2` (57 distinct convolutions) on the AVX2-only AMD machine; --quick:
+the `smoke` config (the `tiny` network), batch 1, 1 repeat, 3 convolutions.
 """
 
 from __future__ import annotations
@@ -32,7 +35,7 @@ from jax import lax
 from experiments.bench.common import median_seconds
 from tdc_jax import kernels
 from tdc_jax.losses import LossWeights
-from tdc_jax.model import ModelConfig, TDCNet, example_batch
+from tdc_jax.model import PRESETS, ModelConfig, TDCNet, example_batch
 from tdc_jax.model.conv import (
     weight_grad,
     weight_grad_kernel,
@@ -40,11 +43,12 @@ from tdc_jax.model.conv import (
     weight_grad_taps,
     weight_grad_xla,
 )
+from tdc_jax.train.config import load_config
 from tdc_jax.train.state import TrainState
 from tdc_jax.train.step import make_train_step
 
 NEEDS = ()
-QUICK = {"preset": "tiny", "batch": 1, "repeats": 1, "limit": 3}
+QUICK = {"preset": "smoke", "batch": 1, "repeats": 1, "limit": 3}  # a config: its network and crop
 _FORWARD_SPECS = ((0, 3, 1, 2), (3, 2, 0, 1))  # NHWC input, HWIO kernel: a forward conv, not a gradient
 
 
@@ -116,7 +120,7 @@ def time_conv(key, repeats: int) -> dict:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--preset", default="paper", choices=["paper", "small", "tiny"])
+    parser.add_argument("--preset", default="paper", help="a network preset or a config name (pretrained:v2)")
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--top", type=int, default=12, help="rows printed")
@@ -124,7 +128,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> dict:
-    cfg = ModelConfig.preset(args.preset)
+    if args.preset in PRESETS:
+        cfg = ModelConfig.preset(args.preset)
+    else:
+        train_cfg = load_config(args.preset)
+        cfg = train_cfg.model.replace(image_size=train_cfg.data.crop_size or train_cfg.model.image_size)
     census = forward_convs(cfg, args.batch)
     if args.limit is not None:
         census = collections.Counter(dict(list(census.items())[: args.limit]))
