@@ -2,6 +2,7 @@
 predicted transparent mask, and the completed point cloud seen from two other angles.
 
     python experiments/real_frame.py FRAME_DIR --out docs/images/kinect_wg.png [--pretrained NAME]
+    python experiments/real_frame.py FRAME_DIR --out kinect_run.png --workdir RUN [--step N]
 
 FRAME_DIR holds rgb.png (or .jpg), raw_depth_mm.png (16-bit millimetres) and intrinsics.json (fx, fy, cx,
 cy), e.g. the Kinect v1 frame of two glass cups the team keeps beside the project (no ground truth: this
@@ -16,6 +17,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from tdc_jax.cli import add_network_arguments, network_from_args
 
 
 def render_points(
@@ -47,10 +50,11 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("frame_dir", help="folder with rgb.png, raw_depth_mm.png, intrinsics.json")
     p.add_argument("--out", required=True, help="the picture to write (PNG)")
-    p.add_argument("--pretrained", default=None, help="shipped network (default: the default one)")
+    add_network_arguments(p, required=False)
     args = p.parse_args(argv)
+    if args.workdir is None and args.pretrained is None:
+        args.pretrained = ""  # the default shipped network
 
-    from tdc_jax import pretrained
     from tdc_jax.files import write_png
     from tdc_jax.predict import complete, read_inputs
     from tdc_jax.visualize import colorize_depth, image_grid
@@ -58,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
     d = Path(args.frame_dir)
     rgb_path = next((d / n for n in ("rgb.png", "rgb.jpg") if (d / n).is_file()), d / "rgb.png")
     t0 = time.perf_counter()
-    model, config = pretrained.load(args.pretrained)
+    model, config, _ = network_from_args(args)
     inputs = read_inputs(rgb_path, d / "raw_depth_mm.png", d / "intrinsics.json")
     result = complete(model, **inputs)
     h, w = result.depth.shape

@@ -325,9 +325,10 @@ def _refuse_existing_out(out: Path, overwrite: bool) -> None:
         )
 
 
-def _add_network_arguments(p: argparse.ArgumentParser) -> None:
-    """--workdir [--step] or --pretrained [NAME]: where the network comes from (see `_load_network`)."""
-    source = p.add_mutually_exclusive_group(required=True)
+def add_network_arguments(p: argparse.ArgumentParser, required: bool = True) -> None:
+    """--workdir [--step] or --pretrained [NAME]: where the network comes from (see `network_from_args`; with
+    required=False and neither given, set args.pretrained = "" for the default network)."""
+    source = p.add_mutually_exclusive_group(required=required)
     source.add_argument("--workdir", help="training run directory (holds checkpoints/)")
     source.add_argument(
         "--pretrained",
@@ -340,7 +341,7 @@ def _add_network_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--step", type=int, help="with --workdir: checkpoint step (default: the latest)")
 
 
-def _load_network(args: argparse.Namespace, check=None, module: bool = True) -> tuple:
+def network_from_args(args: argparse.Namespace, check=None, module: bool = True) -> tuple:
     """(model in eval mode, its TrainConfig, what the outputs say of it: {workdir, step, config} or
     {pretrained, config}) from --pretrained or --workdir/--step; check(config), if given, runs before a
     checkpoint is restored (cheap input checks fail before the slow load). module=False: the network
@@ -388,7 +389,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
         "fed the mask given and the network's own, single view and with a source view.",
     )
     _allow_negative_sizes(p)
-    _add_network_arguments(p)
+    add_network_arguments(p)
     p.add_argument("--data", help="dataset root directory (default: the run's own data)")
     p.add_argument(
         "--dataset",
@@ -448,7 +449,7 @@ def _evaluate(args: argparse.Namespace) -> int:
                 raise ValueError("--pretrained needs the data to score: give --data DIR (or --frames DIR)")
             out = Path(args.out)
             _refuse_existing_out(out, args.overwrite)
-            network = _load_network(args)
+            network = network_from_args(args)
             step = None
         else:
             checkpointer = Checkpointer.of_run(args.workdir)
@@ -525,7 +526,7 @@ def _evaluate_frames(args: argparse.Namespace) -> int:
         pred.refuse_out_holding_inputs(out, pred.frame_folders(args.frames))
         _refuse_existing_out(out, args.overwrite)
         enable_compilation_cache()
-        network, _, run = _load_network(args, module=False)
+        network, _, run = network_from_args(args, module=False)
         report = pred.evaluate_frames(
             network,
             args.frames,
@@ -595,7 +596,7 @@ def _add_predict(sub: argparse._SubParsersAction) -> None:
         "prediction.json (which case ran).",
     )
     _allow_negative_sizes(p)
-    _add_network_arguments(p)
+    add_network_arguments(p)
     p.add_argument("--rgb", help="reference colour image (PNG, JPEG or any format OpenCV reads)")
     p.add_argument("--depth", help="reference raw depth: 16-bit PNG (--depth-scale) or .npy")
     p.add_argument(
@@ -715,7 +716,7 @@ def _predict(args: argparse.Namespace) -> int:
             if first is not None:
                 pred.check_inputs(**first, depth_range=(cfg.model.depth_min, cfg.model.depth_max))
 
-        model, config, run = _load_network(args, check, module=False)
+        model, config, run = network_from_args(args, check, module=False)
     except (ValueError, OSError, RuntimeError) as e:
         return _refused(e, "use another checkpoint")
     done, failed = pred.predict_frames(
