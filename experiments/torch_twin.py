@@ -407,10 +407,9 @@ class TorchTDCNet(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        if cfg.fill_input_holes:
-            raise ValueError(
-                "TorchTDCNet: fill_input_holes is not ported (the twin would compare another input)"
-            )
+        for field in ("fill_input_holes", "input_depth_prior"):
+            if getattr(cfg, field):
+                raise ValueError(f"TorchTDCNet: {field} is not ported (the twin compares another network)")
         self.cfg = cfg
         self.single_view = SingleViewUNet(cfg)
         self.features = SPPFeatures(cfg)

@@ -1,5 +1,5 @@
-"""Issue 34's bias study: the pretrained:v2 recipe with one of its switches off, several seeds, scored on
-the held-out renders and on real frames, each beside `fill`.
+"""Issue 34's bias study: the pretrained:v2 recipe with one of its switches off (or one added), several
+seeds, scored on the held-out renders and on real frames, each beside `fill`.
 
     tdc-jax render --out data/tabletop_v2 --scenes 300 --perspectives 5 --size 320x240 --aspects 4:3,16:9 \\
         --spp 8 --seed 0 --test-fraction 0.1
@@ -38,6 +38,7 @@ VARIANTS: dict[str, list[str]] = {  # name: --set overrides of pretrained:v2
     "no_fill": ["model.fill_input_holes=False"],  # DFNet's fix of its near bias, off
     "no_scale_aug": ["data.depth_scale_range=None"],
     "mask_loss_only": ["loss.everywhere=0"],  # the paper's in-mask depth terms only
+    "depth_prior": ["model.input_depth_prior=True"],  # added: the single view as a residual over its input
 }
 # (label, where in the run's figures): the renders' validation rows, then the real frames' summary.
 FIGURES = {

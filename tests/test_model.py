@@ -12,6 +12,7 @@ import sys
 from pathlib import Path
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import optax
 import pytest
@@ -490,3 +491,38 @@ def test_filled_input_holes_reach_the_single_view_branch_and_not_the_mask_head()
     assert shapes == jax.tree.map(np.shape, nnx.state(plain, nnx.Param))  # init_from old weights works
     old = {k: v for k, v in cfg.to_dict().items() if k != "fill_input_holes"}
     assert ModelConfig.from_dict(old) == TINY
+
+
+def test_the_input_depth_prior_makes_the_single_view_depth_its_input_where_the_network_adds_nothing():
+    """With input_depth_prior and the logits layer zeroed, the single-view depth is the filled input depth
+    (a Gaussian log-prior one plane spacing wide, whose soft-argmin is its centre): within 1 mm where the
+    depth is 3 spacings inside the plane range (the Gaussian's tail is cut at the range's ends). Without
+    the prior the same zeroed network gives every pixel the planes' mean. No new weights."""
+    from tdc_jax.model.holes import fill_holes
+    from tdc_jax.model.single_view import depth_prior_logits
+
+    # 32 planes (3.9 cm apart, as the presets' 45 over 0.25-2 m): most of the batch is 3 spacings inside.
+    cfg = TINY.replace(fill_input_holes=True, input_depth_prior=True, num_planes=32)
+    batch = example_batch(2, 1, (W, H), seed=5)
+    forward = nnx.jit(lambda m, b: m(b))
+    depths = {}
+    for prior in (True, False):
+        net = TDCNet(cfg.replace(input_depth_prior=prior), rngs=nnx.Rngs(0))
+        net.eval()
+        net.single_view.logits.kernel[...] = jnp.zeros_like(net.single_view.logits.kernel[...])
+        net.single_view.logits.bias[...] = jnp.zeros_like(net.single_view.logits.bias[...])
+        depths[prior] = np.asarray(forward(net, batch)["depth_single"])
+    filled = np.asarray(fill_holes(batch["depth_raw"], cfg.depth_min, cfg.depth_max))
+    spacing = (cfg.depth_max - cfg.depth_min) / (cfg.num_planes - 1)
+    inside = (filled > cfg.depth_min + 3 * spacing) & (filled < cfg.depth_max - 3 * spacing)
+    assert inside.mean() > 0.5
+    np.testing.assert_allclose(depths[True][inside], filled[inside], atol=1e-3)
+    np.testing.assert_allclose(depths[False], (cfg.depth_min + cfg.depth_max) / 2, atol=1e-5)
+    # At a hole (no fill) the prior is flat; the weight shapes are the plain network's.
+    hole = depth_prior_logits(jnp.zeros((1, 1, 1)), cfg.depth_min, cfg.depth_max, cfg.num_planes)
+    assert np.all(np.asarray(hole) == 0)
+    plain = TDCNet(cfg.replace(input_depth_prior=False), rngs=nnx.Rngs(0))
+    shapes = jax.tree.map(np.shape, nnx.state(TDCNet(cfg, rngs=nnx.Rngs(0)), nnx.Param))
+    assert shapes == jax.tree.map(np.shape, nnx.state(plain, nnx.Param))
+    old = {k: v for k, v in cfg.to_dict().items() if k != "input_depth_prior"}
+    assert ModelConfig.from_dict(old) == cfg.replace(input_depth_prior=False)

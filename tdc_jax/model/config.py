@@ -64,6 +64,11 @@ class ModelConfig:
         holes (its strongest cue). The branch has no separate validity channel (holes were its -1 depth
         value), so with the switch on it no longer sees where they were, only the transparent mask. The
         weight shapes do not change. The default False keeps checkpoints saved before the field loadable.
+      input_depth_prior: the single-view plane logits are offset by the log of a Gaussian over the planes
+        centred on the branch's input depth (filled with `fill_input_holes`), one plane spacing wide,
+        none at its holes (`single_view.depth_prior_logits`): the branch starts out giving its input
+        depth back and learns corrections to it, instead of a depth from its own reading of the image.
+        No new weights; the default False keeps checkpoints saved before the field loadable.
     """
 
     image_size: tuple[int, int] = (320, 240)
@@ -91,6 +96,7 @@ class ModelConfig:
     mask_rgb: bool = False
     upsampling: str = "icnr"
     fill_input_holes: bool = False
+    input_depth_prior: bool = False
 
     def __post_init__(self) -> None:
         # JSON round trips give lists: store tuples so the config stays hashable (it is a jit static).

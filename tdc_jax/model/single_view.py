@@ -25,6 +25,9 @@ Input choices:
 - The transparent mask is a fifth input channel (the paper feeds it; DFNet does not).
 - With `fill_input_holes` the raw depth's holes are filled from the nearest valid pixel first
   (`model.holes`), input and pyramid alike: DFNet's authors' fix of its near bias (TransCG issue 4).
+- With `input_depth_prior` the plane logits get a Gaussian log-prior centred on the input depth (after
+  the fill), so the branch's depth is its input where the network adds nothing: a residual over the
+  `fill` baseline, for the real frames where the whole map came out 0.78x the raw depth without it.
 - Initialisation: He-normal everywhere (DFNet uses Xavier-normal in its dense layers and PyTorch's
   default elsewhere). Every conv but the logits is followed by BatchNorm, which normalises the initial
   scale away, so one init for the whole network is kept.
@@ -38,6 +41,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from tdc_jax.geometry import depth_hypotheses
 from tdc_jax.model.holes import fill_holes
 from tdc_jax.model.layers import Conv2D, ConvBN, SubPixelUp, maybe_remat
 
@@ -48,6 +52,16 @@ def normalize_depth(depth: jax.Array, d_min: float, d_max: float) -> jax.Array:
     """(B, H, W) metres -> (B, H, W, 1): valid depth mapped to [0, 1] over the plane range, holes -> -1."""
     d = jnp.where(depth > 0, (depth - d_min) / (d_max - d_min), -1.0)
     return d[..., None]
+
+
+def depth_prior_logits(depth: jax.Array, d_min: float, d_max: float, num_planes: int) -> jax.Array:
+    """(B, H, W) metres -> (B, H, W, D): -z**2 / 2 with z the distance of each plane from `depth` in plane
+    spacings (a Gaussian one spacing wide, whose soft-argmin is `depth` inside the range); 0 (no
+    preference) where `depth` is a hole (0 or outside the plane range)."""
+    planes = depth_hypotheses(d_min, d_max, num_planes)
+    z = (planes - depth[..., None]) * ((num_planes - 1) / (d_max - d_min))
+    valid = (depth >= d_min) & (depth <= d_max)
+    return jnp.where(valid[..., None], -0.5 * z * z, 0.0)
 
 
 class DenseBlock(nnx.Module):
@@ -160,4 +174,7 @@ class SingleViewUNet(nnx.Module):
             if i > 0:
                 x = jnp.concatenate([x, skips[lv - 1]], axis=-1)
             x = run(self.ups[i], x, pyramid[lv])
-        return self.logits(self.head(x)).astype(jnp.float32)
+        logits = self.logits(self.head(x)).astype(jnp.float32)
+        if cfg.input_depth_prior:
+            logits = logits + depth_prior_logits(depth_raw, cfg.depth_min, cfg.depth_max, cfg.num_planes)
+        return logits
