@@ -15,7 +15,8 @@ from tdc_jax.configs.clearpose import VARIANTS
 from tdc_jax.train.config import DataConfig, TrainConfig, apply_overrides, config_names, load_config
 
 CONFIGS = Path(tdc_jax.configs.__file__).parent
-NAMES = config_names() + [f"clearpose:{v}" for v in sorted(VARIANTS)] + ["pretrained:stage2", "pretrained:v2"]
+NAMES = config_names() + [f"clearpose:{v}" for v in sorted(VARIANTS)]
+NAMES += ["pretrained:stage2", "pretrained:v2", "pretrained:v3"]
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -48,6 +49,26 @@ def test_paper_recipes_follow_the_paper():
     assert load_config("clearpose:no_refinement").model.refinement is False
     with pytest.raises(ValueError, match="has variants"):
         load_config("clearpose:no_such_variant")
+
+
+def test_a_config_name_gives_back_the_argument_that_loads_it():
+    """What an error message tells the user to pass as --config for weights trained with config `name`."""
+    from tdc_jax.train.config import config_argument
+
+    assert [config_argument(n) for n in ("pretrained", "pretrained_v2", "pretrained_v3", "smoke")] == [
+        "pretrained",
+        "pretrained:v2",
+        "pretrained:v3",
+        "smoke",
+    ]
+    assert config_argument("custom") == "custom" and config_argument("pretrained_v9") == "pretrained_v9"
+
+
+def test_pretrained_v3_is_v2_with_the_input_depth_prior_over_500_steps():
+    v2, v3 = load_config("pretrained:v2"), load_config("pretrained:v3")
+    assert v3.model.input_depth_prior and not v2.model.input_depth_prior
+    assert (v3.steps, v3.eval_every) == (500, 500)
+    assert v3.replace(name=v2.name, model=v2.model, steps=v2.steps, eval_every=v2.eval_every) == v2
 
 
 def test_the_v2_switches_are_on_in_pretrained_v2_only():

@@ -67,11 +67,12 @@ WORK_SIZE = (320, 180)
 CROP_SIZE = (256, 144)
 STEPS = 1700  # 4.4 s a step on the 2-core Intel machine (measured): 2.1 h
 STAGE2_STEPS = 800  # 2.7 s a step alone on the same machine: 36 min (83 min with the tests sharing it)
+V3_STEPS = 500  # 2.1-2.3 s a step alone on the 2-core AVX2 machine: about 20 min
 
 
 def get_config(variant: str | None = None) -> TrainConfig:
-    if variant not in (None, "stage2", "v2"):
-        raise ValueError(f"config pretrained has variants 'stage2' and 'v2'; got {variant!r}")
+    if variant not in (None, "stage2", "v2", "v3"):
+        raise ValueError(f"config pretrained has variants 'stage2', 'v2' and 'v3'; got {variant!r}")
     config = TrainConfig(
         name="pretrained",
         # ICNR, as the shipped network was trained (before the presets moved to resize + conv).
@@ -109,6 +110,14 @@ def get_config(variant: str | None = None) -> TrainConfig:
     )
     if variant is None:
         return config
+    if variant == "v3":
+        v2 = get_config("v2")
+        return v2.replace(
+            name="pretrained_v3",
+            model=v2.model.replace(input_depth_prior=True),
+            steps=V3_STEPS,
+            eval_every=V3_STEPS,
+        )
     if variant == "v2":
         return config.replace(
             name="pretrained_v2",

@@ -239,6 +239,22 @@ def config_names() -> list[str]:
     return sorted(m.name for m in pkgutil.iter_modules(tdc_jax.configs.__path__) if m.name != "common")
 
 
+def config_argument(name: str) -> str:
+    """The --config that loads the installed config whose TrainConfig is named `name`: `name` itself, or
+    MODULE:VARIANT for a variant named MODULE_VARIANT (pretrained_v2 -> pretrained:v2); `name` unchanged
+    when neither loads (a config from a file)."""
+    module, _, variant = name.rpartition("_")
+    for candidate in (name, f"{module}:{variant}" if module else None):
+        if candidate is None:
+            continue
+        try:
+            if load_config(candidate).name == name:
+                return candidate
+        except (FileNotFoundError, ValueError):
+            pass
+    return name
+
+
 def _config_module(name_or_path: str) -> tuple[Any, str | None]:
     """(module defining get_config, variant) of `NAME[:VARIANT]` (an installed config) or of a .py path.
 

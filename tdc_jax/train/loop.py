@@ -43,7 +43,7 @@ from tdc_jax.train.checkpoint import (
     check_same_model,
     start_weights,
 )
-from tdc_jax.train.config import TrainConfig
+from tdc_jax.train.config import TrainConfig, config_argument
 from tdc_jax.train.state import (
     TrainState,
     abstract_train_state,
@@ -187,7 +187,7 @@ def _trained_with(init_from: Path) -> str:
     directory holds and that a network folder holds beside its weights."""
     saved = (init_from if init_from.is_dir() else init_from.parent) / "config.json"
     try:
-        return f"--config {json.loads(saved.read_text())['name']} (the config in {saved})"
+        return f"--config {config_argument(json.loads(saved.read_text())['name'])} (the config in {saved})"
     except (OSError, ValueError, KeyError, TypeError):
         return "the config they were trained with"
 
