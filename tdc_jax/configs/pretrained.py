@@ -1,10 +1,10 @@
-"""Pretrained config: the network shipped in `tdc_jax/pretrained/tabletop/`, trained only on our renders.
+"""Pretrained configs, trained only on our renders; variant `v3` is the network shipped in
+`tdc_jax/pretrained/tabletop/` (below), the base config and `stage2` the network shipped before it:
 
     tdc-jax render --out data/tabletop --scenes 300 --perspectives 5 --size 320x240 --aspects 4:3,16:9 \\
         --spp 8 --seed 0 --test-fraction 0.1                    # 3,000 views; 66 min on 2 cores
     tdc-jax train --config pretrained --workdir runs/pretrained --set data.root=data/tabletop
     tdc-jax train --config pretrained:stage2 --workdir runs/pretrained_stage2 --set data.root=data/tabletop
-    python -m tdc_jax.pretrained export runs/pretrained_stage2 tabletop   # the weights into the package
 
 (Without `--set data.root` the same set is rendered into the user cache first.) Rerunning a train
 command resumes from its latest checkpoint, exactly. Stage 2 starts from stage 1's run directory
@@ -32,8 +32,9 @@ mask term's weight is 1.0, and half the samples get a sensor's invalid image bor
 (`data.border_prob`: a D435's left band, a Kinect's margins), which stage 1 marked as glass on the real
 frame.
 
-Expected: the model card, tdc_jax/pretrained/tabletop/MODEL_CARD.md (measured figures, with `raw` and
-`fill`).
+Expected (2026-12-18, render version 4): on the 300 test renders fused 0.25x `fill`, single view 0.35x,
+mask IoU 0.75; on the real TransCG frame single view 2.55x `fill`, two views 1.08x (its card is in git
+history, tdc_jax/pretrained/tabletop/MODEL_CARD.md before 2026-12-25).
 
 Variant `v2`: the fixes of issue 34 (good on renders, poor on real frames), trained from scratch:
 
@@ -55,6 +56,20 @@ whose set `tdc-jax render ... --generator-version 6` renders again; 66 min on th
 experiments/results/README.md): on 100 test renders fused 0.35x `fill`, single view 0.37x, mask IoU 0.46;
 on the real TransCG frame (`tdc-jax evaluate --frames`) single view 3.66x `fill`, two views 1.25x, IoU 0.04,
 its depth off the mask 1.01-1.05x the raw depth: worse than the shipped network there, so it is not shipped.
+
+Variant `v3`, the shipped network: v2 with `model.input_depth_prior` (the single-view branch as a residual
+over its filled input depth) for 500 steps (cosine to zero over them), seed 0:
+
+    tdc-jax render --out data/tabletop_v2 --scenes 300 --perspectives 5 --size 320x240 --aspects 4:3,16:9 \\
+        --spp 8 --seed 0 --test-fraction 0.1 --generator-version 6   # the set it was trained on, 57 min
+    tdc-jax train --config pretrained:v3 --workdir runs/pretrained_v3 --set data.root=data/tabletop_v2
+    python -m tdc_jax.pretrained export runs/pretrained_v3 tabletop --overwrite   # into the package
+
+About 20 min of training on the 2-core AVX2 machine. Expected (measured 2026-12-25 as
+`experiments/v2_ablation.py`'s depth_prior_s0, the same settings; experiments/results/pretrained_v3_run/):
+on 100 test renders fused 0.27x `fill`, single view 0.35x; on the real TransCG frame single view 0.78x
+`fill`, two views 0.66x, its depth off the mask 1.00x the raw depth; seed 1 gave 0.88x and 0.64x. The
+model card, tdc_jax/pretrained/tabletop/MODEL_CARD.md, has every figure beside `raw` and `fill`.
 """
 
 import dataclasses
