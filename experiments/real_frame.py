@@ -52,8 +52,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", required=True, help="the picture to write (PNG)")
     add_network_arguments(p, required=False)
     args = p.parse_args(argv)
-    if args.workdir is None and args.pretrained is None:
-        args.pretrained = ""  # the default shipped network
 
     from tdc_jax.files import write_png
     from tdc_jax.predict import complete, read_inputs

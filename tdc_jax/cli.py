@@ -326,8 +326,8 @@ def _refuse_existing_out(out: Path, overwrite: bool) -> None:
 
 
 def add_network_arguments(p: argparse.ArgumentParser, required: bool = True) -> None:
-    """--workdir [--step] or --pretrained [NAME]: where the network comes from (see `network_from_args`; with
-    required=False and neither given, set args.pretrained = "" for the default network)."""
+    """--workdir [--step] or --pretrained [NAME]: where the network comes from (see `network_from_args`;
+    with required=False, neither means the default pretrained network)."""
     source = p.add_mutually_exclusive_group(required=required)
     source.add_argument("--workdir", help="training run directory (holds checkpoints/)")
     source.add_argument(
@@ -346,7 +346,7 @@ def network_from_args(args: argparse.Namespace, check=None, module: bool = True)
     {pretrained, config}) from --pretrained or --workdir/--step; check(config), if given, runs before a
     checkpoint is restored (cheap input checks fail before the slow load). module=False: the network
     comes as its `inference.Network` (a pretrained one with no module built: predict's warm start)."""
-    if args.pretrained is not None:
+    if args.pretrained is not None or args.workdir is None:  # neither given: the default network
         if args.step is not None:
             raise ValueError("--step applies to --workdir, not to --pretrained")
         from tdc_jax import pretrained

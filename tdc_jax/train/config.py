@@ -244,9 +244,7 @@ def config_argument(name: str) -> str:
     MODULE:VARIANT for a variant named MODULE_VARIANT (pretrained_v2 -> pretrained:v2); `name` unchanged
     when neither loads (a config from a file)."""
     module, _, variant = name.rpartition("_")
-    for candidate in (name, f"{module}:{variant}" if module else None):
-        if candidate is None:
-            continue
+    for candidate in [name] + ([f"{module}:{variant}"] if module else []):
         try:
             if load_config(candidate).name == name:
                 return candidate
