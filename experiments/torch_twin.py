@@ -407,9 +407,14 @@ class TorchTDCNet(nn.Module):
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
-        for field in ("fill_input_holes", "input_depth_prior"):
-            if getattr(cfg, field):
-                raise ValueError(f"TorchTDCNet: {field} is not ported (the twin compares another network)")
+        for field, default in (
+            ("fill_input_holes", False),
+            ("input_depth_prior", False),
+            ("mask_depth_cues", True),
+        ):
+            if getattr(cfg, field) != default:
+                why = "the twin compares another network"
+                raise ValueError(f"TorchTDCNet: {field}={getattr(cfg, field)} is not ported ({why})")
         self.cfg = cfg
         self.single_view = SingleViewUNet(cfg)
         self.features = SPPFeatures(cfg)

@@ -39,6 +39,8 @@ VARIANTS: dict[str, list[str]] = {  # name: --set overrides of pretrained:v2
     "no_scale_aug": ["data.depth_scale_range=None"],
     "mask_loss_only": ["loss.everywhere=0"],  # the paper's in-mask depth terms only
     "depth_prior": ["model.input_depth_prior=True"],  # added: the single view as a residual over its input
+    # pretrained:v3 with a mask head that sees no depth: does "a hole means glass" cost it the real frames?
+    "mask_image_only": ["model.input_depth_prior=True", "model.mask_depth_cues=False"],
 }
 # (label, where in the run's figures): the renders' validation rows, then the real frames' summary.
 FIGURES = {

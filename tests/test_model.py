@@ -526,3 +526,19 @@ def test_the_input_depth_prior_makes_the_single_view_depth_its_input_where_the_n
     assert shapes == jax.tree.map(np.shape, nnx.state(plain, nnx.Param))
     old = {k: v for k, v in cfg.to_dict().items() if k != "input_depth_prior"}
     assert ModelConfig.from_dict(old) == cfg.replace(input_depth_prior=False)
+
+
+def test_without_depth_cues_the_mask_head_reads_the_image_alone():
+    """mask_depth_cues=False: the mask logits do not change when the raw depth does (its holes included),
+    while the default head's do; TINY is a mask_rgb preset, so both resolutions' paths are checked."""
+    batch = example_batch(2, 1, (W, H), seed=3)
+    other = dict(batch, depth_raw=jnp.where(jnp.arange(W) % 3 == 0, 0.0, batch["depth_raw"] * 1.3))
+    assert TINY.mask_rgb
+    for cues in (True, False):
+        net = TDCNet(TINY.replace(mask_depth_cues=cues), rngs=nnx.Rngs(0))
+        net.eval()
+        a, b = (np.asarray(nnx.jit(lambda m, x: m.predict_mask(x))(net, x)) for x in (batch, other))
+        assert np.isfinite(a).all()
+        assert np.array_equal(a, b) != cues
+    old = {k: v for k, v in TINY.to_dict().items() if k != "mask_depth_cues"}
+    assert ModelConfig.from_dict(old) == TINY

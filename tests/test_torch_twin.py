@@ -82,6 +82,6 @@ def test_from_flax_refuses_a_twin_of_another_shape():
 
 
 def test_twin_refuses_what_it_does_not_port():
-    for field in ("fill_input_holes", "input_depth_prior"):
-        with pytest.raises(ValueError, match=f"{field} is not ported"):
-            torch_twin.TorchTDCNet(ModelConfig.preset("tiny", **{field: True}))
+    for field, value in (("fill_input_holes", True), ("input_depth_prior", True), ("mask_depth_cues", False)):
+        with pytest.raises(ValueError, match=f"{field}={value} is not ported"):
+            torch_twin.TorchTDCNet(ModelConfig.preset("tiny", **{field: value}))

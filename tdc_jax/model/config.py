@@ -69,6 +69,11 @@ class ModelConfig:
         none at its holes (`single_view.depth_prior_logits`): the branch starts out giving its input
         depth back and learns corrections to it, instead of a depth from its own reading of the image.
         No new weights; the default False keeps checkpoints saved before the field loadable.
+      mask_depth_cues: the mask head sees the raw depth's cues (valid fraction, normalised depth) beside
+        the image; False: the image alone (its shared features and, with `mask_rgb`, the RGB), as
+        ClearGrasp's mask network. In our renders only glass and the opaque objects we make lossy lose
+        depth, so the cues teach "a hole means glass", which marks a real frame's black, glossy and
+        far things (issue 34). Other first-layer shapes; the default True keeps checkpoints loadable.
     """
 
     image_size: tuple[int, int] = (320, 240)
@@ -97,6 +102,7 @@ class ModelConfig:
     upsampling: str = "icnr"
     fill_input_holes: bool = False
     input_depth_prior: bool = False
+    mask_depth_cues: bool = True
 
     def __post_init__(self) -> None:
         # JSON round trips give lists: store tuples so the config stays hashable (it is a jit static).

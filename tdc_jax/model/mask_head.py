@@ -12,6 +12,9 @@ logit, upsampled and joined with two full-resolution 3x3 convs over [RGB, valid,
 3x3 conv and a 1x1 conv give the logit per pixel. A 4x4 cell straddles the outline of a thin neck or a
 stem; the full-resolution path places the edge (5.4% of the `small` network's forward FLOPs at 128x96,
 against 0.7% for the 1/4 path alone: `tests/test_model.py`).
+
+With `ModelConfig.mask_depth_cues` False the head sees no depth at all, at either resolution: the image
+alone decides, as in ClearGrasp's mask network.
 """
 
 from __future__ import annotations
@@ -33,8 +36,9 @@ class MaskHead(nnx.Module):
     def __init__(self, config, *, rngs: nnx.Rngs):
         dt = jnp.dtype(config.dtype)
         c = config.feat_channels
+        cues = DEPTH_CUES if config.mask_depth_cues else 0
         self.net = nnx.Sequential(
-            ConvBN(c + DEPTH_CUES, c, 3, dtype=dt, rngs=rngs),
+            ConvBN(c + cues, c, 3, dtype=dt, rngs=rngs),
             ConvBN(c, c, 3, dtype=dt, rngs=rngs),
         )
         self.config = config
@@ -44,7 +48,7 @@ class MaskHead(nnx.Module):
         w = FULL_RES_WIDTH
         self.coarse = ConvBN(c, w, 1, dtype=dt, rngs=rngs)
         self.fine = nnx.Sequential(
-            ConvBN(3 + DEPTH_CUES, w, 3, dtype=dt, rngs=rngs), ConvBN(w, w, 3, dtype=dt, rngs=rngs)
+            ConvBN(3 + cues, w, 3, dtype=dt, rngs=rngs), ConvBN(w, w, 3, dtype=dt, rngs=rngs)
         )
         self.joint = ConvBN(2 * w, w, 3, dtype=dt, rngs=rngs)
         self.logits = Conv2D(w, 1, 1, use_bias=True, dtype=dt, rngs=rngs)
@@ -53,14 +57,16 @@ class MaskHead(nnx.Module):
         """rgb: the reference image (B, H, W, 3) in [0, 1] (used with `mask_rgb`)."""
         cfg = self.config
         dt = jnp.dtype(cfg.dtype)
-        valid_full = (depth_raw > 0).astype(jnp.float32)[..., None]
-        depth_full = normalize_depth(depth_raw, cfg.depth_min, cfg.depth_max)
-        valid, depth = avg_pool_factor(valid_full, scale), avg_pool_factor(depth_full, scale)
-        x = jnp.concatenate([ref_feat.astype(dt), valid.astype(dt), depth.astype(dt)], axis=-1)
+        cues_full = []
+        if cfg.mask_depth_cues:
+            valid = (depth_raw > 0).astype(jnp.float32)[..., None]
+            cues_full = [valid, normalize_depth(depth_raw, cfg.depth_min, cfg.depth_max)]
+        cues = [avg_pool_factor(cue, scale).astype(dt) for cue in cues_full]
+        x = jnp.concatenate([ref_feat.astype(dt), *cues], axis=-1)
         if not cfg.mask_rgb:
             logits = self.logits(self.net(x)).astype(jnp.float32)
             return upsample_bilinear(logits, scale)[..., 0]
         coarse = upsample_bilinear(self.coarse(self.net(x)), scale)
-        fine = self.fine(jnp.concatenate([rgb, valid_full, depth_full], axis=-1).astype(dt))
+        fine = self.fine(jnp.concatenate([rgb, *cues_full], axis=-1).astype(dt))
         y = self.joint(jnp.concatenate([coarse.astype(dt), fine], axis=-1))
         return self.logits(y).astype(jnp.float32)[..., 0]
