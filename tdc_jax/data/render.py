@@ -67,12 +67,20 @@ from tdc_jax.files import write_bytes
 
 PathLike = str | os.PathLike
 
-RENDER_VERSION = 7  # bump when the scene generator changes: a resumed render must not mix versions
+RENDER_VERSION = 8  # bump when the scene generator changes: a resumed render must not mix versions
 # The versions this code renders. Version 6 (2026-12-22) changed meshes, shape order, assets, objects,
 # cameras and the ground truth, so versions 4 and 5 (the shipped `tabletop` network's data, the study's)
 # can no longer be rendered again. Version 7 (2026-12-24) keeps the wall behind every object and the
 # cameras in front of it and out of the shelf; its scenes without such a defect are version 6's, bit for bit.
-VERSIONS = (6, RENDER_VERSION)
+# Version 8 (2026-12-25) changed only the colour pass (`GLASS_COLOUR_VERSION`): glass that looks like glass.
+VERSIONS = (6, 7, RENDER_VERSION)
+# From this version paths run to 16 bounces without Russian roulette, and a 3x3 median of the mean image
+# replaces the firefly clamp (`develop`). Before it the glass came out dark and speckled: against 64
+# samples at 24 bounces (`experiments/glass_look.py`, 5 views of seed 0) its pixels were 44 sRGB levels
+# too dark, RMS 66 levels (the rest 20); now 20 too dark, RMS 39 (the rest 17), for 1.27x the render
+# time. Dark glitter on glass is what a real keyboard looks like: the mask head marked one on a real
+# frame, with or without the raw depth's cues (docs/study.md).
+GLASS_COLOUR_VERSION = 8
 VIEW_FILES = ("rgb{c}.png", "depth{c}.png", "depth{c}-gt.png", "depth{c}-gt-mask.png", "depth{c}-gt-sn.png")
 RECORD_NAME = "render.json"
 MAX_PIXELS = (
@@ -90,12 +98,17 @@ def _srgb(linear: np.ndarray) -> np.ndarray:
     return np.round(s * 255.0).astype(np.uint8)
 
 
+def finite(rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(rgb with its non-finite pixels (a path tracer's invalid samples) zeroed, float32; where they were)."""
+    bad = ~np.isfinite(rgb).all(-1)
+    return np.where(bad[..., None], 0.0, rgb).astype(np.float32), bad
+
+
 def clamp_fireflies(rgb: np.ndarray, factor: float = 4.0) -> np.ndarray:
     """Replace pixels brighter than `factor` x their 3x3 median (+ 0.05) by that median: the sparkle a
-    few samples per pixel leave on glass, which no camera shows. A non-finite pixel (a path tracer's
-    invalid sample) counts as a firefly: it is zeroed before the median, then replaced by it."""
-    bad = ~np.isfinite(rgb).all(-1)
-    rgb = np.where(bad[..., None], 0.0, rgb).astype(np.float32)
+    few samples per pixel leave on glass, which no camera shows (render versions before 8). A non-finite
+    pixel counts as a firefly: it is zeroed before the median, then replaced by it."""
+    rgb, bad = finite(rgb)
     med = cv2.medianBlur(np.ascontiguousarray(rgb), 3)
     lum, lum_med = rgb.mean(-1), med.mean(-1)
     return np.where((bad | (lum > factor * lum_med + 0.05))[..., None], med, rgb)
@@ -107,19 +120,28 @@ def exposure(linear: np.ndarray) -> float:
     return 0.85 / max(float(np.percentile(finite, 99)) if finite.size else 0.0, 1e-3)
 
 
-def develop(half_a: np.ndarray, half_b: np.ndarray) -> np.ndarray:
-    """Two independent renders of a view at half the samples each (linear, firefly-clamped) -> the sRGB
-    image of their mean (uint8), denoised by non-local means as strongly as the render is noisy.
+def develop(
+    half_a: np.ndarray, half_b: np.ndarray, median: bool = True, k: float | None = None
+) -> np.ndarray:
+    """Two independent renders of a view at half the samples each (linear, finite) -> the sRGB image of
+    their mean (uint8), denoised by non-local means as strongly as the render is noisy.
+
+    `median` (render version 8 on): the mean image's 3x3 median first, in linear light, where the versions
+    before clamped each half's fireflies (`clamp_fireflies`), which took the energy glass gets from its
+    few bright paths and left it dark. k: the exposure factor (default: `exposure` of the mean image).
 
     Their difference measures the noise at no extra cost: half its standard deviation is the mean
     image's, in sRGB levels. At 8 samples it ranged from 11 to 37 levels over views (an HDR environment
     beside area lights is the noisiest); a denoiser strength of 0.8x that came closest to a 128-sample
     render of the same view (against a fixed strength of 4: 27.0 vs 27.5, 45.9 vs 55.5 levels RMS)."""
-    k = exposure((half_a + half_b) / 2)
+    mean = (half_a + half_b) / 2
+    if median:
+        mean = cv2.medianBlur(np.ascontiguousarray(mean, np.float32), 3)
+    k = exposure(mean) if k is None else k
     a8, b8 = _srgb(half_a * k), _srgb(half_b * k)
     sigma = float(np.std(a8.astype(np.float32) - b8.astype(np.float32))) / 2
     h = float(np.clip(0.8 * sigma, 3.0, 20.0))
-    return cv2.fastNlMeansDenoisingColored(_srgb((half_a + half_b) / 2 * k), None, h, h, 5, 15)
+    return cv2.fastNlMeansDenoisingColored(_srgb(mean * k), None, h, h, 5, 15)
 
 
 BLANK_SPREAD = 2  # uint8 levels: a colour image whose every channel spans fewer is blank (one flat colour)
@@ -219,10 +241,14 @@ def _render_view(mi_scenes, owners, idx: int, C: np.ndarray, K: np.ndarray, scen
     its colour image comes out blank."""
     full, empty = mi_scenes
     seed, half = int(vrng.integers(2**31 - 1)), max(1, cfg["spp"] // 2)
-    halves = [clamp_fireflies(mis.render_rgb(full, idx, half, seed + k, cfg["max_depth"])) for k in (0, 1)]
+    glass_look = cfg["version"] >= GLASS_COLOUR_VERSION
+    depth = cfg["max_depth"]
+    rr_depth = depth if glass_look else 5  # 5: Mitsuba's default
+    clean = (lambda x: finite(x)[0]) if glass_look else clamp_fireflies
+    halves = [clean(mis.render_rgb(full, idx, half, seed + k, depth, rr_depth)) for k in (0, 1)]
     z_gt, obj, n_cam = mis.aov_pass(full, idx + 1, owners[0], C)
     z_bg, _, _ = mis.aov_pass(empty, idx + 1, owners[1], C)
-    rgb8 = develop(*halves)
+    rgb8 = develop(*halves, median=glass_look)
     if (problem := blank_image_problem(rgb8)) is not None:
         raise RuntimeError(f"{view_name}: the rendered colour image is blank: {problem}")
     objs = scene["objects"]
@@ -476,7 +502,7 @@ def render_dataset(
     workers: int = 1,
     version: int = RENDER_VERSION,
     test_fraction: float = 0.2,
-    max_depth: int = 8,
+    max_depth: int | None = None,
     sensor: str = SENSORS[0],
     progress: bool = True,
     contact_sheet: bool = True,
@@ -496,7 +522,8 @@ def render_dataset(
         variant: Mitsuba variant, "auto" (llvm_ad_rgb where libLLVM >= 16 is found, else scalar_rgb).
         workers: render processes (1: in this process); the result does not depend on it.
         version: the generator's version, one of VERSIONS (an older one re-renders an older set exactly).
-        max_depth: path length limit (glass needs several bounces).
+        max_depth: path length limit (glass needs several bounces); None: the version's, 8 before
+            version 8 and 16 from it (`GLASS_COLOUR_VERSION`).
         sensor: what makes the raw depth, one of SENSORS: "statistical" (`synth.sensor`) or "stereo"
             (`synth.active_stereo`; measured at 160x120: 3.3x the render time; recorded in the settings).
         progress: show a tqdm bar (views, with rate and ETA).
@@ -521,7 +548,7 @@ def render_dataset(
         "seed": int(seed) if isinstance(seed, int | float) else seed,
         "perspectives_per_scene": perspectives_per_scene,
         "test_fraction": float(test_fraction),
-        "max_depth": int(max_depth),
+        "max_depth": int(max_depth or (16 if version >= GLASS_COLOUR_VERSION else 8)),
         "aspects": list(aspects) if aspects is not None else None,
         "variant": mis.resolve_variant(variant),
     } | ({"sensor": sensor} if sensor != SENSORS[0] else {})

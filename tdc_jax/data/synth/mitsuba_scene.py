@@ -351,9 +351,11 @@ def build_scene(
     return _mi.load_dict(d, parallel=False, optimize=False), owner
 
 
-def render_rgb(mi_scene, sensor_index: int, spp: int, seed: int, max_depth: int) -> np.ndarray:
-    """Path-traced linear RGB (H, W, 3) float32."""
-    integ = _mi.load_dict({"type": "path", "max_depth": max_depth})
+def render_rgb(
+    mi_scene, sensor_index: int, spp: int, seed: int, max_depth: int, rr_depth: int = 5
+) -> np.ndarray:
+    """Path-traced linear RGB (H, W, 3) float32; Russian roulette from bounce `rr_depth` on."""
+    integ = _mi.load_dict({"type": "path", "max_depth": max_depth, "rr_depth": rr_depth})
     out = _mi.render(mi_scene, integrator=integ, sensor=sensor_index, spp=spp, seed=seed)
     _raise_if_stopped(integ)
     return np.array(out, dtype=np.float32)[..., :3]

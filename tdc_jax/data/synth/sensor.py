@@ -40,9 +40,10 @@ STEREO_BASELINE_M = 0.05  # D435's depth imagers (50 mm); the shadow band scales
 # like an opaque object: the ring around the objects lost 19.8% of its pixels on average over that set's
 # 3,000 views, at the top of the measured 4-20% (the shadow alone covered 12-23% of the ring). The
 # projector's pattern and the second imager see through glass, so from version 5 only opaque surfaces
-# cast it. Only the versions this code renders are kept; 7 changed the scenes, not the sensor.
+# cast it. Only the versions this code renders are kept; 7 changed the scenes and 8 the colour, not the
+# sensor.
 _V6_SENSOR = {"edge_dropout": (0.05, 0.35), "near_glass_dropout": (0.0, 0.05), "glass_casts_shadow": False}
-SENSOR_PARAMS = {6: _V6_SENSOR, 7: _V6_SENSOR}
+SENSOR_PARAMS = {6: _V6_SENSOR, 7: _V6_SENSOR, 8: _V6_SENSOR}
 
 
 def smooth_field(shape: tuple[int, int], cells: int, rng: np.random.Generator) -> np.ndarray:
