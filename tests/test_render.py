@@ -326,7 +326,7 @@ def test_cli_render_then_check(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["render", "--out", str(out), "--size", "32by24"])
     assert main(["render", "--out", str(tmp_path / "v5"), "--generator-version", "5", "--no-progress"]) == 2
-    assert "render version 5: this code renders versions (6, 7)" in capsys.readouterr().err
+    assert "render version 5: this code renders versions (6, 7, 8)" in capsys.readouterr().err
     assert not (tmp_path / "v5").exists()
 
 
