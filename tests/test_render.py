@@ -426,3 +426,30 @@ def test_version_7_renders_a_scene_without_those_defects_as_version_6_did(tmp_pa
     v6, v7 = (_digests(render.render_dataset(tmp_path / str(v), 2, **kw, version=v)) for v in (6, 7))
     images = [k for k in v6 if k.endswith((".png", ".npy"))]
     assert len(images) == 2 * (2 * 10 + 3) + 1 and all(v6[k] == v7[k] for k in images)  # + contact sheet
+
+
+def test_version_8_lights_the_glass_that_version_7_left_dark(tmp_path):
+    """Render version 8's colour pass (16 bounces, no Russian roulette, a median in place of the firefly
+    clamp) on the same scenes as version 7, whose geometry and sensor it keeps: the ground truth is the
+    same file for file, and the glass, relative to the rest of the view, is brighter (version 7 took its
+    light away: 0.45 of the rest's brightness on scene 80 of seed 0 against 0.89 at 64 samples)."""
+    kw = {**KW, "seed": 0, "image_size": (96, 72), "spp": 8, "perspectives_per_scene": 1}
+    roots = {
+        v: render.render_dataset(tmp_path / str(v), 4, **kw, version=v, contact_sheet=False) for v in (7, 8)
+    }
+    ratios = {7: [], 8: []}
+    for persp in sorted(roots[7].glob("scene*/0")):
+        twin = roots[8] / persp.relative_to(roots[7])
+        for c in (1, 2):
+            gt = [(d / f"depth{c}-gt.png").read_bytes() for d in (persp, twin)]
+            assert gt[0] == gt[1]
+            mask = cv2.imread(str(persp / f"depth{c}-gt-mask.png"), cv2.IMREAD_UNCHANGED) > 0
+            if mask.mean() < 0.03:
+                continue
+            for v, d in ((7, persp), (8, twin)):
+                grey = cv2.imread(str(d / f"rgb{c}.png"), cv2.IMREAD_GRAYSCALE).astype(np.float64)
+                ratios[v].append(grey[mask].mean() / grey[~mask].mean())
+    assert len(ratios[7]) >= 3, ratios
+    assert np.mean(ratios[8]) > np.mean(ratios[7]) + 0.05, ratios  # measured: 0.84 against 0.74
+    assert render.render_dataset(tmp_path / "8", 4, **kw, contact_sheet=False)  # its defaults resume it
+    assert json.loads((roots[8] / "render_config.json").read_text())["max_depth"] == 16
