@@ -450,6 +450,6 @@ def test_version_8_lights_the_glass_that_version_7_left_dark(tmp_path):
                 grey = cv2.imread(str(d / f"rgb{c}.png"), cv2.IMREAD_GRAYSCALE).astype(np.float64)
                 ratios[v].append(grey[mask].mean() / grey[~mask].mean())
     assert len(ratios[7]) >= 3, ratios
-    assert np.mean(ratios[8]) > np.mean(ratios[7]) + 0.05, ratios  # measured: 0.84 against 0.74
+    assert np.mean(ratios[8]) > np.mean(ratios[7]) + 0.05, ratios  # measured: 0.86 against 0.74
     assert render.render_dataset(tmp_path / "8", 4, **kw, contact_sheet=False)  # its defaults resume it
     assert json.loads((roots[8] / "render_config.json").read_text())["max_depth"] == 16
