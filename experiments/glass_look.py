@@ -49,12 +49,14 @@ def halves(full, spp: int, max_depth: int, rr_depth: int) -> list[np.ndarray]:
     return [mis.render_rgb(full, 0, spp // 2, 11 + k, max_depth, rr_depth) for k in (0, 1)]
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> dict[str, list[float]]:
+    """Prints and returns, per colour pass, the mean over scenes of (RMS in the glass, RMS elsewhere,
+    glass mean error, render seconds)."""
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("scenes", nargs="+", type=int)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, required=True, help="the picture (PNG)")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     mis.mitsuba("scalar_rgb", threads=1)
     errors: dict[str, list[tuple[float, ...]]] = {name: [] for name in PASSES}
     rows = []
@@ -79,11 +81,12 @@ def main() -> None:
             row.append(img)
         rows.append(np.concatenate([r[:180] for r in row], 1))
         print(f"scene{scene_id}: glass {glass.mean():.1%} of the view", flush=True)
-    for name, e in errors.items():
-        m = np.mean(e, axis=0)
+    means = {name: np.mean(e, axis=0).tolist() for name, e in errors.items()}
+    for name, m in means.items():
         print(f"{name}: RMS glass {m[0]:.1f}, elsewhere {m[1]:.1f} levels; glass {m[2]:+.1f}; {m[3]:.2f} s")
     write_png(args.out, np.concatenate(rows, 0))
     print(f"wrote {args.out}: per scene the 64-sample reference, version 7, version 8")
+    return means
 
 
 if __name__ == "__main__":
