@@ -26,9 +26,7 @@ from tdc_jax.data.synth.scene import sample_perspective, sample_scene
 from tdc_jax.files import write_png
 
 SPP = 8
-# name: (max_depth, rr_depth, version 8's median): the colour passes compared, as `render._render_view`
-# runs them.
-PASSES = {"version 7": (8, 5, False), "version 8": (16, 16, True)}
+PASSES = {f"version {v}": render.colour_pass(v) for v in (7, 8)}  # as `render._render_view` runs them
 
 
 def view(scene_id: int, seed: int):
@@ -69,12 +67,11 @@ def main(argv: list[str] | None = None) -> dict[str, list[float]]:
         k = render.exposure(render.clamp_fireflies((ra + rb) / 2))
         ref = render._srgb(render.finite((ra + rb) / 2)[0] * k)
         row = [ref]
-        for name, (depth, rr, median) in PASSES.items():
+        for name, colour in PASSES.items():
             t = time.perf_counter()
-            a, b = halves(full, SPP, depth, rr)
+            a, b = halves(full, SPP, colour.max_depth, colour.rr_depth(colour.max_depth))
             seconds = time.perf_counter() - t
-            clean = (lambda x: render.finite(x)[0]) if median else render.clamp_fireflies
-            img = render.develop(clean(a), clean(b), median=median, k=k)
+            img = render.develop(colour.clean(a), colour.clean(b), median=colour.median, k=k)
             e = img.astype(np.float32) - ref
             rms = [float(np.sqrt((e[m] ** 2).mean())) for m in (glass, ~glass)]
             errors[name].append((*rms, float(e[glass].mean()), seconds))

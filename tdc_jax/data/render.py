@@ -37,6 +37,7 @@ makes the folder a dataset.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import hashlib
 import io as io_bytes
 import json
@@ -72,15 +73,8 @@ RENDER_VERSION = 8  # bump when the scene generator changes: a resumed render mu
 # cameras and the ground truth, so versions 4 and 5 (the shipped `tabletop` network's data, the study's)
 # can no longer be rendered again. Version 7 (2026-12-24) keeps the wall behind every object and the
 # cameras in front of it and out of the shelf; its scenes without such a defect are version 6's, bit for bit.
-# Version 8 (2026-12-25) changed only the colour pass (`GLASS_COLOUR_VERSION`): glass that looks like glass.
+# Version 8 (2026-12-25) changed only the colour pass (`colour_pass`): glass that looks like glass.
 VERSIONS = (6, 7, RENDER_VERSION)
-# From this version paths run to 16 bounces without Russian roulette, and a 3x3 median of the mean image
-# replaces the firefly clamp (`develop`). Before it the glass came out dark and speckled: against 64
-# samples at 24 bounces (`experiments/glass_look.py`, 5 views of seed 0) its pixels were 44 sRGB levels
-# too dark, RMS 66 levels (the rest 20); now 20 too dark, RMS 39 (the rest 17), for 1.27x the render
-# time. Dark glitter on glass is what a real keyboard looks like: the mask head marked one on a real
-# frame, with or without the raw depth's cues (docs/study.md).
-GLASS_COLOUR_VERSION = 8
 VIEW_FILES = ("rgb{c}.png", "depth{c}.png", "depth{c}-gt.png", "depth{c}-gt-mask.png", "depth{c}-gt-sn.png")
 RECORD_NAME = "render.json"
 MAX_PIXELS = (
@@ -118,6 +112,32 @@ def exposure(linear: np.ndarray) -> float:
     """Auto exposure: the factor that brings the 99th percentile of the finite values to 0.85."""
     finite = linear[np.isfinite(linear)]
     return 0.85 / max(float(np.percentile(finite, 99)) if finite.size else 0.0, 1e-3)
+
+
+@dataclasses.dataclass(frozen=True)
+class ColourPass:
+    """How a render version makes its colour images (`colour_pass`)."""
+
+    max_depth: int  # the path length limit a render of this version records by default
+    roulette: bool  # Russian roulette from bounce 5 (Mitsuba's default), else none before max_depth
+    median: bool  # `develop`'s median of the mean image, else each half's `clamp_fireflies`
+
+    def rr_depth(self, max_depth: int) -> int:
+        return 5 if self.roulette else max_depth
+
+    def clean(self, half: np.ndarray) -> np.ndarray:
+        """One half-render made finite (and firefly-clamped where this pass clamps) for `develop`."""
+        return finite(half)[0] if self.median else clamp_fireflies(half)
+
+
+def colour_pass(version: int) -> ColourPass:
+    """Render version 8 on: paths to 16 bounces without Russian roulette, and a 3x3 median of the mean
+    image in place of the firefly clamp. Before it the glass came out dark and speckled: against 64
+    samples at 24 bounces (`experiments/glass_look.py`, 5 views of seed 0) its pixels were 44 sRGB levels
+    too dark, RMS 66 levels (the rest 20); now 20 too dark, RMS 39 (the rest 17), for 1.27x the render
+    time. Dark glitter on glass is what a real keyboard looks like: the mask head marked one on a real
+    frame, with or without the raw depth's cues (docs/study.md)."""
+    return ColourPass(16, False, True) if version >= 8 else ColourPass(8, True, False)
 
 
 def develop(
@@ -241,14 +261,12 @@ def _render_view(mi_scenes, owners, idx: int, C: np.ndarray, K: np.ndarray, scen
     its colour image comes out blank."""
     full, empty = mi_scenes
     seed, half = int(vrng.integers(2**31 - 1)), max(1, cfg["spp"] // 2)
-    glass_look = cfg["version"] >= GLASS_COLOUR_VERSION
-    depth = cfg["max_depth"]
-    rr_depth = depth if glass_look else 5  # 5: Mitsuba's default
-    clean = (lambda x: finite(x)[0]) if glass_look else clamp_fireflies
-    halves = [clean(mis.render_rgb(full, idx, half, seed + k, depth, rr_depth)) for k in (0, 1)]
+    colour, depth = colour_pass(cfg["version"]), cfg["max_depth"]
+    rr_depth = colour.rr_depth(depth)
+    halves = [colour.clean(mis.render_rgb(full, idx, half, seed + k, depth, rr_depth)) for k in (0, 1)]
     z_gt, obj, n_cam = mis.aov_pass(full, idx + 1, owners[0], C)
     z_bg, _, _ = mis.aov_pass(empty, idx + 1, owners[1], C)
-    rgb8 = develop(*halves, median=glass_look)
+    rgb8 = develop(*halves, median=colour.median)
     if (problem := blank_image_problem(rgb8)) is not None:
         raise RuntimeError(f"{view_name}: the rendered colour image is blank: {problem}")
     objs = scene["objects"]
@@ -523,7 +541,7 @@ def render_dataset(
         workers: render processes (1: in this process); the result does not depend on it.
         version: the generator's version, one of VERSIONS (an older one re-renders an older set exactly).
         max_depth: path length limit (glass needs several bounces); None: the version's, 8 before
-            version 8 and 16 from it (`GLASS_COLOUR_VERSION`).
+            version 8 and 16 from it (`colour_pass`).
         sensor: what makes the raw depth, one of SENSORS: "statistical" (`synth.sensor`) or "stereo"
             (`synth.active_stereo`; measured at 160x120: 3.3x the render time; recorded in the settings).
         progress: show a tqdm bar (views, with rate and ETA).
@@ -548,7 +566,7 @@ def render_dataset(
         "seed": int(seed) if isinstance(seed, int | float) else seed,
         "perspectives_per_scene": perspectives_per_scene,
         "test_fraction": float(test_fraction),
-        "max_depth": int(max_depth or (16 if version >= GLASS_COLOUR_VERSION else 8)),
+        "max_depth": int(max_depth or colour_pass(version).max_depth),
         "aspects": list(aspects) if aspects is not None else None,
         "variant": mis.resolve_variant(variant),
     } | ({"sensor": sensor} if sensor != SENSORS[0] else {})
