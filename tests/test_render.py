@@ -254,6 +254,26 @@ def test_ctrl_c_keeps_only_complete_perspectives_and_resume_completes_the_set(re
     assert settings is not None, "every render finished before its interrupt: nothing was tested"
 
 
+def test_a_ctrl_c_while_the_workers_start_stops_every_worker(tmp_path, monkeypatch):
+    """SIGINT arriving while the pool starts (CI hit it once: a worker's start-up pipe cut, an EOFError
+    traceback) is held until the pool exists, then stops the render with every worker terminated."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")
+    real_pool, pools = ctx.Pool, []
+
+    def pool_then_ctrl_c(*args, **kwargs):
+        pool = real_pool(*args, **kwargs)
+        pools.append(pool)  # kept alive here: a pool collected as garbage would terminate its workers
+        signal.raise_signal(signal.SIGINT)  # before the caller has the pool in hand
+        return pool
+
+    monkeypatch.setattr(ctx, "Pool", pool_then_ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        render.render_dataset(tmp_path / "cut", 2, **{**KW, "perspectives_per_scene": 1}, workers=2)
+    assert len(pools) == 1 and multiprocessing.active_children() == []
+
+
 def test_sizes_over_the_limit_are_refused_before_anything_is_written(tmp_path):
     with pytest.raises(ValueError, match="over the limit"):
         render.render_dataset(tmp_path / "huge", 1, image_size=(100000, 100000), spp=1)

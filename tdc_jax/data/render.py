@@ -42,6 +42,7 @@ import hashlib
 import io as io_bytes
 import json
 import multiprocessing
+import multiprocessing.resource_tracker
 import os
 import signal
 import sys
@@ -468,10 +469,19 @@ def _render_scenes(root: Path, todo_scenes: list[int], config: dict[str, Any], w
     warnings: collections.Counter[str] = collections.Counter()
     n_workers = max(1, min(int(workers), len(todo_scenes) or 1))
     pool = None
-    if todo_scenes and n_workers > 1:
-        ctx = multiprocessing.get_context("spawn")  # fork would copy the caller's threads (JAX's) half-alive
-        pool = ctx.Pool(n_workers, initializer=_worker_init, initargs=(config["variant"],))
     try:
+        if todo_scenes and n_workers > 1:
+            ctx = multiprocessing.get_context("spawn")  # fork would copy the caller's threads (JAX's)
+            # A Ctrl-C while the pool starts would cut a worker's start-up data (its EOFError traceback on
+            # the terminal) and leave it unterminated: held until `pool` exists, then raised. The workers
+            # inherit SIGINT blocked, as their own process group keeps a terminal's Ctrl-C from them anyway.
+            # The resource tracker first: starting it unblocks SIGINT (multiprocessing.resource_tracker).
+            multiprocessing.resource_tracker.ensure_running()
+            mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+            try:
+                pool = ctx.Pool(n_workers, initializer=_worker_init, initargs=(config["variant"],))
+            finally:
+                signal.pthread_sigmask(signal.SIG_SETMASK, mask)
         if pool is not None:
             tasks = [(str(root), s, config) for s in todo_scenes]
             for n, counts in pool.imap_unordered(_render_task, tasks):
