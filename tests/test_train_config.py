@@ -16,7 +16,7 @@ from tdc_jax.train.config import DataConfig, TrainConfig, apply_overrides, confi
 
 CONFIGS = Path(tdc_jax.configs.__file__).parent
 NAMES = config_names() + [f"clearpose:{v}" for v in sorted(VARIANTS)]
-NAMES += ["pretrained:stage2", "pretrained:v2", "pretrained:v3"]
+NAMES += ["pretrained:stage2", "pretrained:v2", "pretrained:v3", "pretrained:v4"]
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -69,6 +69,12 @@ def test_pretrained_v3_is_v2_with_the_input_depth_prior_over_500_steps():
     assert v3.model.input_depth_prior and not v2.model.input_depth_prior
     assert (v3.steps, v3.eval_every) == (500, 500)
     assert v3.replace(name=v2.name, model=v2.model, steps=v2.steps, eval_every=v2.eval_every) == v2
+
+
+def test_pretrained_v4_is_v3_on_render_version_8_with_seed_1():
+    v3, v4 = load_config("pretrained:v3"), load_config("pretrained:v4")
+    assert (v3.data.synthetic_version, v4.data.synthetic_version, v4.seed) == (None, 8, 1)
+    assert v4.replace(name=v3.name, data=v3.data, seed=v3.seed) == v3
 
 
 def test_the_v2_switches_are_on_in_pretrained_v2_only():

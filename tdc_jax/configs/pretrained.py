@@ -1,5 +1,6 @@
-"""Pretrained configs, trained only on our renders; variant `v3` is the network shipped in
-`tdc_jax/pretrained/tabletop/` (below), the base config and `stage2` the network shipped before it:
+"""Pretrained configs, trained only on our renders; variant `v4` is the network shipped in
+`tdc_jax/pretrained/tabletop/` (at the end), `v3` the one before it, the base config and `stage2` the
+one before that:
 
     tdc-jax render --out data/tabletop --scenes 300 --perspectives 5 --size 320x240 --aspects 4:3,16:9 \\
         --spp 8 --seed 0 --test-fraction 0.1                    # 3,000 views; 66 min on 2 cores
@@ -57,8 +58,8 @@ experiments/results/README.md): on 100 test renders fused 0.35x `fill`, single v
 on the real TransCG frame (`tdc-jax evaluate --frames`) single view 3.66x `fill`, two views 1.25x, IoU 0.04,
 its depth off the mask 1.01-1.05x the raw depth: worse than the shipped network there, so it is not shipped.
 
-Variant `v3`, the shipped network: v2 with `model.input_depth_prior` (the single-view branch as a residual
-over its filled input depth) for 500 steps (cosine to zero over them), seed 0:
+Variant `v3`, shipped 2026-12-25 before v4: v2 with `model.input_depth_prior` (the single-view branch as
+a residual over its filled input depth) for 500 steps (cosine to zero over them), seed 0:
 
     tdc-jax render --out data/tabletop_v2 --scenes 300 --perspectives 5 --size 320x240 --aspects 4:3,16:9 \\
         --spp 8 --seed 0 --test-fraction 0.1 --generator-version 6   # the set it was trained on, 57 min
@@ -68,8 +69,22 @@ over its filled input depth) for 500 steps (cosine to zero over them), seed 0:
 About 20 min of training on the 2-core AVX2 machine. Expected (measured 2026-12-25 as
 `experiments/v2_ablation.py`'s depth_prior_s0, the same settings; experiments/results/pretrained_v3_run/):
 on 100 test renders fused 0.27x `fill`, single view 0.35x; on the real TransCG frame single view 0.78x
-`fill`, two views 0.66x, its depth off the mask 1.00x the raw depth; seed 1 gave 0.88x and 0.64x. The
-model card, tdc_jax/pretrained/tabletop/MODEL_CARD.md, has every figure beside `raw` and `fill`.
+`fill`, two views 0.66x, its depth off the mask 1.00x the raw depth; seed 1 gave 0.88x and 0.64x. Its
+model card (tdc_jax/pretrained/tabletop/MODEL_CARD.md before v4, in git history) has every figure.
+
+Variant `v4`, the shipped network: v3 on render version 8 (its glass lit by 16 bounces without Russian
+roulette, a median in place of the firefly clamp: issue 34), seed 1:
+
+    tdc-jax render --out data/tabletop_v8 --scenes 300 --perspectives 5 --size 320x240 --aspects 4:3,16:9 \
+        --spp 8 --seed 0 --test-fraction 0.1                    # render version 8; 64 min here
+    tdc-jax train --config pretrained:v4 --workdir runs/pretrained_v4 --set data.root=data/tabletop_v8
+    python -m tdc_jax.pretrained export runs/pretrained_v4 tabletop --overwrite
+
+About 17 min of training on the 2-core AVX2 machine. Expected (measured 2026-12-25; seeds 0 and 1 in
+experiments/results/v3_recipe_on_render_v8.json, this run in experiments/results/pretrained_v4_run/):
+on 100 test renders fused 0.29x `fill`; on the real TransCG frame single view 0.90x `fill`, two views
+0.57x, mask IoU 0.29 (v3: 0.04). The model card, tdc_jax/pretrained/tabletop/MODEL_CARD.md, has every
+figure beside `raw` and `fill`.
 """
 
 import dataclasses
@@ -86,8 +101,8 @@ V3_STEPS = 500  # 2.1-2.3 s a step alone on the 2-core AVX2 machine: about 20 mi
 
 
 def get_config(variant: str | None = None) -> TrainConfig:
-    if variant not in (None, "stage2", "v2", "v3"):
-        raise ValueError(f"config pretrained has variants 'stage2', 'v2' and 'v3'; got {variant!r}")
+    if variant not in (None, "stage2", "v2", "v3", "v4"):
+        raise ValueError(f"config pretrained has variants 'stage2', 'v2', 'v3' and 'v4'; got {variant!r}")
     config = TrainConfig(
         name="pretrained",
         # ICNR, as the shipped network was trained (before the presets moved to resize + conv).
@@ -125,6 +140,13 @@ def get_config(variant: str | None = None) -> TrainConfig:
     )
     if variant is None:
         return config
+    if variant == "v4":
+        v3 = get_config("v3")
+        return v3.replace(
+            name="pretrained_v4",
+            data=dataclasses.replace(v3.data, synthetic_version=8),
+            seed=1,  # of seeds 0 and 1, the lower fused RMSE on the validation renders (0.049 vs 0.050 m)
+        )
     if variant == "v3":
         v2 = get_config("v2")
         return v2.replace(
