@@ -39,7 +39,7 @@ history, tdc_jax/pretrained/tabletop/MODEL_CARD.md before 2026-12-25).
 
 Variant `v2`: the fixes of issue 34 (good on renders, poor on real frames), trained from scratch:
 
-    tdc-jax render --out data/tabletop_v2 --scenes 300 --perspectives 5 --size 320x240 --aspects 4:3,16:9 \
+    tdc-jax render --out data/tabletop_v2 --scenes 300 --perspectives 5 --size 320x240 --aspects 4:3,16:9 \\
         --spp 8 --seed 0 --test-fraction 0.1              # the newest generator: true depth everywhere
     tdc-jax train --config pretrained:v2 --workdir runs/pretrained_v2 --set data.root=data/tabletop_v2
 
@@ -75,7 +75,7 @@ model card (tdc_jax/pretrained/tabletop/MODEL_CARD.md before v4, in git history)
 Variant `v4`, the shipped network: v3 on render version 8 (its glass lit by 16 bounces without Russian
 roulette, a median in place of the firefly clamp: issue 34), seed 1:
 
-    tdc-jax render --out data/tabletop_v8 --scenes 300 --perspectives 5 --size 320x240 --aspects 4:3,16:9 \
+    tdc-jax render --out data/tabletop_v8 --scenes 300 --perspectives 5 --size 320x240 --aspects 4:3,16:9 \\
         --spp 8 --seed 0 --test-fraction 0.1                    # render version 8; 64 min here
     tdc-jax train --config pretrained:v4 --workdir runs/pretrained_v4 --set data.root=data/tabletop_v8
     python -m tdc_jax.pretrained export runs/pretrained_v4 tabletop --overwrite
