@@ -549,3 +549,23 @@ def test_a_data_root_of_an_older_render_version_is_read_as_that_version(tmp_path
     note = f"{root}: a render of the generator's version 6 (the newest is {RENDER_VERSION})"
     assert capsys.readouterr().out.count(note) == 1
     assert read_json(root / "render_config.json", "render config")["version"] == 6
+
+
+def test_a_stereo_set_is_read_with_its_sensor_named_and_refused_without_it(tmp_path):
+    # `tdc-jax render --sensor stereo` records its sensor; a run reads that set with
+    # data.synthetic_sensor=stereo, and without it the refusal names the sensor (it named nothing).
+    from tdc_jax.data import sources
+    from tdc_jax.data.io import read_json
+    from tdc_jax.train.config import load_config
+
+    root = tmp_path / "stereo"
+    stereo = load_config("smoke", [f"data.root={root}", "data.synthetic_sensor=stereo"])
+    sources.build(stereo.data, stereo.model, "train", progress=False)
+    assert read_json(root / "render_config.json", "render config")["sensor"] == "stereo"
+    assert sources.synthetic_root(stereo.data, stereo.model, progress=False) == root  # checked, kept
+    default = load_config("smoke", [f"data.root={root}"])
+    assert "sensor" not in sources.synthetic_render_params(default.data, default.model)  # cache names kept
+    with pytest.raises(ValueError, match=r"other settings \{'sensor': \('stereo', None\)\}"):
+        sources.synthetic_root(default.data, default.model, progress=False)
+    with pytest.raises(ValueError, match=r"data.synthetic_sensor='sonar': expected one of \('statistical'"):
+        load_config("smoke", ["data.synthetic_sensor=sonar"])

@@ -415,7 +415,7 @@ def _open_render_dir(root: Path, config: dict[str, Any]) -> Path:
     if cfg_path.is_file():
         old = io.read_json(cfg_path, "render config")
         if old != config:
-            diff = {k: (old.get(k), v) for k, v in config.items() if old.get(k) != v}
+            diff = {k: (old.get(k), config.get(k)) for k in old | config if old.get(k) != config.get(k)}
             if "splits" in diff:  # one entry per scene: name only which scenes moved
                 old_splits, new_splits = old.get("splits") or {}, config["splits"]
                 moved = sorted(

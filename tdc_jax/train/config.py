@@ -52,7 +52,9 @@ class DataConfig:
       synthetic_scenes, synthetic_perspectives, synthetic_spp, synthetic_seed, synthetic_aspects,
         synthetic_size, synthetic_test_fraction: render parameters of the built-in set (their hash names
         its cache directory, so changing one renders a new set); synthetic_size None = the model's size;
-        synthetic_version: the renderer's version (None = the newest; an older one renders its set again).
+        synthetic_version: the renderer's version (None = the newest; an older one renders its set again);
+        synthetic_sensor: what makes its raw depth, one of `tdc_jax.data.render.SENSORS` ("stereo": the
+        simulated active-stereo camera, `tdc-jax render --sensor stereo`).
     """
 
     dataset: str = "synthetic"
@@ -80,8 +82,11 @@ class DataConfig:
     synthetic_size: tuple[int, int] | None = None
     synthetic_test_fraction: float = 0.2
     synthetic_version: int | None = None
+    synthetic_sensor: str = "statistical"
 
     def __post_init__(self) -> None:
+        from tdc_jax.data.render import SENSORS
+
         if self.dataset not in DATASETS:
             raise ValueError(f"data.dataset={self.dataset!r}: expected one of {DATASETS}")
         if self.dataset != "synthetic" and not self.root:
@@ -89,6 +94,8 @@ class DataConfig:
         for name in ("flip_prob", "border_prob", "depth_dropout_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"data.{name}={getattr(self, name)}: must be in [0, 1]")
+        if self.synthetic_sensor not in SENSORS:
+            raise ValueError(f"data.synthetic_sensor={self.synthetic_sensor!r}: expected one of {SENSORS}")
         if self.num_workers < 0:
             raise ValueError(f"data.num_workers={self.num_workers}: must be >= 0")
         if self.resize not in ("stretch", "crop"):
