@@ -269,8 +269,12 @@ def test_a_ctrl_c_while_the_workers_start_stops_every_worker(tmp_path, monkeypat
         return pool
 
     monkeypatch.setattr(ctx, "Pool", pool_then_ctrl_c)
-    with pytest.raises(KeyboardInterrupt):
-        render.render_dataset(tmp_path / "cut", 2, **{**KW, "perspectives_per_scene": 1}, workers=2)
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)  # a pytest-xdist worker ignores it
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            render.render_dataset(tmp_path / "cut", 2, **{**KW, "perspectives_per_scene": 1}, workers=2)
+    finally:
+        signal.signal(signal.SIGINT, before)
     assert len(pools) == 1 and multiprocessing.active_children() == []
 
 
