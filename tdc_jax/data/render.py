@@ -87,6 +87,11 @@ ASPECT_CHOICES = ("4:3", "16:9")
 SENSORS = ("statistical", "stereo")
 
 
+def sensor_setting(sensor: str) -> dict[str, str]:
+    """The settings entry of `sensor`: none for the default, {"sensor": sensor} for another."""
+    return {} if sensor == SENSORS[0] else {"sensor": sensor}
+
+
 def _srgb(linear: np.ndarray) -> np.ndarray:
     x = np.clip(linear, 0.0, 1.0)
     s = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
@@ -579,7 +584,7 @@ def render_dataset(
         "max_depth": int(max_depth or colour_pass(version).max_depth),
         "aspects": list(aspects) if aspects is not None else None,
         "variant": mis.resolve_variant(variant),
-    } | ({"sensor": sensor} if sensor != SENSORS[0] else {})
+    } | sensor_setting(sensor)
     _validate_settings(config)
     train, test = _split_scenes(config["num_scenes"], test_fraction) if num_scenes_ok else ([], [])
     config["splits"] = {str(s): ("train" if s in train else "test") for s in train + test}

@@ -24,11 +24,10 @@ DATASETS = ("synthetic", "transcg", "clearpose")
 
 def synthetic_render_params(data: Any, model: Any) -> dict[str, Any]:
     """The arguments of `render_dataset` for the synthetic set of `data` (rendered at the model's size)."""
-    from tdc_jax.data.render import RENDER_VERSION, SENSORS
+    from tdc_jax.data.render import RENDER_VERSION, sensor_setting
 
-    # The default sensor is left out, as render_config.json leaves it out: the cached sets keep their names.
-    sensor = {} if data.synthetic_sensor == SENSORS[0] else {"sensor": data.synthetic_sensor}
-    return sensor | {
+    # The default sensor left out, as in render_config.json: the cached sets keep their names.
+    return sensor_setting(data.synthetic_sensor) | {
         "num_scenes": data.synthetic_scenes,
         "image_size": tuple(data.synthetic_size or model.image_size),
         "spp": data.synthetic_spp,
