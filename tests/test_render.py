@@ -255,25 +255,34 @@ def test_ctrl_c_keeps_only_complete_perspectives_and_resume_completes_the_set(re
 
 
 def test_a_ctrl_c_while_the_workers_start_stops_every_worker(tmp_path, monkeypatch):
-    """SIGINT arriving while the pool starts (CI hit it once: a worker's start-up pipe cut, an EOFError
-    traceback) is held until the pool exists, then stops the render with every worker terminated."""
+    """SIGINT arriving while the pool starts (CI hit it twice: a worker's start-up pipe cut, an EOFError
+    traceback) is held until the pool exists, then stops the render with every worker terminated. The
+    signal is caught by another thread, as a `kill` of the process can be: blocking it in the main thread
+    alone does not hold it (Python runs the handler in the main thread whichever thread caught it)."""
     import multiprocessing
+    import threading
 
     ctx = multiprocessing.get_context("spawn")
     real_pool, pools = ctx.Pool, []
+    other_thread_waits = threading.Event()
+    other = threading.Thread(target=other_thread_waits.wait, daemon=True)
+    other.start()  # before the render, so SIGINT is not blocked in it
 
-    def pool_then_ctrl_c(*args, **kwargs):
+    def ctrl_c_then_pool(*args, **kwargs):
+        signal.pthread_kill(other.ident, signal.SIGINT)
+        time.sleep(0.2)  # the main thread would run the handler here, mid-start, without the hold
         pool = real_pool(*args, **kwargs)
         pools.append(pool)  # kept alive here: a pool collected as garbage would terminate its workers
-        signal.raise_signal(signal.SIGINT)  # before the caller has the pool in hand
         return pool
 
-    monkeypatch.setattr(ctx, "Pool", pool_then_ctrl_c)
+    monkeypatch.setattr(ctx, "Pool", ctrl_c_then_pool)
     before = signal.signal(signal.SIGINT, signal.default_int_handler)  # a pytest-xdist worker ignores it
     try:
         with pytest.raises(KeyboardInterrupt):
             render.render_dataset(tmp_path / "cut", 2, **{**KW, "perspectives_per_scene": 1}, workers=2)
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the render's hold undone
     finally:
+        other_thread_waits.set()
         signal.signal(signal.SIGINT, before)
     assert len(pools) == 1 and multiprocessing.active_children() == []
 

@@ -37,6 +37,7 @@ makes the folder a dataset.
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import hashlib
 import io as io_bytes
@@ -46,6 +47,7 @@ import multiprocessing.resource_tracker
 import os
 import signal
 import sys
+import threading
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -468,6 +470,31 @@ def default_workers() -> int:
     return max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
 
 
+@contextlib.contextmanager
+def _sigint_held():
+    """SIGINT held for the block, then delivered. A Ctrl-C while the worker pool starts would cut a
+    worker's start-up data (its EOFError traceback on the terminal) and leave the pool unterminated.
+    Held by a recording handler, since any thread may catch a process's SIGINT and Python then runs the
+    handler in the main thread; blocked too, so the workers inherit it blocked (their own process group
+    keeps a terminal's Ctrl-C from them anyway). The resource tracker first: starting it unblocks SIGINT."""
+    multiprocessing.resource_tracker.ensure_running()
+    previous = signal.getsignal(signal.SIGINT)
+    # Only where a handler of Python's can be set and restored, and the signal is not ignored anyway.
+    hold = threading.current_thread() is threading.main_thread() and callable(previous)
+    caught: list[int] = []
+    if hold:
+        signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
+        if hold:
+            signal.signal(signal.SIGINT, previous)
+            if caught:
+                signal.raise_signal(signal.SIGINT)  # to the handler it was meant for
+
+
 def _render_scenes(root: Path, todo_scenes: list[int], config: dict[str, Any], workers: int, bar) -> None:
     """Render `todo_scenes` in `workers` processes (1: in this one), advancing `bar` (closed at the end);
     Mitsuba's warnings are summarised in one line on stderr. Ctrl-C stops the workers and re-raises."""
@@ -477,16 +504,8 @@ def _render_scenes(root: Path, todo_scenes: list[int], config: dict[str, Any], w
     try:
         if todo_scenes and n_workers > 1:
             ctx = multiprocessing.get_context("spawn")  # fork would copy the caller's threads (JAX's)
-            # A Ctrl-C while the pool starts would cut a worker's start-up data (its EOFError traceback on
-            # the terminal) and leave it unterminated: held until `pool` exists, then raised. The workers
-            # inherit SIGINT blocked, as their own process group keeps a terminal's Ctrl-C from them anyway.
-            # The resource tracker first: starting it unblocks SIGINT (multiprocessing.resource_tracker).
-            multiprocessing.resource_tracker.ensure_running()
-            mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-            try:
+            with _sigint_held():
                 pool = ctx.Pool(n_workers, initializer=_worker_init, initargs=(config["variant"],))
-            finally:
-                signal.pthread_sigmask(signal.SIG_SETMASK, mask)
         if pool is not None:
             tasks = [(str(root), s, config) for s in todo_scenes]
             for n, counts in pool.imap_unordered(_render_task, tasks):
