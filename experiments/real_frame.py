@@ -77,7 +77,10 @@ def main(argv: list[str] | None = None) -> int:
     ]
     out = write_png(args.out, image_grid([row1, row2], labels))
     share = float(result.mask.mean())
+    # Where it lies, in tenths of the width left to right: a sensor's invalid margins show up at the ends.
+    tenths = " ".join(f"{float(part.mean()):.1%}" for part in np.array_split(result.mask, 10, axis=1))
     print(f"wrote {out} in {time.perf_counter() - t0:.1f} s; predicted mask {share:.1%} of the image")
+    print(f"  of each tenth of the width, left to right: {tenths}")
     return 0
 
 

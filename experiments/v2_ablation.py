@@ -41,6 +41,8 @@ VARIANTS: dict[str, list[str]] = {  # name: --set overrides of pretrained:v2
     "depth_prior": ["model.input_depth_prior=True"],  # added: the single view as a residual over its input
     # pretrained:v3 with a mask head that sees no depth: does "a hole means glass" cost it the real frames?
     "mask_image_only": ["model.input_depth_prior=True", "model.mask_depth_cues=False"],
+    # pretrained:v3 with the wide invalid border on either side: the Kinect frame's 6% right band
+    "border_either": ["model.input_depth_prior=True", "data.border_right_prob=0.5"],
 }
 # (label, where in the run's figures): the renders' validation rows, then the real frames' summary.
 FIGURES = {

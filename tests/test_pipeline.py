@@ -143,6 +143,28 @@ def test_invalid_border_zeroes_bands_of_raw_depth_only():
         Augment(border_prob=1.5)
 
 
+def test_invalid_border_puts_its_wide_band_on_the_right_when_asked():
+    """border_right_prob: the wide band on the right side in that share of the draws (a Kinect's), the same
+    bands mirrored; at 0 the draws are those of the left-only border, number for number."""
+    depth = np.full((100, 200), 1.5, np.float32)
+    sides = []
+    for seed in range(200):
+        out = invalid_border(depth, np.random.default_rng(seed), right_prob=0.5)
+        cols = np.flatnonzero((out > 0).any(0))
+        left, right = cols[0], 200 - 1 - cols[-1]
+        assert (4 <= left <= 24 and right <= 6) or (4 <= right <= 24 and left <= 6)
+        sides.append(right > left)
+        mirrored = invalid_border(depth, np.random.default_rng(seed), right_prob=1.0)
+        assert 4 <= 200 - 1 - np.flatnonzero((mirrored > 0).any(0))[-1] <= 24
+        assert np.array_equal(
+            invalid_border(depth, np.random.default_rng(seed), 0.0),
+            invalid_border(depth, np.random.default_rng(seed)),
+        )
+    assert 0.35 < np.mean(sides) < 0.65
+    with pytest.raises(ValueError, match="border_right_prob"):
+        Augment(border_prob=0.5, border_right_prob=-0.1)
+
+
 def test_flip_keeps_correspondences():
     """A reference pixel with known depth maps to the mirrored source pixel after the flip."""
     s = ToySource()[3]

@@ -51,11 +51,13 @@ class Augment(grain.transforms.RandomMap):
     plane-sweep correspondences stay exact.
 
     Invalid border (probability `border_prob`, after the flip): the reference's raw depth is zeroed in a
-    left band U(2%, 12%) of the width wide, and each other side, with probability 0.5, in a band of up to
-    3% of its length. Real sensors leave such bands: a D435's depth aligned to its left imager has no
-    stereo match on the left, as wide as the disparity at the scene's depth (fx B / z: 7% of the width at
-    0.5 m), and Kinect frames have invalid margins. Our sensor model has none, and a network trained
-    without them marks them as glass. Ground truth and mask stay: the band hides depth, not objects.
+    left band U(2%, 12%) of the width wide (on the right instead with probability `border_right_prob`),
+    and each other side, with probability 0.5, in a band of up to 3% of its length. Real sensors leave
+    such bands: a D435's depth aligned to its left imager has no stereo match on the left, as wide as the
+    disparity at the scene's depth (fx B / z: 7% of the width at 0.5 m), and Kinect frames have invalid
+    margins (the Kinect frame we look at: 6% of the width on the right). Our sensor model has none, and a
+    network trained without them marks them as glass. Ground truth and mask stay: the band hides depth,
+    not objects.
 
     ClearGrasp's colour augmentation (`rgb_augment`, for the mask head, which called opaque dark and
     glossy things glass: issue 34), after the jitter: with probability 0.3 a hue rotation U(-180, 180)
@@ -81,6 +83,7 @@ class Augment(grain.transforms.RandomMap):
         crop_size: tuple[int, int] | None = None,
         border_prob: float = 0.0,
         *,
+        border_right_prob: float = 0.0,
         rgb_augment: bool = False,
         depth_dropout_prob: float = 0.0,
         depth_scale_range: tuple[float, float] | None = None,
@@ -89,6 +92,7 @@ class Augment(grain.transforms.RandomMap):
         probs = (
             ("flip_prob", flip_prob),
             ("border_prob", border_prob),
+            ("border_right_prob", border_right_prob),
             ("depth_dropout_prob", depth_dropout_prob),
         )
         for name, p in probs:
@@ -104,6 +108,7 @@ class Augment(grain.transforms.RandomMap):
         self.photometric = bool(photometric)
         self.flip_prob = float(flip_prob)
         self.border_prob = float(border_prob)
+        self.border_right_prob = float(border_right_prob)
         self.crop_size = None if crop_size is None else (int(crop_size[0]), int(crop_size[1]))
         self.rgb_augment = bool(rgb_augment)
         self.depth_dropout_prob = float(depth_dropout_prob)
@@ -148,7 +153,7 @@ class Augment(grain.transforms.RandomMap):
         if self.flip_prob > 0 and rng.random() < self.flip_prob:
             out = flip_sample(out)
         if self.border_prob > 0 and rng.random() < self.border_prob:
-            out["depth_raw"] = invalid_border(out["depth_raw"], rng)
+            out["depth_raw"] = invalid_border(out["depth_raw"], rng, self.border_right_prob)
         if self.depth_dropout_prob > 0 and rng.random() < self.depth_dropout_prob:
             cell, drawn = coarse_cells(out["depth_raw"].shape, DEPTH_CELL_PROB, rng)
             out["depth_raw"] = np.where(drawn[cell], 0.0, out["depth_raw"]).astype(np.float32)
@@ -218,15 +223,18 @@ def scale_depth(sample: dict[str, Any], scale: float, depth_range: tuple[float, 
     return out
 
 
-def invalid_border(depth_raw: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """A copy of (H, W) `depth_raw` with a sensor's invalid image border: see `Augment`."""
+def invalid_border(depth_raw: np.ndarray, rng: np.random.Generator, right_prob: float = 0.0) -> np.ndarray:
+    """A copy of (H, W) `depth_raw` with a sensor's invalid image border, its wide band on the right with
+    probability `right_prob`: see `Augment`."""
     h, w = depth_raw.shape
-    out = depth_raw.copy()
+    # Drawn only where asked for, so that the recipes without it see the same bands as before.
+    mirrored = right_prob > 0 and rng.random() < right_prob  # the bands drawn on the mirrored map
+    out = np.ascontiguousarray(depth_raw[:, ::-1]) if mirrored else depth_raw.copy()
     out[:, : max(1, round(rng.uniform(0.02, 0.12) * w))] = 0.0
     for length, window in ((h, lambda b: np.s_[:b]), (h, lambda b: np.s_[-b:]), (w, lambda b: np.s_[:, -b:])):
         if rng.random() < 0.5:  # top, bottom, right
             out[window(int(rng.integers(1, max(2, round(0.03 * length) + 1))))] = 0.0
-    return out
+    return np.ascontiguousarray(out[:, ::-1]) if mirrored else out
 
 
 def crop_sample(
@@ -287,6 +295,7 @@ def make_dataset(
     flip_prob: float = 0.0,
     crop_size: tuple[int, int] | None = None,
     border_prob: float = 0.0,
+    border_right_prob: float = 0.0,
     rgb_augment: bool = False,
     depth_dropout_prob: float = 0.0,
     depth_scale_range: tuple[float, float] | None = None,
@@ -304,6 +313,7 @@ def make_dataset(
         flip_prob: probability of a left-right flip with intrinsics and poses transformed to match.
         crop_size: (W, H) of a random window of every sample (intrinsics moved to match; see Augment).
         border_prob: probability of a sensor's invalid image border in the raw depth (see Augment).
+        border_right_prob: probability that its wide band is on the right, not the left (see Augment).
         rgb_augment: ClearGrasp's colour augmentation (hue, grey, coarse dropout; see Augment).
         depth_dropout_prob: probability of coarse dropout of the raw depth (see Augment).
         depth_scale_range: (lo, hi) of a random scale of the whole scene about the camera (see Augment);
@@ -331,6 +341,7 @@ def make_dataset(
         flip_prob,
         crop_size,
         border_prob,
+        border_right_prob=border_right_prob,
         rgb_augment=rgb_augment,
         depth_dropout_prob=depth_dropout_prob,
         depth_scale_range=depth_scale_range,

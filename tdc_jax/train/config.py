@@ -37,7 +37,8 @@ class DataConfig:
       extrinsic_path: TransCG D435->L515 extrinsic when not at its standard place.
       augment: photometric augmentation of training samples (tdc_jax.data.pipeline); flip_prob: with
         augment, the probability of a geometry-consistent horizontal flip; border_prob: the probability
-        of a sensor's invalid image border in a training sample's raw depth; rgb_augment: ClearGrasp's
+        of a sensor's invalid image border in a training sample's raw depth (border_right_prob: that
+        its wide band is on the right, as a Kinect's, not on the left, as a D435's); rgb_augment: ClearGrasp's
         colour augmentation on top (hue, grey, coarse dropout of the reference's RGB);
         depth_dropout_prob: the probability of coarse dropout of the raw depth; depth_scale_range:
         (lo, hi) of a log-uniform scale of each training scene about its camera (depths and
@@ -67,6 +68,7 @@ class DataConfig:
     augment: bool = False
     flip_prob: float = 0.0
     border_prob: float = 0.0
+    border_right_prob: float = 0.0
     rgb_augment: bool = False
     depth_dropout_prob: float = 0.0
     depth_scale_range: tuple[float, float] | None = None
@@ -91,7 +93,7 @@ class DataConfig:
             raise ValueError(f"data.dataset={self.dataset!r}: expected one of {DATASETS}")
         if self.dataset != "synthetic" and not self.root:
             raise ValueError(f"data.dataset={self.dataset!r} needs data.root (the dataset directory)")
-        for name in ("flip_prob", "border_prob", "depth_dropout_prob"):
+        for name in ("flip_prob", "border_prob", "border_right_prob", "depth_dropout_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"data.{name}={getattr(self, name)}: must be in [0, 1]")
         if self.synthetic_sensor not in SENSORS:

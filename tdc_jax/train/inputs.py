@@ -34,6 +34,7 @@ def train_iterator(source: Any, config: TrainConfig, local_batch_size: int) -> A
         flip_prob=config.data.flip_prob,
         crop_size=config.data.crop_size,
         border_prob=config.data.border_prob,
+        border_right_prob=config.data.border_right_prob,
         rgb_augment=config.data.rgb_augment,
         depth_dropout_prob=config.data.depth_dropout_prob,
         depth_scale_range=config.data.depth_scale_range,
