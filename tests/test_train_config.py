@@ -16,7 +16,7 @@ from tdc_jax.train.config import DataConfig, TrainConfig, apply_overrides, confi
 
 CONFIGS = Path(tdc_jax.configs.__file__).parent
 NAMES = config_names() + [f"clearpose:{v}" for v in sorted(VARIANTS)]
-NAMES += ["pretrained:stage2", "pretrained:v2", "pretrained:v3", "pretrained:v4"]
+NAMES += ["pretrained:stage2", "pretrained:v2", "pretrained:v3", "pretrained:v4", "pretrained:v5"]
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -75,6 +75,13 @@ def test_pretrained_v4_is_v3_on_render_version_8_with_seed_1():
     v3, v4 = load_config("pretrained:v3"), load_config("pretrained:v4")
     assert (v3.data.synthetic_version, v4.data.synthetic_version, v4.seed) == (None, 8, 1)
     assert v4.replace(name=v3.name, data=v3.data, seed=v3.seed) == v3
+
+
+def test_pretrained_v5_is_v4_trained_four_times_as_long():
+    v4, v5 = load_config("pretrained:v4"), load_config("pretrained:v5")
+    assert (v4.steps, v5.steps, v5.eval_every, v5.checkpoint_every) == (500, 2000, 500, 250)
+    cadence = {"checkpoint_every": v4.checkpoint_every, "keep_checkpoints": v4.keep_checkpoints}
+    assert v5.replace(name=v4.name, steps=v4.steps, **cadence) == v4
 
 
 def test_the_v2_switches_are_on_in_pretrained_v2_only():

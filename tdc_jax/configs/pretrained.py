@@ -85,6 +85,15 @@ experiments/results/v3_recipe_on_render_v8.json, this run in experiments/results
 on 100 test renders fused 0.29x `fill`; on the real TransCG frame single view 0.90x `fill`, two views
 0.57x, mask IoU 0.29 (v3: 0.04). The model card, tdc_jax/pretrained/tabletop/MODEL_CARD.md, has every
 figure beside `raw` and `fill`.
+
+Variant `v5`: v4 trained four times as long (2,000 steps, the same cosine stretched over them, a
+checkpoint every 250 steps), for issue 34's goals:
+
+    tdc-jax train --config pretrained:v5 --workdir runs/pretrained_v5 --set data.root=data/tabletop_v8
+
+About 70 min of training alone on the 2-core AVX2 machine. Measured so far on the run that resumes over
+sessions (experiments/results/pretrained_v4_long_run/, started as v4 with steps=2000: the same settings):
+at step 1000, on 100 test renders fused 0.25x `fill` (v4 at its end: 0.29x), mask IoU 0.40.
 """
 
 import dataclasses
@@ -98,11 +107,12 @@ CROP_SIZE = (256, 144)
 STEPS = 1700  # 4.4 s a step on the 2-core Intel machine (measured): 2.1 h
 STAGE2_STEPS = 800  # 2.7 s a step alone on the same machine: 36 min (83 min with the tests sharing it)
 V3_STEPS = 500  # 2.1-2.3 s a step alone on the 2-core AVX2 machine: about 20 min
+V5_STEPS = 2000  # 2 s a step alone on the same machine: about 70 min
 
 
 def get_config(variant: str | None = None) -> TrainConfig:
-    if variant not in (None, "stage2", "v2", "v3", "v4"):
-        raise ValueError(f"config pretrained has variants 'stage2', 'v2', 'v3' and 'v4'; got {variant!r}")
+    if variant not in (None, "stage2", "v2", "v3", "v4", "v5"):
+        raise ValueError(f"config pretrained has variants 'stage2', 'v2', 'v3', 'v4' and 'v5'; got {variant!r}")
     config = TrainConfig(
         name="pretrained",
         # ICNR, as the shipped network was trained (before the presets moved to resize + conv).
@@ -140,6 +150,9 @@ def get_config(variant: str | None = None) -> TrainConfig:
     )
     if variant is None:
         return config
+    if variant == "v5":
+        v4 = get_config("v4")
+        return v4.replace(name="pretrained_v5", steps=V5_STEPS, checkpoint_every=250, keep_checkpoints=20)
     if variant == "v4":
         v3 = get_config("v3")
         return v3.replace(
