@@ -68,7 +68,7 @@ def test_export_refuses_to_replace_a_shipped_network(shipped):
 @pytest.mark.skipif(not pretrained.names(), reason="no network shipped yet")
 def test_the_shipped_network_loads_and_runs():
     model, config = pretrained.load()
-    assert config.name == "pretrained_v4" and pretrained.DEFAULT_NAME in pretrained.names()
+    assert config.name == "pretrained_v5" and pretrained.DEFAULT_NAME in pretrained.names()
     size = (64, 36)  # fully convolutional: a small input keeps the test's compile short
     maps = forward_maps(model, example_batch(1, 1, size))
     assert np.isfinite(np.asarray(maps["depth"])).all()

@@ -417,7 +417,7 @@ def _truncated_copy(tmp_path: Path) -> str:
             lambda tmp_path: "pretrained:tabletop",
             r"init_from='\S+/tabletop/weights.npz': the weights do not fit the network of config smoke "
             r"\(\d+ arrays it does not have .*\)\. Train with the config they were trained with: "
-            r"--config pretrained:v4",
+            r"--config pretrained:v5",
             id="other-widths",
         ),
         pytest.param(

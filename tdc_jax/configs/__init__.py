@@ -8,8 +8,8 @@ Its docstring gives the command that runs it and the result to expect (big_visio
     demo         the README's main job on the built-in synthetic set
     transcg      the paper's TransCG recipe
     clearpose    the paper's ClearPose recipe; variants no_injection, no_injection_unet, no_refinement
-    pretrained   the network shipped in tdc_jax/pretrained/ (the v4 tabletop renders, 320x180); variants
-                 stage2 (its second stage), v2 (issue 34's fixes for real frames; trained, not shipped)
+    pretrained   the network shipped in tdc_jax/pretrained/ (variant v5: render version 8,
+                 320x180); variants stage2, v2, v3, v4 (the networks before it; docstring of pretrained.py)
     study        the reproduction study's recipe (experiments/study.py); variants full, no_injection,
                  no_injection_unet, no_refinement (and quick-/test- scales)
 

@@ -1,6 +1,6 @@
-"""Pretrained configs, trained only on our renders; variant `v4` is the network shipped in
-`tdc_jax/pretrained/tabletop/` (at the end), `v3` the one before it, the base config and `stage2` the
-one before that:
+"""Pretrained configs, trained only on our renders; variant `v5` is the network shipped in
+`tdc_jax/pretrained/tabletop/` (at the end), `v4` and `v3` the ones before it, the base config and
+`stage2` the one before those:
 
     tdc-jax render --out data/tabletop --scenes 300 --perspectives 5 --size 320x240 --aspects 4:3,16:9 \\
         --spp 8 --seed 0 --test-fraction 0.1                    # 3,000 views; 66 min on 2 cores
@@ -72,7 +72,7 @@ on 100 test renders fused 0.27x `fill`, single view 0.35x; on the real TransCG f
 `fill`, two views 0.66x, its depth off the mask 1.00x the raw depth; seed 1 gave 0.88x and 0.64x. Its
 model card (tdc_jax/pretrained/tabletop/MODEL_CARD.md before v4, in git history) has every figure.
 
-Variant `v4`, the shipped network: v3 on render version 8 (its glass lit by 16 bounces without Russian
+Variant `v4`, shipped before v5: v3 on render version 8 (its glass lit by 16 bounces without Russian
 roulette, a median in place of the firefly clamp: issue 34), seed 1:
 
     tdc-jax render --out data/tabletop_v8 --scenes 300 --perspectives 5 --size 320x240 --aspects 4:3,16:9 \\
@@ -86,14 +86,19 @@ on 100 test renders fused 0.29x `fill`; on the real TransCG frame single view 0.
 0.57x, mask IoU 0.29 (v3: 0.04). The model card, tdc_jax/pretrained/tabletop/MODEL_CARD.md, has every
 figure beside `raw` and `fill`.
 
-Variant `v5`: v4 trained four times as long (2,000 steps, the same cosine stretched over them, a
-checkpoint every 250 steps), for issue 34's goals:
+Variant `v5`, the shipped network: v4 trained four times as long (2,000 steps, the same cosine
+stretched over them, a checkpoint every 250 steps), seed 1:
 
+    tdc-jax render --out data/tabletop_v8 --scenes 300 --perspectives 5 --size 320x240 --aspects 4:3,16:9 \\
+        --spp 8 --seed 0 --test-fraction 0.1                    # render version 8; 44 min here
     tdc-jax train --config pretrained:v5 --workdir runs/pretrained_v5 --set data.root=data/tabletop_v8
+    python -m tdc_jax.pretrained export runs/pretrained_v5 tabletop --overwrite
 
-About 70 min of training alone on the 2-core AVX2 machine. Measured so far on the run that resumes over
-sessions (experiments/results/pretrained_v4_long_run/, started as v4 with steps=2000: the same settings):
-at step 1000, on 100 test renders fused 0.25x `fill` (v4 at its end: 0.29x), mask IoU 0.40.
+About 60-70 min of training alone on the 2-core AVX2 machine (1.6-2 s a step). Expected (measured
+2026-12-25 on a run started as v4 with steps=2000, the same settings, paused at step 768 and resumed
+exactly in a later session; experiments/results/pretrained_v5_run/): on the 300 test renders fused
+0.27x `fill` (v4: 0.34x), single view 0.39x, mask IoU 0.46; on the real TransCG frame single view
+0.88x `fill`, two views 0.48x, mask IoU 0.24. The model card has every figure beside `raw` and `fill`.
 """
 
 import dataclasses
@@ -112,7 +117,8 @@ V5_STEPS = 2000  # 2 s a step alone on the same machine: about 70 min
 
 def get_config(variant: str | None = None) -> TrainConfig:
     if variant not in (None, "stage2", "v2", "v3", "v4", "v5"):
-        raise ValueError(f"config pretrained has variants 'stage2', 'v2', 'v3', 'v4' and 'v5'; got {variant!r}")
+        variants = "'stage2', 'v2', 'v3', 'v4' and 'v5'"
+        raise ValueError(f"config pretrained has variants {variants}; got {variant!r}")
     config = TrainConfig(
         name="pretrained",
         # ICNR, as the shipped network was trained (before the presets moved to resize + conv).
