@@ -94,7 +94,7 @@ stretched over them, a checkpoint every 250 steps), seed 1:
     tdc-jax train --config pretrained:v5 --workdir runs/pretrained_v5 --set data.root=data/tabletop_v8
     python -m tdc_jax.pretrained export runs/pretrained_v5 tabletop --overwrite
 
-About 60-70 min of training alone on the 2-core AVX2 machine (1.6-2 s a step). Expected (measured
+About 55-70 min of training alone on the 2-core AVX2 machine (1.6-2 s a step). Expected (measured
 2026-12-25 on a run started as v4 with steps=2000, the same settings, paused at step 768 and resumed
 exactly in a later session; experiments/results/pretrained_v5_run/): on the 300 test renders fused
 0.27x `fill` (v4: 0.34x), single view 0.39x, mask IoU 0.46; on the real TransCG frame single view
@@ -112,7 +112,7 @@ CROP_SIZE = (256, 144)
 STEPS = 1700  # 4.4 s a step on the 2-core Intel machine (measured): 2.1 h
 STAGE2_STEPS = 800  # 2.7 s a step alone on the same machine: 36 min (83 min with the tests sharing it)
 V3_STEPS = 500  # 2.1-2.3 s a step alone on the 2-core AVX2 machine: about 20 min
-V5_STEPS = 2000  # 2 s a step alone on the same machine: about 70 min
+V5_STEPS = 2000  # 1.6-2 s a step alone on the same machine (measured): 55-70 min
 
 
 def get_config(variant: str | None = None) -> TrainConfig:
