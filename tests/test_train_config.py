@@ -12,11 +12,12 @@ import pytest
 
 import tdc_jax.configs
 from tdc_jax.configs.clearpose import VARIANTS
+from tdc_jax.configs.pretrained import VARIANTS as PRETRAINED_VARIANTS
 from tdc_jax.train.config import DataConfig, TrainConfig, apply_overrides, config_names, load_config
 
 CONFIGS = Path(tdc_jax.configs.__file__).parent
 NAMES = config_names() + [f"clearpose:{v}" for v in sorted(VARIANTS)]
-NAMES += ["pretrained:stage2", "pretrained:v2", "pretrained:v3", "pretrained:v4", "pretrained:v5"]
+NAMES += [f"pretrained:{v}" for v in PRETRAINED_VARIANTS]
 
 
 @pytest.mark.parametrize("name", NAMES)

@@ -115,10 +115,13 @@ V3_STEPS = 500  # 2.1-2.3 s a step alone on the 2-core AVX2 machine: about 20 mi
 V5_STEPS = 2000  # 1.6-2 s a step alone on the same machine (measured): 55-70 min
 
 
+VARIANTS = ("stage2", "v2", "v3", "v4", "v5")
+
+
 def get_config(variant: str | None = None) -> TrainConfig:
-    if variant not in (None, "stage2", "v2", "v3", "v4", "v5"):
-        variants = "'stage2', 'v2', 'v3', 'v4' and 'v5'"
-        raise ValueError(f"config pretrained has variants {variants}; got {variant!r}")
+    if variant is not None and variant not in VARIANTS:
+        names = ", ".join(map(repr, VARIANTS[:-1])) + f" and {VARIANTS[-1]!r}"
+        raise ValueError(f"config pretrained has variants {names}; got {variant!r}")
     config = TrainConfig(
         name="pretrained",
         # ICNR, as the shipped network was trained (before the presets moved to resize + conv).
